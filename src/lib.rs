@@ -1,0 +1,7 @@
+//! pacl: Predictive Action Chunk Learning.
+//!
+//! A declarative experiment framework: an experiment file declares a task, a data composition,
+//! a critic variant, a conditioning strategy and N; the runner expands its sweep into runs and
+//! executes each run's stages, sharing what runs have in common. See `docs/ARCHITECTURE.md`.
+
+pub mod episode;
