@@ -1,0 +1,441 @@
+//! Episodes decoded once into flat, memory-friendly arrays, and the per-chunk quantities the
+//! method needs (SPEC.md "Notation and shapes", "Rewards", "The predictive action-chunk critic").
+//!
+//! Training never re-reads episode files: the stages decode every episode once into a
+//! [`ChunkDataset`] (all steps of all episodes as `[N_steps, D]` rows) and draw batches from it.
+//!
+//! Conventions, the Diffusion Policy ones unless stated:
+//! - the observation window of step `t` is the states `t−H_o+1 ..= t`; history before `t = 0`
+//!   repeats the first frame;
+//! - the action chunk of step `t` is actions `t .. t+H`; actions past the episode end repeat the
+//!   last action and are marked invalid in the chunk's mask;
+//! - the chunk reward is `R_t = Σ_{k<K_t} γ^k r_{t+k}` with `K_t = min(H_a, T − t)` and the
+//!   sparse terminal reward (1 at the last step of `D_h` and `D_s` episodes, 0 otherwise);
+//! - the chunk ends the episode when `t + K_t = T`; it is terminal (`d = 1`) if the episode
+//!   succeeded, or if it failed and `timeout_is_terminal` holds;
+//! - an episode stores no observation after its last action, so a bootstrap or dynamics target
+//!   that would need the state at `T` uses the last stored state `T − 1` (relevant only for a
+//!   non-terminal timeout, or a dynamics horizon that reaches the episode end). See
+//!   `docs/pipeline.md`.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::episode::{Episode, Outcome, Source};
+
+/// An episode could not enter the dataset.
+#[derive(Debug, Error, PartialEq)]
+pub enum DatasetError {
+    #[error("episode {episode} (task {task}, seed {seed}) has no observation key '{key}' (it has: {available})")]
+    MissingKey { episode: u64, task: String, seed: u64, key: String, available: String },
+    #[error("episode {episode}: key '{key}' has dimension {found}, the dataset expects {expected}")]
+    Dimension { episode: u64, key: String, found: usize, expected: usize },
+    #[error("episode {episode}: action dimension {found}, the dataset expects {expected}")]
+    ActionDimension { episode: u64, found: usize, expected: usize },
+    #[error("episode {episode} is empty")]
+    Empty { episode: u64 },
+}
+
+/// Where one episode's rows sit in the dataset and what is known of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSpan {
+    /// First row of the episode in the step arrays.
+    pub start: usize,
+    /// Number of control steps `T`.
+    pub len: usize,
+    pub source: Source,
+    pub outcome: Outcome,
+    /// The sparse reward at the last step (1 for `D_h` and `D_s`, 0 for `D_f`).
+    pub terminal_reward: f32,
+    pub seed: u64,
+    pub episode_id: u64,
+}
+
+impl EpisodeSpan {
+    /// Which part of the paper's `D = D_h ∪ D_s ∪ D_f` the episode belongs to.
+    pub fn part(&self) -> DataPart {
+        match (self.source, self.outcome) {
+            (Source::Human, _) => DataPart::Human,
+            (Source::Rollout, Outcome::Success) => DataPart::Success,
+            (Source::Rollout, Outcome::Failure) => DataPart::Failure,
+        }
+    }
+}
+
+/// `D_h`, `D_s` or `D_f`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DataPart {
+    Human,
+    Success,
+    Failure,
+}
+
+/// One step of one episode: the unit a training sample starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepRef {
+    pub episode: u32,
+    pub t: u32,
+}
+
+/// What the critic needs of one chunk (the chunk TD target's ingredients).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChunkTarget {
+    /// `K_t = min(H, T − t)`: how many real steps the chunk covers.
+    pub steps: usize,
+    /// `R_t = Σ_{k<K_t} γ^k r_{t+k}`.
+    pub reward: f32,
+    /// `d_t`: the chunk ends the episode and the end is terminal.
+    pub done: bool,
+    /// The step whose state bootstraps the target, `t + K_t` clamped to the last stored step.
+    pub next_t: usize,
+}
+
+/// All steps of a set of episodes as flat arrays.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChunkDataset {
+    /// The low-dim keys concatenated into the state vector, in order.
+    pub obs_keys: Vec<String>,
+    /// `D_o`, the length of the concatenated state.
+    pub state_dim: usize,
+    /// `D_a`.
+    pub action_dim: usize,
+    /// `[N_steps, D_o]` row-major.
+    pub states: Vec<f32>,
+    /// `[N_steps, D_a]` row-major.
+    pub actions: Vec<f32>,
+    pub episodes: Vec<EpisodeSpan>,
+}
+
+impl ChunkDataset {
+    /// Decodes `episodes` into one dataset over the state made of `obs_keys`.
+    pub fn from_episodes<'a>(
+        episodes: impl IntoIterator<Item = &'a Episode>,
+        obs_keys: &[String],
+    ) -> Result<Self, DatasetError> {
+        let mut data = ChunkDataset {
+            obs_keys: obs_keys.to_vec(),
+            state_dim: 0,
+            action_dim: 0,
+            states: Vec::new(),
+            actions: Vec::new(),
+            episodes: Vec::new(),
+        };
+        let mut dims: Option<Vec<usize>> = None;
+        for episode in episodes {
+            let id = episode.meta.episode_id;
+            if episode.is_empty() {
+                return Err(DatasetError::Empty { episode: id });
+            }
+            let mut episode_dims = Vec::with_capacity(obs_keys.len());
+            for key in obs_keys {
+                let dim = *episode.obs_dims.get(key).ok_or_else(|| DatasetError::MissingKey {
+                    episode: id,
+                    task: episode.meta.task.clone(),
+                    seed: episode.meta.seed,
+                    key: key.clone(),
+                    available: episode.obs_dims.keys().cloned().collect::<Vec<_>>().join(", "),
+                })?;
+                episode_dims.push(dim);
+            }
+            match &dims {
+                None => {
+                    data.state_dim = episode_dims.iter().sum();
+                    data.action_dim = episode.action_dim;
+                    dims = Some(episode_dims);
+                }
+                Some(expected) => {
+                    for ((key, &found), &want) in obs_keys.iter().zip(&episode_dims).zip(expected) {
+                        if found != want {
+                            return Err(DatasetError::Dimension {
+                                episode: id,
+                                key: key.clone(),
+                                found,
+                                expected: want,
+                            });
+                        }
+                    }
+                    if episode.action_dim != data.action_dim {
+                        return Err(DatasetError::ActionDimension {
+                            episode: id,
+                            found: episode.action_dim,
+                            expected: data.action_dim,
+                        });
+                    }
+                }
+            }
+            let start = data.steps();
+            for t in 0..episode.len() {
+                for key in obs_keys {
+                    data.states.extend_from_slice(episode.obs(key, t).expect("key checked above"));
+                }
+            }
+            data.actions.extend_from_slice(&episode.actions);
+            data.episodes.push(EpisodeSpan {
+                start,
+                len: episode.len(),
+                source: episode.meta.source,
+                outcome: episode.outcome,
+                terminal_reward: episode.terminal_reward(),
+                seed: episode.meta.seed,
+                episode_id: id,
+            });
+        }
+        Ok(data)
+    }
+
+    /// Total number of steps over all episodes.
+    pub fn steps(&self) -> usize {
+        self.states.len() / self.state_dim.max(1)
+    }
+
+    /// Every step of the episodes for which `keep` holds: the starting points of samples.
+    pub fn step_refs(&self, mut keep: impl FnMut(&EpisodeSpan) -> bool) -> Vec<StepRef> {
+        let mut refs = Vec::new();
+        for (e, span) in self.episodes.iter().enumerate() {
+            if keep(span) {
+                refs.extend((0..span.len).map(|t| StepRef { episode: e as u32, t: t as u32 }));
+            }
+        }
+        refs
+    }
+
+    fn state_row(&self, episode: usize, t: usize) -> &[f32] {
+        let row = self.episodes[episode].start + t;
+        &self.states[row * self.state_dim..(row + 1) * self.state_dim]
+    }
+
+    fn action_row(&self, episode: usize, t: usize) -> &[f32] {
+        let row = self.episodes[episode].start + t;
+        &self.actions[row * self.action_dim..(row + 1) * self.action_dim]
+    }
+
+    /// Appends the observation window of step `t`, `[obs_horizon, D_o]`, to `out`; frames
+    /// before the episode start repeat the first frame.
+    pub fn push_obs_window(&self, step: StepRef, obs_horizon: usize, out: &mut Vec<f32>) {
+        let t = step.t as usize;
+        for k in 0..obs_horizon {
+            // Frame t − (H_o − 1) + k, clamped at 0.
+            let frame = (t + k + 1).saturating_sub(obs_horizon);
+            out.extend_from_slice(self.state_row(step.episode as usize, frame));
+        }
+    }
+
+    /// Appends the action chunk of step `t`, `[horizon, D_a]`, to `actions`, and one validity
+    /// flag per action (1 = a real action of the episode, 0 = padding that repeats the last one)
+    /// to `mask`.
+    pub fn push_action_chunk(
+        &self,
+        step: StepRef,
+        horizon: usize,
+        actions: &mut Vec<f32>,
+        mask: &mut Vec<f32>,
+    ) {
+        let episode = step.episode as usize;
+        let len = self.episodes[episode].len;
+        for k in 0..horizon {
+            let t = step.t as usize + k;
+            actions.extend_from_slice(self.action_row(episode, t.min(len - 1)));
+            mask.push(if t < len { 1.0 } else { 0.0 });
+        }
+    }
+
+    /// The chunk TD target's ingredients for a chunk of `horizon` actions starting at `step`
+    /// (`horizon = H_a` for the chunk critics, 1 for the one-step critics).
+    pub fn chunk_target(
+        &self,
+        step: StepRef,
+        horizon: usize,
+        gamma: f32,
+        timeout_is_terminal: bool,
+    ) -> ChunkTarget {
+        let span = &self.episodes[step.episode as usize];
+        let t = step.t as usize;
+        let steps = horizon.min(span.len - t);
+        let ends_episode = t + steps == span.len;
+        // The only non-zero reward is at the last step T − 1, reached after T − 1 − t steps.
+        let reward = if ends_episode {
+            gamma.powi((span.len - 1 - t) as i32) * span.terminal_reward
+        } else {
+            0.0
+        };
+        let terminal = span.outcome == Outcome::Success
+            || span.source == Source::Human
+            || timeout_is_terminal;
+        ChunkTarget {
+            steps,
+            reward,
+            done: ends_episode && terminal,
+            next_t: (t + steps).min(span.len - 1),
+        }
+    }
+
+    /// The step `h` steps after `step`, clamped to the episode's last stored step: where the
+    /// dynamics target `f_ξ̄(o_{t+h})` is read.
+    pub fn step_after(&self, step: StepRef, h: usize) -> StepRef {
+        let len = self.episodes[step.episode as usize].len;
+        StepRef { episode: step.episode, t: (step.t as usize + h).min(len - 1) as u32 }
+    }
+
+    /// Per-dimension minimum and maximum of the states and of the actions, for the policy's
+    /// min-max normaliser: `(state_min, state_max, action_min, action_max)`.
+    pub fn ranges(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+        fn range(rows: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+            let mut lo = vec![f32::INFINITY; dim];
+            let mut hi = vec![f32::NEG_INFINITY; dim];
+            for row in rows.chunks_exact(dim.max(1)) {
+                for (j, &v) in row.iter().enumerate() {
+                    lo[j] = lo[j].min(v);
+                    hi[j] = hi[j].max(v);
+                }
+            }
+            (lo, hi)
+        }
+        let (smin, smax) = range(&self.states, self.state_dim);
+        let (amin, amax) = range(&self.actions, self.action_dim);
+        (smin, smax, amin, amax)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::{EPISODE_SCHEMA_VERSION, EpisodeMeta, Observation};
+
+    /// An episode of `len` steps whose state at step t is `[t, 10 t]` and action `[t, −t]`.
+    fn episode(id: u64, len: usize, source: Source, outcome: Outcome) -> Episode {
+        let obs = |t: usize| {
+            let mut o = Observation::default();
+            o.low_dim.insert("a".into(), vec![t as f32]);
+            o.low_dim.insert("b".into(), vec![10.0 * t as f32]);
+            o
+        };
+        let meta = EpisodeMeta {
+            task: "lift".into(),
+            source,
+            seed: id,
+            episode_id: id,
+            control_hz: 20.0,
+            schema_version: EPISODE_SCHEMA_VERSION,
+            producer: "test".into(),
+        };
+        let mut ep = Episode::new(meta, 2, &obs(0));
+        for t in 0..len {
+            ep.push(&obs(t), &[t as f32, -(t as f32)]);
+        }
+        ep.outcome = outcome;
+        ep
+    }
+
+    fn keys() -> Vec<String> {
+        vec!["b".into(), "a".into()]
+    }
+
+    fn dataset() -> ChunkDataset {
+        let eps = [
+            episode(0, 5, Source::Human, Outcome::Success),
+            episode(1, 12, Source::Rollout, Outcome::Failure),
+            episode(2, 10, Source::Rollout, Outcome::Success),
+        ];
+        ChunkDataset::from_episodes(&eps, &keys()).unwrap()
+    }
+
+    #[test]
+    fn decodes_states_in_key_order() {
+        let data = dataset();
+        assert_eq!((data.state_dim, data.action_dim, data.steps()), (2, 2, 27));
+        assert_eq!(data.episodes[1].start, 5);
+        // Key order b, a: the state of episode 1 at t = 3 is [30, 3].
+        assert_eq!(data.state_row(1, 3), &[30.0, 3.0]);
+        assert_eq!(data.episodes[1].part(), DataPart::Failure);
+        assert_eq!(data.episodes[2].part(), DataPart::Success);
+        assert_eq!(data.episodes[0].part(), DataPart::Human);
+    }
+
+    #[test]
+    fn obs_window_repeats_first_frame() {
+        let data = dataset();
+        let mut out = Vec::new();
+        data.push_obs_window(StepRef { episode: 1, t: 0 }, 2, &mut out);
+        assert_eq!(out, [0.0, 0.0, 0.0, 0.0]);
+        out.clear();
+        data.push_obs_window(StepRef { episode: 1, t: 4 }, 3, &mut out);
+        assert_eq!(out, [20.0, 2.0, 30.0, 3.0, 40.0, 4.0]);
+    }
+
+    #[test]
+    fn action_chunk_pads_with_last_action_and_masks_it() {
+        let data = dataset();
+        let (mut actions, mut mask) = (Vec::new(), Vec::new());
+        data.push_action_chunk(StepRef { episode: 0, t: 3 }, 4, &mut actions, &mut mask);
+        assert_eq!(actions, [3.0, -3.0, 4.0, -4.0, 4.0, -4.0, 4.0, -4.0]);
+        assert_eq!(mask, [1.0, 1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn chunk_reward_and_truncation_near_the_end() {
+        let data = dataset();
+        let gamma = 0.99f32;
+        // Success episode of T = 10, H_a = 8. Far from the end: K = 8, no reward, not done.
+        let far = data.chunk_target(StepRef { episode: 2, t: 1 }, 8, gamma, true);
+        assert_eq!(far, ChunkTarget { steps: 8, reward: 0.0, done: false, next_t: 9 });
+        // t = 2: the chunk covers steps 2..=9, the last one rewarded after 7 steps.
+        let end = data.chunk_target(StepRef { episode: 2, t: 2 }, 8, gamma, true);
+        assert_eq!((end.steps, end.done, end.next_t), (8, true, 9));
+        assert!((end.reward - gamma.powi(7)).abs() < 1e-7);
+        // t = 7: K = T − t = 3, reward after 2 steps.
+        let short = data.chunk_target(StepRef { episode: 2, t: 7 }, 8, gamma, true);
+        assert_eq!((short.steps, short.done), (3, true));
+        assert!((short.reward - gamma.powi(2)).abs() < 1e-7);
+        // The last step: K = 1, reward 1.
+        let last = data.chunk_target(StepRef { episode: 2, t: 9 }, 8, gamma, true);
+        assert_eq!((last.steps, last.reward, last.done), (1, 1.0, true));
+        // One-step horizon: K = 1 everywhere, reward only at the end.
+        let one = data.chunk_target(StepRef { episode: 2, t: 8 }, 1, gamma, true);
+        assert_eq!(one, ChunkTarget { steps: 1, reward: 0.0, done: false, next_t: 9 });
+    }
+
+    #[test]
+    fn failures_earn_nothing_and_timeouts_follow_the_setting() {
+        let data = dataset();
+        let end = StepRef { episode: 1, t: 11 };
+        let terminal = data.chunk_target(end, 8, 0.99, true);
+        assert_eq!((terminal.reward, terminal.done), (0.0, true));
+        let open = data.chunk_target(end, 8, 0.99, false);
+        assert_eq!((open.reward, open.done, open.next_t), (0.0, false, 11));
+        // Human demonstrations are rewarded and terminal whatever the timeout setting.
+        let human = data.chunk_target(StepRef { episode: 0, t: 4 }, 8, 0.99, false);
+        assert_eq!((human.reward, human.done), (1.0, true));
+    }
+
+    #[test]
+    fn step_refs_filter_by_part_and_step_after_clamps() {
+        let data = dataset();
+        let rollouts = data.step_refs(|s| s.source == Source::Rollout);
+        assert_eq!(rollouts.len(), 22);
+        assert!(rollouts.iter().all(|r| r.episode != 0));
+        assert_eq!(data.step_after(StepRef { episode: 0, t: 3 }, 5).t, 4);
+        assert_eq!(data.step_after(StepRef { episode: 1, t: 3 }, 5).t, 8);
+    }
+
+    #[test]
+    fn rejects_missing_keys_and_mismatched_dims() {
+        let eps = [episode(0, 3, Source::Human, Outcome::Success)];
+        let err = ChunkDataset::from_episodes(&eps, &["object".to_string()]).unwrap_err();
+        assert!(err.to_string().contains("no observation key 'object'"), "{err}");
+        let mut wide = episode(1, 3, Source::Human, Outcome::Success);
+        wide.obs_dims.insert("a".into(), 2);
+        let both = [episode(0, 3, Source::Human, Outcome::Success), wide];
+        assert!(matches!(
+            ChunkDataset::from_episodes(&both, &keys()),
+            Err(DatasetError::Dimension { .. })
+        ));
+    }
+
+    #[test]
+    fn ranges_cover_all_rows() {
+        let (smin, smax, amin, amax) = dataset().ranges();
+        assert_eq!((smin, smax), (vec![0.0, 0.0], vec![110.0, 11.0]));
+        assert_eq!((amin, amax), (vec![0.0, -11.0], vec![11.0, 0.0]));
+    }
+}
