@@ -7,3 +7,4 @@
 pub mod episode;
 pub mod dataset;
 pub mod stats;
+pub mod report;

@@ -1,0 +1,248 @@
+//! Report rows and their renderings: one row per evaluated run, as markdown, CSV, JSON or LaTeX,
+//! plus the paper's two layouts (methods × tasks; critic variants × N).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+/// One evaluated run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportRow {
+    pub experiment: String,
+    pub run_id: String,
+    pub task: String,
+    pub method: String,
+    pub critic: String,
+    pub conditioning: String,
+    pub candidates: u32,
+    /// Post-training composition: `D_h`, `D_s`, `D_f` episodes used (`"all"` or a count).
+    pub use_human: String,
+    pub use_success: String,
+    pub use_failure: String,
+    pub episodes: u64,
+    pub successes: u64,
+    pub success_rate: f64,
+    pub ci_low: f64,
+    pub ci_high: f64,
+}
+
+/// Output format of `pacl report`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReportFormat {
+    Markdown,
+    Csv,
+    Json,
+    Latex,
+}
+
+const COLUMNS: [&str; 15] = [
+    "experiment", "run_id", "task", "method", "critic", "conditioning", "candidates", "use_human",
+    "use_success", "use_failure", "episodes", "successes", "success_rate", "ci_low", "ci_high",
+];
+
+fn cells(row: &ReportRow) -> [String; 15] {
+    [
+        row.experiment.clone(),
+        row.run_id.clone(),
+        row.task.clone(),
+        row.method.clone(),
+        row.critic.clone(),
+        row.conditioning.clone(),
+        row.candidates.to_string(),
+        row.use_human.clone(),
+        row.use_success.clone(),
+        row.use_failure.clone(),
+        row.episodes.to_string(),
+        row.successes.to_string(),
+        format!("{:.4}", row.success_rate),
+        format!("{:.4}", row.ci_low),
+        format!("{:.4}", row.ci_high),
+    ]
+}
+
+/// A success rate as the paper prints it, in percent, with its 95% interval.
+pub fn percent_with_interval(row: &ReportRow) -> String {
+    format!(
+        "{:.1} [{:.1}, {:.1}]",
+        100.0 * row.success_rate,
+        100.0 * row.ci_low,
+        100.0 * row.ci_high
+    )
+}
+
+/// Renders the rows (one per run) in `format`. JSON is a list of row objects.
+pub fn render_rows(rows: &[ReportRow], format: ReportFormat) -> String {
+    let table: Vec<Vec<String>> = rows.iter().map(|r| cells(r).to_vec()).collect();
+    let header: Vec<String> = COLUMNS.iter().map(|c| c.to_string()).collect();
+    match format {
+        ReportFormat::Json => serde_json::to_string_pretty(rows).expect("rows serialise") + "\n",
+        ReportFormat::Csv => {
+            let mut out = header.join(",") + "\n";
+            for row in &table {
+                let quoted: Vec<String> = row.iter().map(|c| csv_cell(c)).collect();
+                out += &(quoted.join(",") + "\n");
+            }
+            out
+        }
+        ReportFormat::Markdown => markdown(&header, &table),
+        ReportFormat::Latex => latex(&header, &table),
+    }
+}
+
+fn csv_cell(cell: &str) -> String {
+    if cell.contains([',', '"', '\n']) {
+        format!("\"{}\"", cell.replace('"', "\"\""))
+    } else {
+        cell.to_string()
+    }
+}
+
+fn markdown(header: &[String], table: &[Vec<String>]) -> String {
+    let mut out = format!("| {} |\n", header.join(" | "));
+    out += &format!("|{}\n", "---|".repeat(header.len()));
+    for row in table {
+        out += &format!("| {} |\n", row.join(" | "));
+    }
+    out
+}
+
+fn latex_escape(cell: &str) -> String {
+    cell.replace('\\', "\\textbackslash{}")
+        .replace('_', "\\_")
+        .replace('%', "\\%")
+        .replace('&', "\\&")
+        .replace('#', "\\#")
+}
+
+fn latex(header: &[String], table: &[Vec<String>]) -> String {
+    let mut out = format!("\\begin{{tabular}}{{{}}}\n\\toprule\n", "l".repeat(header.len()));
+    let esc = |r: &[String]| r.iter().map(|c| latex_escape(c)).collect::<Vec<_>>().join(" & ");
+    let _ = writeln!(out, "{} \\\\\n\\midrule", esc(header));
+    for row in table {
+        let _ = writeln!(out, "{} \\\\", esc(row));
+    }
+    out + "\\bottomrule\n\\end{tabular}\n"
+}
+
+/// A two-way layout: one line per `row_key`, one column per `column_key`, cells "rate [lo, hi]".
+/// Runs that share both keys (other axes differ) are listed in one cell separated by "; ".
+pub fn pivot(
+    rows: &[ReportRow],
+    row_name: &str,
+    row_key: impl Fn(&ReportRow) -> String,
+    column_key: impl Fn(&ReportRow) -> String,
+    format: ReportFormat,
+) -> String {
+    let mut grid: BTreeMap<String, BTreeMap<String, Vec<String>>> = BTreeMap::new();
+    let mut columns = BTreeSet::new();
+    for row in rows {
+        let (r, c) = (row_key(row), column_key(row));
+        columns.insert(c.clone());
+        grid.entry(r).or_default().entry(c).or_default().push(percent_with_interval(row));
+    }
+    let columns: Vec<String> = columns.into_iter().collect();
+    let mut header = vec![row_name.to_string()];
+    header.extend(columns.iter().cloned());
+    let table: Vec<Vec<String>> = grid
+        .into_iter()
+        .map(|(r, cells)| {
+            let mut line = vec![r];
+            line.extend(columns.iter().map(|c| cells.get(c).map(|v| v.join("; ")).unwrap_or_default()));
+            line
+        })
+        .collect();
+    match format {
+        ReportFormat::Latex => latex(&header, &table),
+        ReportFormat::Csv => {
+            let mut out = header.iter().map(|c| csv_cell(c)).collect::<Vec<_>>().join(",") + "\n";
+            for line in &table {
+                out += &(line.iter().map(|c| csv_cell(c)).collect::<Vec<_>>().join(",") + "\n");
+            }
+            out
+        }
+        ReportFormat::Json => {
+            let objects: Vec<BTreeMap<&str, &str>> = table
+                .iter()
+                .map(|line| header.iter().map(String::as_str).zip(line.iter().map(String::as_str)).collect())
+                .collect();
+            serde_json::to_string_pretty(&objects).expect("serialise") + "\n"
+        }
+        ReportFormat::Markdown => markdown(&header, &table),
+    }
+}
+
+/// The paper's main-results layout: methods × tasks.
+pub fn methods_by_tasks(rows: &[ReportRow], format: ReportFormat) -> String {
+    pivot(rows, "method", |r| r.method.clone(), |r| r.task.clone(), format)
+}
+
+/// The paper's critic-design layout: critic variants × N candidates.
+pub fn variants_by_candidates(rows: &[ReportRow], format: ReportFormat) -> String {
+    pivot(rows, "critic", |r| r.critic.clone(), |r| format!("N={}", r.candidates), format)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stats::{Z_95, wilson_interval};
+
+    fn row(method: &str, task: &str, critic: &str, n: u32, s: u64, e: u64) -> ReportRow {
+        let ci = wilson_interval(s, e, Z_95);
+        ReportRow {
+            experiment: "x".into(),
+            run_id: format!("{method}-{task}-{critic}-{n}"),
+            task: task.into(),
+            method: method.into(),
+            critic: critic.into(),
+            conditioning: "q".into(),
+            candidates: n,
+            use_human: "all".into(),
+            use_success: "all".into(),
+            use_failure: "all".into(),
+            episodes: e,
+            successes: s,
+            success_rate: ci.rate,
+            ci_low: ci.low,
+            ci_high: ci.high,
+        }
+    }
+
+    #[test]
+    fn json_rows_round_trip() {
+        let rows = vec![row("dp", "lift", "pacl", 1, 7, 10), row("pacl", "lift", "pacl", 12, 9, 10)];
+        let json = render_rows(&rows, ReportFormat::Json);
+        let back: Vec<ReportRow> = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, rows);
+    }
+
+    #[test]
+    fn csv_and_markdown_have_one_line_per_run() {
+        let rows = vec![row("dp", "lift", "pacl", 1, 7, 10), row("pacl", "can", "pacl", 12, 9, 10)];
+        let csv = render_rows(&rows, ReportFormat::Csv);
+        assert_eq!(csv.lines().count(), 3);
+        assert!(csv.starts_with("experiment,run_id,task,method"));
+        assert!(csv.contains(",dp,pacl,q,1,all,all,all,10,7,0.7000,"), "{csv}");
+        let md = render_rows(&rows, ReportFormat::Markdown);
+        assert_eq!(md.lines().count(), 4);
+        let tex = render_rows(&rows, ReportFormat::Latex);
+        assert!(tex.contains("run\\_id") && tex.contains("\\bottomrule"));
+    }
+
+    #[test]
+    fn pivots_place_each_run_in_its_cell() {
+        let rows = vec![
+            row("dp", "lift", "pacl", 1, 5, 10),
+            row("pacl", "lift", "pacl", 12, 9, 10),
+            row("pacl", "can", "pacl", 12, 10, 10),
+        ];
+        let md = methods_by_tasks(&rows, ReportFormat::Markdown);
+        let lines: Vec<&str> = md.lines().collect();
+        assert_eq!(lines[0], "| method | can | lift |");
+        assert!(lines[2].starts_with("| dp |  | 50.0 ["), "{md}");
+        assert!(lines[3].starts_with("| pacl | 100.0 [72.2, 100.0] | 90.0 ["), "{md}");
+        let variants = variants_by_candidates(&rows, ReportFormat::Csv);
+        assert_eq!(variants.lines().next().unwrap(), "critic,N=1,N=12");
+        assert!(variants.contains("\"90.0 ["), "cells with commas are quoted: {variants}");
+    }
+}
