@@ -8,3 +8,4 @@ pub mod episode;
 pub mod dataset;
 pub mod stats;
 pub mod report;
+pub mod rollout;

@@ -1,0 +1,360 @@
+//! Closed-loop rollouts of a chunk policy over many environments at once: the engine behind the
+//! `deploy` and `evaluate` stages.
+//!
+//! Every live environment that needs a new chunk is served by ONE batched policy call
+//! (`obs: [B, H_o, D_o] -> candidates: [B·N, H_a, D_a]`), the candidates are scored by the
+//! critic in one call (`[B·N] scores`) and the best per environment is executed for `H_a`
+//! steps; environment steps run in parallel with rayon. The sampling noise of each call is drawn
+//! from a generator seeded by the episode's seed and the step, so an episode depends on its seed
+//! only, not on how many environments run beside it.
+
+use std::collections::VecDeque;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use rayon::prelude::*;
+
+use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Observation, Outcome, Source};
+
+/// Proposes action chunks for a batch of observation windows.
+pub trait ChunkPolicy: Sync {
+    /// Length of the predicted chunk `H_p` (the first `H_a` actions are executed).
+    fn prediction_horizon(&self) -> usize;
+    /// `obs`: `[B, H_o, D_o]` raw (unnormalised) states; `noise`: `[B·N, H_p, D_a]` standard
+    /// normal initial noise (candidates of one environment are consecutive).
+    /// Returns `[B·N, H_p, D_a]` actions in the environment's action space.
+    fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32>;
+}
+
+/// Scores candidate chunks (the critic's `min_j Q_j`).
+pub trait ChunkScorer: Sync {
+    /// `obs`: `[B, H_o, D_o]`; `chunks`: `[B·N, H_a, D_a]`. Returns `[B·N]` scores.
+    fn score(&self, obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32>;
+}
+
+/// What a rollout needs to know of the policy's interface.
+#[derive(Debug, Clone)]
+pub struct RolloutSpec {
+    pub obs_keys: Vec<String>,
+    pub obs_horizon: usize,
+    pub action_horizon: usize,
+    /// `N`: candidates per decision; 1 means no critic.
+    pub candidates: usize,
+    pub task: String,
+    pub source: Source,
+    /// Recorded as the episodes' producer (the checkpoint id).
+    pub producer: String,
+}
+
+/// One environment slot of the engine.
+struct Slot {
+    env: Box<dyn Environment>,
+    current: Option<Running>,
+}
+
+struct Running {
+    index: usize,
+    seed: u64,
+    episode: Episode,
+    /// The last `H_o` states, oldest first.
+    history: VecDeque<Vec<f32>>,
+    observation: Observation,
+    queue: VecDeque<Vec<f32>>,
+    steps: usize,
+    decisions: u64,
+    ended: bool,
+}
+
+/// The outcome of one decision, for analysis (the candidate-ranking figure).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub episode: usize,
+    pub step: usize,
+    /// `[N, H_a, D_a]`.
+    pub candidates: Vec<f32>,
+    pub scores: Vec<f32>,
+    pub chosen: usize,
+}
+
+/// Runs one episode per seed over the given environments (as many at once as there are
+/// environments) and returns the episodes in seed order. `on_episode` is called as each episode
+/// ends (for progress bars). If `record_first_decision` is set, the first decision of episode 0
+/// is returned for the ranking figure.
+pub fn run_episodes(
+    envs: Vec<Box<dyn Environment>>,
+    seeds: &[u64],
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    spec: &RolloutSpec,
+    on_episode: &(dyn Fn(&Episode) + Sync),
+) -> (Vec<Episode>, Option<Decision>) {
+    assert!(!envs.is_empty(), "run_episodes needs at least one environment");
+    assert!(spec.candidates >= 1 && spec.action_horizon >= 1 && spec.obs_horizon >= 1);
+    let candidates = if scorer.is_some() { spec.candidates } else { 1 };
+    let mut slots: Vec<Slot> = envs.into_iter().map(|env| Slot { env, current: None }).collect();
+    let mut next = 0usize;
+    let mut finished: Vec<Option<Episode>> = vec![None; seeds.len()];
+    let mut first_decision = None;
+    loop {
+        // Start episodes on idle slots.
+        for slot in slots.iter_mut().filter(|s| s.current.is_none()) {
+            if next == seeds.len() {
+                break;
+            }
+            slot.current = Some(start(slot.env.as_mut(), next, seeds[next], spec));
+            next += 1;
+        }
+        let live: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].current.is_some()).collect();
+        if live.is_empty() {
+            break;
+        }
+        // One batched decision for every live slot whose chunk is used up.
+        let needy: Vec<usize> =
+            live.iter().copied().filter(|&i| slots[i].current.as_ref().unwrap().queue.is_empty()).collect();
+        if !needy.is_empty() {
+            let decisions = decide(&mut slots, &needy, policy, scorer, candidates, spec);
+            if first_decision.is_none() {
+                first_decision = decisions.into_iter().find(|d| d.episode == 0);
+            }
+        }
+        // Step every live environment in parallel.
+        slots.par_iter_mut().filter(|s| s.current.is_some()).for_each(|slot| {
+            let run = slot.current.as_mut().unwrap();
+            let action = run.queue.pop_front().expect("a chunk was just decided");
+            run.episode.push(&run.observation, &action);
+            let result = slot.env.step(&action);
+            run.steps += 1;
+            if result.success {
+                run.episode.outcome = Outcome::Success;
+            }
+            let done = result.done || result.success || run.steps >= slot.env.horizon();
+            run.observation = result.observation;
+            let state = run.observation.concat(&spec.obs_keys).expect("observation keys checked at start");
+            run.history.pop_front();
+            run.history.push_back(state);
+            if done {
+                run.ended = true;
+                run.queue.clear();
+            }
+        });
+        for slot in slots.iter_mut() {
+            if slot.current.as_ref().is_some_and(|r| r.ended) {
+                let run = slot.current.take().unwrap();
+                on_episode(&run.episode);
+                finished[run.index] = Some(run.episode);
+            }
+        }
+    }
+    (finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision)
+}
+
+fn start(env: &mut dyn Environment, index: usize, seed: u64, spec: &RolloutSpec) -> Running {
+    let observation = env.reset(seed);
+    let state = observation.concat(&spec.obs_keys).unwrap_or_else(|| {
+        panic!(
+            "the environment's observation lacks one of {:?} (it has {:?})",
+            spec.obs_keys,
+            observation.low_dim.keys().collect::<Vec<_>>()
+        )
+    });
+    let meta = EpisodeMeta {
+        task: spec.task.clone(),
+        source: spec.source,
+        seed,
+        episode_id: index as u64,
+        control_hz: env.control_hz(),
+        schema_version: EPISODE_SCHEMA_VERSION,
+        producer: spec.producer.clone(),
+    };
+    let episode = Episode::new(meta, env.action_dim(), &observation);
+    Running {
+        index,
+        seed,
+        episode,
+        history: std::iter::repeat_n(state, spec.obs_horizon).collect(),
+        observation,
+        queue: VecDeque::new(),
+        steps: 0,
+        decisions: 0,
+        ended: false,
+    }
+}
+
+fn decide(
+    slots: &mut [Slot],
+    needy: &[usize],
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    candidates: usize,
+    spec: &RolloutSpec,
+) -> Vec<Decision> {
+    let horizon = policy.prediction_horizon();
+    let action_dim = slots[needy[0]].env.action_dim();
+    let batch = needy.len();
+    let mut obs = Vec::new();
+    let mut noise = Vec::with_capacity(batch * candidates * horizon * action_dim);
+    for &i in needy {
+        let run = slots[i].current.as_mut().unwrap();
+        for state in &run.history {
+            obs.extend_from_slice(state);
+        }
+        // The noise of a decision depends on the episode's seed and the decision's index only.
+        let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x9e37_79b9_7f4a_7c15u64.wrapping_mul(run.decisions + 1));
+        run.decisions += 1;
+        noise.extend((0..candidates * horizon * action_dim).map(|_| rng.sample::<f32, _>(StandardNormal)));
+    }
+    let proposed = policy.propose(&obs, batch, candidates, &noise);
+    assert_eq!(proposed.len(), batch * candidates * horizon * action_dim, "policy output shape");
+    // Keep the executed part of each chunk: [B·N, H_a, D_a].
+    let h_a = spec.action_horizon.min(horizon);
+    let executed: Vec<f32> = proposed
+        .chunks_exact(horizon * action_dim)
+        .flat_map(|c| c[..h_a * action_dim].iter().copied())
+        .collect();
+    let scores = match scorer {
+        Some(s) if candidates > 1 => s.score(&obs, batch, candidates, &executed),
+        _ => vec![0.0; batch * candidates],
+    };
+    let chunk_len = h_a * action_dim;
+    let mut decisions = Vec::with_capacity(batch);
+    for (b, &i) in needy.iter().enumerate() {
+        let own = &scores[b * candidates..(b + 1) * candidates];
+        let chosen = own
+            .iter()
+            .enumerate()
+            .fold(0, |best, (k, &s)| if s > own[best] { k } else { best });
+        let run = slots[i].current.as_mut().unwrap();
+        let start = (b * candidates + chosen) * chunk_len;
+        for action in executed[start..start + chunk_len].chunks_exact(action_dim) {
+            run.queue.push_back(action.iter().map(|a| a.clamp(-1.0, 1.0)).collect());
+        }
+        decisions.push(Decision {
+            episode: run.index,
+            step: run.steps,
+            candidates: executed[b * candidates * chunk_len..(b + 1) * candidates * chunk_len].to_vec(),
+            scores: own.to_vec(),
+            chosen,
+        });
+    }
+    decisions
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::StepResult;
+
+    /// A point on a line starting at a seed-dependent position; success when it reaches 1.0.
+    struct Line {
+        x: f32,
+        steps: usize,
+    }
+
+    impl Line {
+        fn obs(&self) -> Observation {
+            let mut o = Observation::default();
+            o.low_dim.insert("x".into(), vec![self.x]);
+            o
+        }
+    }
+
+    impl Environment for Line {
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn horizon(&self) -> usize {
+            30
+        }
+        fn control_hz(&self) -> f64 {
+            20.0
+        }
+        fn reset(&mut self, seed: u64) -> Observation {
+            self.x = -((seed % 5) as f32) * 0.2;
+            self.steps = 0;
+            self.obs()
+        }
+        fn step(&mut self, action: &[f32]) -> StepResult {
+            self.x += 0.1 * action[0];
+            self.steps += 1;
+            let success = self.x >= 0.999;
+            StepResult { observation: self.obs(), success, done: success || self.steps >= 30 }
+        }
+    }
+
+    /// Proposes a constant chunk whose value is the noise's sign: half the candidates push right.
+    struct SignPolicy;
+    impl ChunkPolicy for SignPolicy {
+        fn prediction_horizon(&self) -> usize {
+            4
+        }
+        fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+            assert_eq!(obs.len(), batch * 2);
+            noise.chunks(4).flat_map(|c| std::iter::repeat_n(c[0].signum(), 4)).take(batch * candidates * 4).collect()
+        }
+    }
+
+    /// Scores a chunk by its first action: prefers moving right.
+    struct RightScorer;
+    impl ChunkScorer for RightScorer {
+        fn score(&self, _obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
+            assert_eq!(chunks.len(), batch * candidates * 2);
+            chunks.chunks(2).map(|c| c[0]).collect()
+        }
+    }
+
+    fn spec(candidates: usize) -> RolloutSpec {
+        RolloutSpec {
+            obs_keys: vec!["x".into()],
+            obs_horizon: 2,
+            action_horizon: 2,
+            candidates,
+            task: "line".into(),
+            source: Source::Rollout,
+            producer: "test".into(),
+        }
+    }
+
+    fn envs(n: usize) -> Vec<Box<dyn Environment>> {
+        (0..n).map(|_| Box::new(Line { x: 0.0, steps: 0 }) as Box<dyn Environment>).collect()
+    }
+
+    #[test]
+    fn episodes_depend_on_their_seed_only() {
+        let seeds: Vec<u64> = (100..110).collect();
+        let (one, _) = run_episodes(envs(1), &seeds, &SignPolicy, None, &spec(1), &|_| {});
+        let (four, _) = run_episodes(envs(4), &seeds, &SignPolicy, None, &spec(1), &|_| {});
+        assert_eq!(one, four);
+        assert_eq!(one.len(), 10);
+        assert!(one.iter().zip(&seeds).all(|(e, &s)| e.meta.seed == s));
+        assert!(one.iter().all(|e| e.len() <= 30 && e.meta.source == Source::Rollout));
+    }
+
+    #[test]
+    fn critic_selection_picks_the_best_candidate() {
+        let seeds: Vec<u64> = (0..8).collect();
+        let (random, _) = run_episodes(envs(3), &seeds, &SignPolicy, None, &spec(1), &|_| {});
+        let (picked, decision) =
+            run_episodes(envs(3), &seeds, &SignPolicy, Some(&RightScorer), &spec(8), &|_| {});
+        let rate = |eps: &[Episode]| eps.iter().filter(|e| e.outcome == Outcome::Success).count();
+        // With 8 candidates at least one pushes right almost surely: every episode succeeds.
+        assert_eq!(rate(&picked), 8);
+        assert!(rate(&random) < 8, "a random sign policy should fail sometimes");
+        let d = decision.unwrap();
+        assert_eq!((d.episode, d.step, d.scores.len()), (0, 0, 8));
+        assert_eq!(d.scores[d.chosen], d.scores.iter().cloned().fold(f32::MIN, f32::max));
+        // Every executed action of the selected run moved right.
+        assert!(picked.iter().all(|e| e.actions.iter().all(|&a| a == 1.0)));
+    }
+
+    #[test]
+    fn recorded_episode_pairs_observations_with_actions() {
+        let (eps, _) = run_episodes(envs(2), &[3], &SignPolicy, Some(&RightScorer), &spec(4), &|_| {});
+        let ep = &eps[0];
+        // Start at −0.6, +0.1 a step: 16 steps to reach 1.0.
+        assert_eq!(ep.len(), 16);
+        assert_eq!(ep.outcome, Outcome::Success);
+        assert!((ep.obs("x", 0).unwrap()[0] + 0.6).abs() < 1e-6);
+        assert!((ep.obs("x", 15).unwrap()[0] - 0.9).abs() < 1e-5);
+    }
+}
