@@ -222,21 +222,26 @@ impl ChunkDataset {
     }
 
     /// Appends the action chunk of step `t`, `[horizon, D_a]`, to `actions`, and one validity
-    /// flag per action (1 = a real action of the episode, 0 = padding that repeats the last one)
-    /// to `mask`.
+    /// flag per action (1 = a real action of the episode, 0 = padding) to `mask`.
+    ///
+    /// The chunk starts `offset` steps before `t`: 0 for the critic's chunk `A_t = a_{t..t+H_a}`,
+    /// `H_o − 1` for the Diffusion Policy's predicted sequence (Chi et al.), whose executed part
+    /// then starts at index `H_o − 1`. Actions before the episode start repeat the first action,
+    /// actions past its end repeat the last; both are padding.
     pub fn push_action_chunk(
         &self,
         step: StepRef,
         horizon: usize,
+        offset: usize,
         actions: &mut Vec<f32>,
         mask: &mut Vec<f32>,
     ) {
         let episode = step.episode as usize;
-        let len = self.episodes[episode].len;
+        let len = self.episodes[episode].len as isize;
         for k in 0..horizon {
-            let t = step.t as usize + k;
-            actions.extend_from_slice(self.action_row(episode, t.min(len - 1)));
-            mask.push(if t < len { 1.0 } else { 0.0 });
+            let t = step.t as isize - offset as isize + k as isize;
+            actions.extend_from_slice(self.action_row(episode, t.clamp(0, len - 1) as usize));
+            mask.push(if (0..len).contains(&t) { 1.0 } else { 0.0 });
         }
     }
 
@@ -367,9 +372,14 @@ mod tests {
     fn action_chunk_pads_with_last_action_and_masks_it() {
         let data = dataset();
         let (mut actions, mut mask) = (Vec::new(), Vec::new());
-        data.push_action_chunk(StepRef { episode: 0, t: 3 }, 4, &mut actions, &mut mask);
+        data.push_action_chunk(StepRef { episode: 0, t: 3 }, 4, 0, &mut actions, &mut mask);
         assert_eq!(actions, [3.0, -3.0, 4.0, -4.0, 4.0, -4.0, 4.0, -4.0]);
         assert_eq!(mask, [1.0, 1.0, 0.0, 0.0]);
+        // The DP's sequence starts H_o − 1 = 2 steps back; before t = 0 it repeats a_0.
+        let (mut actions, mut mask) = (Vec::new(), Vec::new());
+        data.push_action_chunk(StepRef { episode: 0, t: 1 }, 4, 2, &mut actions, &mut mask);
+        assert_eq!(actions, [0.0, -0.0, 0.0, -0.0, 1.0, -1.0, 2.0, -2.0]);
+        assert_eq!(mask, [0.0, 1.0, 1.0, 1.0]);
     }
 
     #[test]

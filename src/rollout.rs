@@ -39,6 +39,8 @@ pub struct RolloutSpec {
     pub obs_keys: Vec<String>,
     pub obs_horizon: usize,
     pub action_horizon: usize,
+    /// Index of the first executed action in the predicted sequence (Chi et al.: `H_o − 1`).
+    pub action_offset: usize,
     /// `N`: candidates per decision; 1 means no critic.
     pub candidates: usize,
     pub task: String,
@@ -207,10 +209,11 @@ fn decide(
     let proposed = policy.propose(&obs, batch, candidates, &noise);
     assert_eq!(proposed.len(), batch * candidates * horizon * action_dim, "policy output shape");
     // Keep the executed part of each chunk: [B·N, H_a, D_a].
-    let h_a = spec.action_horizon.min(horizon);
+    let offset = spec.action_offset.min(horizon - 1);
+    let h_a = spec.action_horizon.min(horizon - offset);
     let executed: Vec<f32> = proposed
         .chunks_exact(horizon * action_dim)
-        .flat_map(|c| c[..h_a * action_dim].iter().copied())
+        .flat_map(|c| c[offset * action_dim..(offset + h_a) * action_dim].iter().copied())
         .collect();
     let scores = match scorer {
         Some(s) if candidates > 1 => s.score(&obs, batch, candidates, &executed),
@@ -308,6 +311,7 @@ mod tests {
             obs_keys: vec!["x".into()],
             obs_horizon: 2,
             action_horizon: 2,
+            action_offset: 1,
             candidates,
             task: "line".into(),
             source: Source::Rollout,
