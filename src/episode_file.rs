@@ -1,0 +1,378 @@
+//! Episode files: one [`Episode`] per MCAP file, the only module that uses `mcap`.
+//!
+//! Layout (schema version [`EPISODE_SCHEMA_VERSION`]):
+//! - one channel per low-dim observation key, `/obs/<key>`, and one `/action` channel; every
+//!   control step `t` writes one message on each, at log time `t / control_hz` seconds. Messages
+//!   are JSON (`{"data": [..]}`) with a JSON Schema, so Foxglove and the official readers decode
+//!   them without our code;
+//! - camera images, when rendered, on `/obs/<camera>/image` as `foxglove.RawImage` (JSON,
+//!   `rgb8`, base64 data);
+//! - a metadata record `episode` (task, source `human | rollout`, seed, episode id, control rate,
+//!   schema version, producer = profile or policy checkpoint, observation dimensions, action
+//!   dimension) and a metadata record `outcome` (`label = success | failure`, `length`).
+//!
+//! Files are written to a temporary name beside the target and renamed, so a reader never sees
+//! half a file; a truncated or foreign file fails with an error naming it.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Outcome, Source};
+
+/// Errors reading or writing episode files; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeFileError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a readable MCAP file (truncated or foreign?): {message}")]
+    Mcap { path: PathBuf, message: String },
+    #[error("{path}: not a pacl episode file: {message}")]
+    Format { path: PathBuf, message: String },
+}
+
+const VECTOR_SCHEMA: &str = r#"{"title":"pacl.Vector","type":"object","properties":{"data":{"type":"array","items":{"type":"number"}}},"required":["data"]}"#;
+
+const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
+
+#[derive(Serialize, Deserialize)]
+struct VectorMsg {
+    data: Vec<f32>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Timestamp {
+    sec: u64,
+    nsec: u32,
+}
+
+#[derive(Serialize, Deserialize)]
+struct RawImageMsg {
+    timestamp: Timestamp,
+    frame_id: String,
+    width: u32,
+    height: u32,
+    encoding: String,
+    step: u32,
+    data: String,
+}
+
+fn mcap_err(path: &Path, e: impl std::fmt::Display) -> EpisodeFileError {
+    EpisodeFileError::Mcap { path: path.to_path_buf(), message: e.to_string() }
+}
+
+fn format_err(path: &Path, message: impl Into<String>) -> EpisodeFileError {
+    EpisodeFileError::Format { path: path.to_path_buf(), message: message.into() }
+}
+
+fn source_name(source: Source) -> &'static str {
+    match source {
+        Source::Human => "human",
+        Source::Rollout => "rollout",
+    }
+}
+
+/// Writes `episode` to `path` atomically (temporary file, then rename).
+pub fn write_episode(path: &Path, episode: &Episode) -> Result<(), EpisodeFileError> {
+    let io = |e| EpisodeFileError::Io { path: path.to_path_buf(), source: e };
+    let tmp = path.with_file_name(format!(
+        ".{}.tmp{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("episode"),
+        std::process::id()
+    ));
+    let result = (|| {
+        let file = fs::File::create(&tmp).map_err(io)?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(None)
+            .profile("pacl")
+            .create(BufWriter::new(file))
+            .map_err(|e| mcap_err(path, e))?;
+        write_contents(&mut writer, episode).map_err(|e| mcap_err(path, e))?;
+        writer.finish().map_err(|e| mcap_err(path, e))?;
+        let file = writer.into_inner().into_inner().map_err(|e| io(e.into_error()))?;
+        file.sync_all().map_err(io)?;
+        fs::rename(&tmp, path).map_err(io)
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+fn write_contents<W: std::io::Write + std::io::Seek>(
+    writer: &mut mcap::Writer<W>,
+    episode: &Episode,
+) -> Result<(), mcap::McapError> {
+    let vector = writer.add_schema("pacl.Vector", "jsonschema", VECTOR_SCHEMA.as_bytes())?;
+    let mut obs_channels = Vec::new();
+    for (key, dim) in &episode.obs_dims {
+        let meta = BTreeMap::from([("dim".to_string(), dim.to_string())]);
+        obs_channels.push((key, *dim, writer.add_channel(vector, &format!("/obs/{key}"), "json", &meta)?));
+    }
+    let action_meta = BTreeMap::from([("dim".to_string(), episode.action_dim.to_string())]);
+    let action_channel = writer.add_channel(vector, "/action", "json", &action_meta)?;
+    let mut image_channels = Vec::new();
+    if !episode.images.is_empty() {
+        let raw = writer.add_schema("foxglove.RawImage", "jsonschema", RAW_IMAGE_SCHEMA.as_bytes())?;
+        for camera in episode.images.keys() {
+            let id = writer.add_channel(raw, &format!("/obs/{camera}/image"), "json", &BTreeMap::new())?;
+            image_channels.push((camera, id));
+        }
+    }
+
+    let dt_ns = (1e9 / episode.meta.control_hz.max(1e-9)).round() as u64;
+    for t in 0..episode.len() {
+        let time = t as u64 * dt_ns;
+        let header = |channel_id| mcap::records::MessageHeader {
+            channel_id,
+            sequence: t as u32,
+            log_time: time,
+            publish_time: time,
+        };
+        for (key, dim, channel) in &obs_channels {
+            let data = episode.low_dim[*key][t * dim..(t + 1) * dim].to_vec();
+            let bytes = serde_json::to_vec(&VectorMsg { data }).expect("vectors serialise");
+            writer.write_to_known_channel(&header(*channel), &bytes)?;
+        }
+        let bytes = serde_json::to_vec(&VectorMsg { data: episode.action(t).to_vec() }).expect("vectors serialise");
+        writer.write_to_known_channel(&header(action_channel), &bytes)?;
+        for (camera, channel) in &image_channels {
+            let image = &episode.images[*camera][t];
+            let msg = RawImageMsg {
+                timestamp: Timestamp { sec: time / 1_000_000_000, nsec: (time % 1_000_000_000) as u32 },
+                frame_id: (*camera).clone(),
+                width: image.width,
+                height: image.height,
+                encoding: "rgb8".into(),
+                step: image.width * 3,
+                data: base64_encode(&image.rgb),
+            };
+            let bytes = serde_json::to_vec(&msg).expect("images serialise");
+            writer.write_to_known_channel(&header(*channel), &bytes)?;
+        }
+    }
+
+    let m = &episode.meta;
+    let producer_key = match m.source {
+        Source::Human => "profile",
+        Source::Rollout => "policy_checkpoint",
+    };
+    let meta = BTreeMap::from([
+        ("task".to_string(), m.task.clone()),
+        ("source".to_string(), source_name(m.source).to_string()),
+        ("seed".to_string(), m.seed.to_string()),
+        ("episode_id".to_string(), m.episode_id.to_string()),
+        ("control_hz".to_string(), m.control_hz.to_string()),
+        ("schema_version".to_string(), m.schema_version.to_string()),
+        ("producer".to_string(), m.producer.clone()),
+        (producer_key.to_string(), m.producer.clone()),
+        ("obs_dims".to_string(), serde_json::to_string(&episode.obs_dims).expect("map serialises")),
+        ("action_dim".to_string(), episode.action_dim.to_string()),
+    ]);
+    writer.write_metadata(&mcap::records::Metadata { name: "episode".into(), metadata: meta })?;
+    let label = match episode.outcome {
+        Outcome::Success => "success",
+        Outcome::Failure => "failure",
+    };
+    let outcome = BTreeMap::from([
+        ("label".to_string(), label.to_string()),
+        ("length".to_string(), episode.len().to_string()),
+    ]);
+    writer.write_metadata(&mcap::records::Metadata { name: "outcome".into(), metadata: outcome })?;
+    Ok(())
+}
+
+/// Reads one episode file back.
+pub fn read_episode(path: &Path) -> Result<Episode, EpisodeFileError> {
+    let bytes = fs::read(path).map_err(|e| EpisodeFileError::Io { path: path.to_path_buf(), source: e })?;
+    parse_episode(path, &bytes)
+}
+
+fn get<'a>(path: &Path, map: &'a BTreeMap<String, String>, record: &str, key: &str) -> Result<&'a str, EpisodeFileError> {
+    map.get(key).map(String::as_str).ok_or_else(|| format_err(path, format!("metadata `{record}` lacks `{key}`")))
+}
+
+fn parse_num<T: std::str::FromStr>(path: &Path, value: &str, key: &str) -> Result<T, EpisodeFileError> {
+    value.parse().map_err(|_| format_err(path, format!("metadata `{key}` = `{value}` is not a number")))
+}
+
+fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError> {
+    // Metadata first, from the records themselves (the summary is optional in MCAP).
+    let mut records: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+    let reader = mcap::read::LinearReader::new(bytes).map_err(|e| mcap_err(path, e))?;
+    for record in reader {
+        if let mcap::records::Record::Metadata(m) = record.map_err(|e| mcap_err(path, e))? {
+            records.insert(m.name, m.metadata);
+        }
+    }
+    let episode_meta = records.get("episode").ok_or_else(|| format_err(path, "no `episode` metadata record"))?;
+    let outcome_meta = records.get("outcome").ok_or_else(|| format_err(path, "no `outcome` metadata record"))?;
+    let e = |k| get(path, episode_meta, "episode", k);
+    let source = match e("source")? {
+        "human" => Source::Human,
+        "rollout" => Source::Rollout,
+        other => return Err(format_err(path, format!("unknown source `{other}`"))),
+    };
+    let schema_version: u32 = parse_num(path, e("schema_version")?, "schema_version")?;
+    if schema_version != EPISODE_SCHEMA_VERSION {
+        return Err(format_err(
+            path,
+            format!("schema version {schema_version}, this build reads {EPISODE_SCHEMA_VERSION}"),
+        ));
+    }
+    let meta = EpisodeMeta {
+        task: e("task")?.to_string(),
+        source,
+        seed: parse_num(path, e("seed")?, "seed")?,
+        episode_id: parse_num(path, e("episode_id")?, "episode_id")?,
+        control_hz: parse_num(path, e("control_hz")?, "control_hz")?,
+        schema_version,
+        producer: e("producer")?.to_string(),
+    };
+    let obs_dims: BTreeMap<String, usize> = serde_json::from_str(e("obs_dims")?)
+        .map_err(|err| format_err(path, format!("metadata `obs_dims`: {err}")))?;
+    let action_dim: usize = parse_num(path, e("action_dim")?, "action_dim")?;
+    let outcome = match get(path, outcome_meta, "outcome", "label")? {
+        "success" => Outcome::Success,
+        "failure" => Outcome::Failure,
+        other => return Err(format_err(path, format!("unknown outcome label `{other}`"))),
+    };
+    let length: usize = parse_num(path, get(path, outcome_meta, "outcome", "length")?, "length")?;
+
+    let mut episode = Episode {
+        meta,
+        outcome,
+        obs_dims: obs_dims.clone(),
+        low_dim: BTreeMap::new(),
+        images: BTreeMap::new(),
+        action_dim,
+        actions: Vec::with_capacity(length * action_dim),
+    };
+    let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, e))?;
+    for message in stream {
+        let message = message.map_err(|e| mcap_err(path, e))?;
+        let topic = message.channel.topic.as_str();
+        if let Some(camera) = topic.strip_prefix("/obs/").and_then(|t| t.strip_suffix("/image")) {
+            let msg: RawImageMsg = serde_json::from_slice(&message.data)
+                .map_err(|err| format_err(path, format!("{topic}: {err}")))?;
+            let rgb = base64_decode(&msg.data).ok_or_else(|| format_err(path, format!("{topic}: bad base64")))?;
+            if rgb.len() != (msg.width * msg.height * 3) as usize {
+                return Err(format_err(path, format!("{topic}: image size does not match its data")));
+            }
+            episode.images.entry(camera.to_string()).or_default().push(Image {
+                width: msg.width,
+                height: msg.height,
+                rgb,
+            });
+            continue;
+        }
+        let msg: VectorMsg =
+            serde_json::from_slice(&message.data).map_err(|err| format_err(path, format!("{topic}: {err}")))?;
+        if topic == "/action" {
+            if msg.data.len() != action_dim {
+                return Err(format_err(path, format!("/action message of length {}", msg.data.len())));
+            }
+            episode.actions.extend_from_slice(&msg.data);
+        } else if let Some(key) = topic.strip_prefix("/obs/") {
+            let dim = *obs_dims.get(key).ok_or_else(|| format_err(path, format!("unexpected channel {topic}")))?;
+            if msg.data.len() != dim {
+                return Err(format_err(path, format!("{topic} message of length {}, expected {dim}", msg.data.len())));
+            }
+            episode.low_dim.entry(key.to_string()).or_default().extend_from_slice(&msg.data);
+        }
+    }
+    if episode.len() != length {
+        return Err(format_err(path, format!("{} actions, the outcome record says {length}", episode.len())));
+    }
+    for (key, dim) in &obs_dims {
+        let got = episode.low_dim.get(key).map_or(0, Vec::len);
+        if got != length * dim {
+            return Err(format_err(path, format!("/obs/{key} has {} values, expected {}", got, length * dim)));
+        }
+    }
+    Ok(episode)
+}
+
+/// Reads every `*.mcap` file of a directory, in file-name order.
+pub fn read_dir(dir: &Path) -> Result<Vec<Episode>, EpisodeFileError> {
+    let io = |e| EpisodeFileError::Io { path: dir.to_path_buf(), source: e };
+    let mut paths: Vec<PathBuf> = fs::read_dir(dir)
+        .map_err(io)?
+        .filter_map(Result::ok)
+        .map(|entry| entry.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    paths.sort();
+    paths.iter().map(|p| read_episode(p)).collect()
+}
+
+/// The conventional file name of an episode in a collection.
+pub fn episode_file_name(episode: &Episode) -> String {
+    format!("{}_{}_{:05}.mcap", episode.meta.task, source_name(episode.meta.source), episode.meta.episode_id)
+}
+
+const B64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+
+fn base64_encode(bytes: &[u8]) -> String {
+    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
+    for chunk in bytes.chunks(3) {
+        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
+        let n = (b[0] as u32) << 16 | (b[1] as u32) << 8 | b[2] as u32;
+        for (i, shift) in [18, 12, 6, 0].into_iter().enumerate() {
+            if i <= chunk.len() {
+                out.push(B64[(n >> shift) as usize & 63] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+fn base64_decode(text: &str) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(text.len() / 4 * 3);
+    let bytes = text.as_bytes();
+    if bytes.len() % 4 != 0 {
+        return None;
+    }
+    for chunk in bytes.chunks(4) {
+        let mut n = 0u32;
+        let mut pad = 0;
+        for &c in chunk {
+            let v = match c {
+                b'A'..=b'Z' => c - b'A',
+                b'a'..=b'z' => c - b'a' + 26,
+                b'0'..=b'9' => c - b'0' + 52,
+                b'+' => 62,
+                b'/' => 63,
+                b'=' => {
+                    pad += 1;
+                    0
+                }
+                _ => return None,
+            };
+            n = n << 6 | v as u32;
+        }
+        let full = [(n >> 16) as u8, (n >> 8) as u8, n as u8];
+        out.extend_from_slice(&full[..3 - pad.min(2)]);
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_round_trips_all_lengths() {
+        for n in 0..10u8 {
+            let data: Vec<u8> = (0..n).map(|i| i.wrapping_mul(37)).collect();
+            assert_eq!(base64_decode(&base64_encode(&data)).unwrap(), data);
+        }
+        assert_eq!(base64_encode(b"Man"), "TWFu");
+        assert_eq!(base64_encode(b"Ma"), "TWE=");
+    }
+}

@@ -1,0 +1,243 @@
+//! A simulated task as a [`pacl::episode::Environment`](crate::episode::Environment): one task
+//! definition ([`Task`]), one compiled scene shared by all workers, and per worker one [`Sim`]
+//! with one operational-space controller per arm. Control runs at 20 Hz over a 500 Hz physics
+//! step (25 substeps, torques recomputed at every substep).
+//!
+//! Observations use robomimic's keys: per arm `robotK_eef_pos` (3), `robotK_eef_quat` (4,
+//! `[x, y, z, w]`), `robotK_gripper_qpos` (2), plus the task's `object` vector.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use super::math::{self, Vec3};
+use super::mj::{MjError, Model, Sim};
+use super::osc::{ArmIds, Osc, OscGains};
+use super::panda::{self, ArmMount};
+use super::rng::Rng;
+use crate::episode::{Environment, Observation, StepResult};
+
+/// Physics steps per control step.
+pub const SUBSTEPS: usize = 25;
+/// Physics time step (s): 500 Hz.
+pub const TIMESTEP: f64 = 0.002;
+/// Control rate (Hz).
+pub const CONTROL_HZ: f64 = 20.0;
+/// Standard deviation of the Gaussian noise added to the home joint angles at reset (rad), as
+/// robosuite's default `initialization_noise`.
+pub const INIT_NOISE: f64 = 0.02;
+
+/// What the arm and task logic see of the state after a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmState {
+    pub eef_pos: Vec3,
+    pub eef_rot: math::Mat3,
+    pub gripper_qpos: [f64; 2],
+}
+
+/// A task: its scene, its randomisation, its object observation and its success check.
+/// Implementations are stateless apart from resolved ids, so one instance serves all workers.
+pub trait Task: Send + Sync {
+    fn name(&self) -> &'static str;
+    fn horizon(&self) -> usize {
+        400
+    }
+    /// The arms and where they stand.
+    fn arms(&self) -> Vec<ArmMount>;
+    /// Scene content inside `<worldbody>` other than the arms (arena, fixtures, objects).
+    fn world_xml(&self) -> String;
+    /// Resolves the names the task uses in the compiled scene.
+    fn bind(&mut self, model: &Model) -> Result<(), MjError>;
+    /// Places the objects for a new episode (the arms are already at their initial pose).
+    fn place_objects(&self, sim: &mut Sim, rng: &mut Rng);
+    /// The `object` observation vector.
+    fn object_obs(&self, sim: &Sim, arms: &[ArmState]) -> Vec<f64>;
+    /// The success check on the current state.
+    fn success(&self, sim: &Sim, arms: &[ArmState]) -> bool;
+}
+
+/// The full MJCF of a task's scene.
+pub fn scene_xml(task: &dyn Task) -> String {
+    let arms = task.arms();
+    let mut xml = String::new();
+    xml.push_str(&format!("<mujoco model=\"pacl_{}\">\n", task.name()));
+    xml.push_str("<compiler angle=\"radian\" autolimits=\"true\"/>\n");
+    xml.push_str(&format!(
+        "<option timestep=\"{TIMESTEP}\" integrator=\"implicitfast\" cone=\"elliptic\" impratio=\"10\"><flag multiccd=\"enable\"/></option>\n"
+    ));
+    xml.push_str(
+        "<visual><global offwidth=\"640\" offheight=\"480\"/><quality shadowsize=\"0\" offsamples=\"0\"/></visual>\n",
+    );
+    xml.push_str("<default>\n");
+    xml.push_str(panda::DEFAULT_CLASSES);
+    xml.push_str(
+        "<default class=\"fixture\"><geom contype=\"1\" conaffinity=\"1\" condim=\"3\" friction=\"1 0.005 0.0001\" rgba=\"0.75 0.7 0.6 1\"/></default>\n\
+         <default class=\"decor\"><geom contype=\"0\" conaffinity=\"0\" group=\"1\" mass=\"0\"/></default>\n",
+    );
+    xml.push_str("</default>\n<worldbody>\n");
+    xml.push_str(
+        "<geom name=\"floor\" type=\"plane\" size=\"3 3 0.1\" rgba=\"0.8 0.8 0.8 1\" contype=\"1\" conaffinity=\"1\"/>\n\
+         <light name=\"top\" pos=\"0 0 3\" dir=\"0 0 -1\" directional=\"true\" castshadow=\"false\"/>\n",
+    );
+    xml.push_str(&task.world_xml());
+    for mount in &arms {
+        xml.push_str(&panda::arm_body_xml(mount));
+    }
+    xml.push_str("</worldbody>\n<actuator>\n");
+    for mount in &arms {
+        xml.push_str(&panda::actuator_xml(mount));
+    }
+    xml.push_str("</actuator>\n</mujoco>\n");
+    xml
+}
+
+/// A task with its compiled scene, shared by every worker.
+#[derive(Clone)]
+pub struct CompiledTask {
+    pub task: Arc<dyn Task>,
+    pub model: Model,
+    pub mounts: Vec<ArmMount>,
+    pub arm_ids: Vec<ArmIds>,
+}
+
+impl CompiledTask {
+    pub fn compile(mut task: Box<dyn Task>) -> Result<Self, MjError> {
+        let model = Model::from_xml(&scene_xml(task.as_ref()))?;
+        task.bind(&model)?;
+        let mounts = task.arms();
+        let arm_ids = mounts.iter().map(|m| ArmIds::resolve(&model, m)).collect::<Result<_, _>>()?;
+        Ok(Self { task: Arc::from(task), model, mounts, arm_ids })
+    }
+}
+
+/// One worker's environment.
+pub struct SimEnv {
+    compiled: CompiledTask,
+    sim: Sim,
+    arms: Vec<Osc>,
+    steps: usize,
+}
+
+impl SimEnv {
+    pub fn new(compiled: &CompiledTask) -> Self {
+        let sim = Sim::new(&compiled.model);
+        let arms = compiled
+            .arm_ids
+            .iter()
+            .map(|ids| Osc::new(&compiled.model, ids.clone(), OscGains::default()))
+            .collect();
+        Self { compiled: compiled.clone(), sim, arms, steps: 0 }
+    }
+
+    pub fn task(&self) -> &dyn Task {
+        self.compiled.task.as_ref()
+    }
+
+    pub fn sim(&self) -> &Sim {
+        &self.sim
+    }
+
+    pub fn sim_mut(&mut self) -> &mut Sim {
+        &mut self.sim
+    }
+
+    pub fn arm_states(&self) -> Vec<ArmState> {
+        self.arms
+            .iter()
+            .map(|osc| {
+                let ids = &osc.ids;
+                let q = self.sim.qpos();
+                ArmState {
+                    eef_pos: self.sim.site_pos(ids.ee_site),
+                    eef_rot: self.sim.site_mat(ids.ee_site),
+                    gripper_qpos: [q[ids.finger_qpos[0]], q[ids.finger_qpos[1]]],
+                }
+            })
+            .collect()
+    }
+
+    /// The observation of the current state.
+    pub fn observe(&self) -> Observation {
+        let arms = self.arm_states();
+        let mut low_dim = BTreeMap::new();
+        for (mount, arm) in self.compiled.mounts.iter().zip(&arms) {
+            let p = &mount.prefix;
+            let quat = math::quat_to_xyzw(math::mat_to_quat(&arm.eef_rot));
+            low_dim.insert(format!("{p}eef_pos"), arm.eef_pos.iter().map(|&x| x as f32).collect());
+            low_dim.insert(format!("{p}eef_quat"), quat.iter().map(|&x| x as f32).collect());
+            low_dim.insert(format!("{p}gripper_qpos"), arm.gripper_qpos.iter().map(|&x| x as f32).collect());
+        }
+        let object = self.task().object_obs(&self.sim, &arms);
+        low_dim.insert("object".to_string(), object.iter().map(|&x| x as f32).collect());
+        Observation { low_dim, images: BTreeMap::new() }
+    }
+
+    /// The task's success check on the current state.
+    pub fn is_success(&self) -> bool {
+        self.task().success(&self.sim, &self.arm_states())
+    }
+
+    /// Goal poses of the arms' controllers (for tests and diagnostics).
+    pub fn controller(&self, arm: usize) -> &Osc {
+        &self.arms[arm]
+    }
+
+    /// Runs the physics for one control step with the controllers' current goals.
+    pub fn run_substeps(&mut self) {
+        for _ in 0..SUBSTEPS {
+            for osc in &mut self.arms {
+                osc.apply(&mut self.sim);
+            }
+            self.sim.step();
+        }
+    }
+}
+
+impl Environment for SimEnv {
+    fn action_dim(&self) -> usize {
+        7 * self.arms.len()
+    }
+
+    fn horizon(&self) -> usize {
+        self.task().horizon()
+    }
+
+    fn control_hz(&self) -> f64 {
+        CONTROL_HZ
+    }
+
+    fn reset(&mut self, seed: u64) -> Observation {
+        let mut rng = Rng::stream(seed, 1);
+        self.sim.reset();
+        for osc in &self.arms {
+            let ids = osc.ids.clone();
+            let q = self.sim.qpos_mut();
+            for k in 0..7 {
+                let (lo, hi) = panda::JOINT_LIMITS[k];
+                q[ids.qpos[k]] = (panda::HOME_QPOS[k] + INIT_NOISE * rng.normal()).clamp(lo, hi);
+            }
+            q[ids.finger_qpos[0]] = panda::FINGER_TRAVEL;
+            q[ids.finger_qpos[1]] = -panda::FINGER_TRAVEL;
+        }
+        let task = self.compiled.task.clone();
+        task.place_objects(&mut self.sim, &mut rng);
+        self.sim.forward();
+        for osc in &mut self.arms {
+            osc.reset(&self.sim);
+        }
+        self.steps = 0;
+        self.observe()
+    }
+
+    fn step(&mut self, action: &[f32]) -> StepResult {
+        assert_eq!(action.len(), self.action_dim(), "action dimension");
+        for (k, osc) in self.arms.iter_mut().enumerate() {
+            osc.set_action(&self.sim, &action[7 * k..7 * (k + 1)]);
+        }
+        self.run_substeps();
+        // Site poses after the last step are those of the state before it; refresh them.
+        self.sim.forward();
+        self.steps += 1;
+        let success = self.is_success();
+        StepResult { observation: self.observe(), success, done: success || self.steps >= self.horizon() }
+    }
+}

@@ -1,0 +1,238 @@
+//! The one module that uses `mujoco_rs`: a compiled scene ([`Model`]) and one simulation state
+//! over it ([`Sim`]), exposing only what the tasks, the controller and the benchmark need
+//! (positions, velocities, site and body poses, site Jacobians, the joint-space mass matrix,
+//! bias forces, controls, contacts) in the project's own plain types. Everything else in the
+//! crate speaks these types, so the MuJoCo binding can change in one place.
+
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
+
+use super::math::{Mat3, Quat, Vec3};
+
+/// Errors raised while compiling a scene or resolving names in it.
+#[derive(Debug, thiserror::Error)]
+pub enum MjError {
+    #[error("MuJoCo could not compile the scene: {0}")]
+    Compile(String),
+    #[error("the scene has no {kind} named `{name}`")]
+    MissingName { kind: &'static str, name: String },
+}
+
+/// Kinds of named objects looked up in a scene.
+#[derive(Debug, Clone, Copy)]
+pub enum Obj {
+    Body,
+    Joint,
+    Geom,
+    Site,
+    Actuator,
+}
+
+impl Obj {
+    fn raw(self) -> MjtObjBase {
+        match self {
+            Obj::Body => MjtObjBase::mjOBJ_BODY,
+            Obj::Joint => MjtObjBase::mjOBJ_JOINT,
+            Obj::Geom => MjtObjBase::mjOBJ_GEOM,
+            Obj::Site => MjtObjBase::mjOBJ_SITE,
+            Obj::Actuator => MjtObjBase::mjOBJ_ACTUATOR,
+        }
+    }
+
+    fn label(self) -> &'static str {
+        match self {
+            Obj::Body => "body",
+            Obj::Joint => "joint",
+            Obj::Geom => "geom",
+            Obj::Site => "site",
+            Obj::Actuator => "actuator",
+        }
+    }
+}
+
+/// A compiled scene, shared read-only between workers.
+#[derive(Clone)]
+pub struct Model {
+    inner: Arc<MjModel>,
+}
+
+impl Model {
+    /// Compiles an MJCF document.
+    pub fn from_xml(xml: &str) -> Result<Self, MjError> {
+        let inner = MjModel::from_xml_string(xml).map_err(|e| MjError::Compile(e.to_string()))?;
+        Ok(Self { inner: Arc::new(inner) })
+    }
+
+    /// The id of a named object.
+    pub fn id(&self, kind: Obj, name: &str) -> Result<usize, MjError> {
+        self.inner
+            .name_to_id(kind.raw(), name)
+            .ok_or_else(|| MjError::MissingName { kind: kind.label(), name: name.to_string() })
+    }
+
+    /// Address of a joint's first coordinate in `qpos`.
+    pub fn joint_qpos_adr(&self, joint: usize) -> usize {
+        self.inner.jnt_qposadr()[joint] as usize
+    }
+
+    /// Address of a joint's first degree of freedom in `qvel`.
+    pub fn joint_dof_adr(&self, joint: usize) -> usize {
+        self.inner.jnt_dofadr()[joint] as usize
+    }
+
+    pub fn nv(&self) -> usize {
+        self.inner.ffi().nv as usize
+    }
+
+    pub fn nq(&self) -> usize {
+        self.inner.ffi().nq as usize
+    }
+
+    pub fn nu(&self) -> usize {
+        self.inner.ffi().nu as usize
+    }
+
+    /// Physics time step (s).
+    pub fn timestep(&self) -> f64 {
+        self.inner.opt().timestep
+    }
+
+    /// Size parameters of a geom as compiled.
+    pub fn geom_size(&self, geom: usize) -> Vec3 {
+        self.inner.geom_size()[geom]
+    }
+}
+
+/// One simulation state over a private copy of a [`Model`] (the copy lets a task change
+/// per-episode parameters such as Lift's cube size without touching other workers).
+pub struct Sim {
+    data: MjData<Box<MjModel>>,
+    /// Size parameters of every geom as compiled, to restore before each episode.
+    compiled_geom_size: Vec<Vec3>,
+}
+
+impl Sim {
+    pub fn new(model: &Model) -> Self {
+        let copy: MjModel = (*model.inner).clone();
+        let compiled_geom_size = copy.geom_size().to_vec();
+        Self { data: MjData::new(Box::new(copy)), compiled_geom_size }
+    }
+
+    /// Resets every state variable (positions to the model's reference, velocities, warm
+    /// starts, time) and restores the compiled geom sizes.
+    pub fn reset(&mut self) {
+        self.data.reset();
+        // SAFETY: only geom sizes change, to values of the same kind MuJoCo compiled.
+        let model = unsafe { self.data.model_mut() };
+        model.geom_size_mut().copy_from_slice(&self.compiled_geom_size);
+    }
+
+    /// Sets a geom's size parameters (takes effect from the next collision pass).
+    pub fn set_geom_size(&mut self, geom: usize, size: Vec3) {
+        // SAFETY: a positive size of a primitive geom is always valid for the collision code.
+        let model = unsafe { self.data.model_mut() };
+        model.geom_size_mut()[geom] = size;
+    }
+
+    /// Recomputes every derived quantity (poses, Jacobian inputs, mass matrix) from the state.
+    pub fn forward(&mut self) {
+        self.data.forward();
+    }
+
+    /// One physics step.
+    pub fn step(&mut self) {
+        self.data.step();
+    }
+
+    pub fn time(&self) -> f64 {
+        self.data.ffi().time
+    }
+
+    pub fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+
+    pub fn qpos_mut(&mut self) -> &mut [f64] {
+        self.data.qpos_mut()
+    }
+
+    pub fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+
+    pub fn qvel_mut(&mut self) -> &mut [f64] {
+        self.data.qvel_mut()
+    }
+
+    pub fn ctrl_mut(&mut self) -> &mut [f64] {
+        self.data.ctrl_mut()
+    }
+
+    /// Coriolis, centrifugal and gravity forces `C(q, q̇)` in joint space.
+    pub fn qfrc_bias(&self) -> &[f64] {
+        self.data.qfrc_bias()
+    }
+
+    pub fn site_pos(&self, site: usize) -> Vec3 {
+        self.data.site_xpos()[site]
+    }
+
+    pub fn site_mat(&self, site: usize) -> Mat3 {
+        self.data.site_xmat()[site]
+    }
+
+    pub fn body_pos(&self, body: usize) -> Vec3 {
+        self.data.xpos()[body]
+    }
+
+    /// Body orientation `[w, x, y, z]`.
+    pub fn body_quat(&self, body: usize) -> Quat {
+        self.data.xquat()[body]
+    }
+
+    /// Translational and rotational Jacobians of a site, each `[3, nv]` row-major.
+    pub fn site_jacobian(&self, site: usize) -> (Vec<f64>, Vec<f64>) {
+        self.data.jac_site(true, true, site)
+    }
+
+    /// The dense joint-space inertia matrix `[nv, nv]` into `dst`.
+    pub fn mass_matrix(&self, dst: &mut [f64]) {
+        self.data.full_m(dst).expect("destination holds nv × nv values");
+    }
+
+    /// Whether geoms `a` and `b` are in contact now.
+    pub fn in_contact(&self, a: usize, b: usize) -> bool {
+        let (a, b) = (a as i32, b as i32);
+        self.data
+            .contact()
+            .iter()
+            .any(|c| (c.geom1 == a && c.geom2 == b) || (c.geom1 == b && c.geom2 == a))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn free_body_falls_under_gravity_and_names_resolve() {
+        let model = Model::from_xml(
+            "<mujoco><worldbody><body name='ball' pos='0 0 1'><freejoint name='free'/>\
+             <geom name='g' size='.1'/></body></worldbody></mujoco>",
+        )
+        .unwrap();
+        assert_eq!(model.nq(), 7);
+        let ball = model.id(Obj::Body, "ball").unwrap();
+        assert!(matches!(model.id(Obj::Site, "nope"), Err(MjError::MissingName { .. })));
+        let mut sim = Sim::new(&model);
+        sim.forward();
+        assert!((sim.body_pos(ball)[2] - 1.0).abs() < 1e-12);
+        for _ in 0..100 {
+            sim.step();
+        }
+        // 100 steps of 2 ms: z ≈ 1 − g t² / 2 = 1 − 9.81 · 0.04 / 2.
+        let z = sim.body_pos(ball)[2];
+        assert!((z - (1.0 - 9.81 * 0.04 / 2.0)).abs() < 0.01, "z = {z}");
+    }
+}

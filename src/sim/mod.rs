@@ -1,0 +1,150 @@
+//! Simulated Franka Panda tasks in MuJoCo: the arm ([`panda`]), operational-space control
+//! ([`osc`]), the robomimic tasks Lift, Can and Square ([`tasks`]) as
+//! [`Environment`](crate::episode::Environment)s ([`env`]), scripted demonstrators that behave
+//! like human operators of varying skill ([`demo`]), and parallel, deterministic collection of
+//! demonstrations. Only [`mj`] touches the MuJoCo binding.
+//!
+//! Entry points for the pipeline: [`make_env`], [`compile`], [`collect_demos`].
+
+pub mod cli;
+pub mod demo;
+pub mod env;
+pub mod math;
+pub mod mj;
+pub mod osc;
+pub mod panda;
+pub mod rng;
+pub mod tasks;
+
+use std::sync::{Arc, Mutex, OnceLock};
+use std::collections::BTreeMap;
+
+use rayon::prelude::*;
+
+pub use demo::Profile;
+pub use env::{CompiledTask, SimEnv};
+
+use crate::episode::{Environment, Episode, EpisodeMeta, Outcome, Source, EPISODE_SCHEMA_VERSION};
+
+/// The tasks this module provides, with a one-line description each.
+pub const TASKS: [(&str, &str); 3] = [
+    ("lift", "Lift a cube (4 cm) 4 cm off the table; 1 Panda, horizon 400"),
+    ("can", "Move a can from bin 1 into its compartment of bin 2; 1 Panda, horizon 400"),
+    ("square", "Fit the square nut over the square peg; 1 Panda, horizon 400"),
+];
+
+/// Errors of the simulation entry points.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("unknown task `{name}` (known: {known})")]
+    UnknownTask { name: String, known: String },
+    #[error(transparent)]
+    MuJoCo(#[from] mj::MjError),
+}
+
+fn new_task(name: &str) -> Result<Box<dyn env::Task>, SimError> {
+    Ok(match name {
+        "lift" => Box::new(tasks::lift::Lift::default()),
+        "can" => Box::new(tasks::can::Can::default()),
+        "square" => Box::new(tasks::square::Square::default()),
+        _ => {
+            return Err(SimError::UnknownTask {
+                name: name.to_string(),
+                known: TASKS.map(|(n, _)| n).join(", "),
+            });
+        }
+    })
+}
+
+/// The full scene MJCF of a task.
+pub fn scene_mjcf(task: &str) -> Result<String, SimError> {
+    Ok(env::scene_xml(new_task(task)?.as_ref()))
+}
+
+/// Compiles a task's scene once per process and shares it (cheap to clone).
+pub fn compile(task: &str) -> Result<CompiledTask, SimError> {
+    static CACHE: OnceLock<Mutex<BTreeMap<String, CompiledTask>>> = OnceLock::new();
+    let cache = CACHE.get_or_init(Default::default);
+    if let Some(found) = cache.lock().expect("cache lock").get(task) {
+        return Ok(found.clone());
+    }
+    let compiled = CompiledTask::compile(new_task(task)?)?;
+    cache.lock().expect("cache lock").insert(task.to_string(), compiled.clone());
+    Ok(compiled)
+}
+
+/// A fresh environment of a task (its own simulation state over the shared scene).
+pub fn make_env(task: &str) -> Result<SimEnv, SimError> {
+    Ok(SimEnv::new(&compile(task)?))
+}
+
+/// The seed of episode `index` of a collection seeded with `seed`: episodes are independent of
+/// each other and of how they are scheduled.
+pub fn episode_seed(seed: u64, index: u64) -> u64 {
+    let mut r = rng::Rng::new(seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    r.next_u64()
+}
+
+/// Runs one scripted demonstration: reset with `seed`, act until success or the horizon.
+pub fn run_demo(env: &mut SimEnv, task: &str, profile: Profile, seed: u64, episode_id: u64) -> Episode {
+    let mut operator = demo::Operator::new(task, profile, seed);
+    let mut observation = env.reset(seed);
+    let meta = EpisodeMeta {
+        task: task.to_string(),
+        source: Source::Human,
+        seed,
+        episode_id,
+        control_hz: env.control_hz(),
+        schema_version: EPISODE_SCHEMA_VERSION,
+        producer: profile.name().to_string(),
+    };
+    let mut episode = Episode::new(meta, env.action_dim(), &observation);
+    for _ in 0..env.horizon() {
+        let action = operator.act(&observation);
+        episode.push(&observation, &action);
+        let result = env.step(&action);
+        observation = result.observation;
+        if result.success {
+            episode.outcome = Outcome::Success;
+        }
+        if result.done {
+            break;
+        }
+    }
+    episode
+}
+
+/// Collects `n` scripted demonstrations in parallel on `jobs` threads (0: all cores). Episode
+/// `i` uses [`episode_seed`]`(seed, i)`, so the result is identical for any `jobs`.
+/// `on_done` is called once per finished episode (progress reporting).
+pub fn collect_demos_with(
+    task: &str,
+    n: usize,
+    seed: u64,
+    profile: Profile,
+    jobs: usize,
+    on_done: &(dyn Fn(&Episode) + Sync),
+) -> Result<Vec<Episode>, SimError> {
+    let compiled = compile(task)?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(jobs).build().expect("thread pool");
+    let compiled = Arc::new(compiled);
+    let episodes = pool.install(|| {
+        (0..n as u64)
+            .into_par_iter()
+            .map_init(
+                || SimEnv::new(&compiled),
+                |env, i| {
+                    let episode = run_demo(env, task, profile, episode_seed(seed, i), i);
+                    on_done(&episode);
+                    episode
+                },
+            )
+            .collect::<Vec<_>>()
+    });
+    Ok(episodes)
+}
+
+/// [`collect_demos_with`] without progress reporting.
+pub fn collect_demos(task: &str, n: usize, seed: u64, profile: Profile, jobs: usize) -> Result<Vec<Episode>, SimError> {
+    collect_demos_with(task, n, seed, profile, jobs, &|_| {})
+}

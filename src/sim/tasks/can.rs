@@ -1,0 +1,137 @@
+//! Can (robosuite `PickPlaceCan`, robomimic's Can): move a soda can from bin 1 into its target
+//! compartment of bin 2 and let go. Bins as robosuite's `BinsArena`: bin 1 at (0.1, −0.25, 0.8),
+//! bin 2 at (0.1, 0.28, 0.8), each 0.39 × 0.49 m with 0.1 m walls, bin 2 split into four
+//! compartments; the can's compartment is x ∈ (0.1, 0.295), y ∈ (0.28, 0.525), and its centre
+//! must be below 0.9 m. The can starts anywhere in bin 1 (0.05 m from the walls, its radius kept
+//! inside) with a random yaw. Success: inside the compartment and released (robosuite's
+//! reach-reward proxy). Object observation (14-D): `Can_pos`, `Can_quat`,
+//! `Can_to_robot0_eef_pos`, `Can_to_robot0_eef_quat`.
+
+use super::{FreeObject, object_in_gripper_obs, random_yaw, released};
+use crate::sim::env::{ArmState, Task};
+use crate::sim::math::Vec3;
+use crate::sim::mj::{MjError, Model, Sim};
+use crate::sim::panda::ArmMount;
+use crate::sim::rng::Rng;
+
+pub const BIN1_POS: Vec3 = [0.1, -0.25, 0.8];
+pub const BIN2_POS: Vec3 = [0.1, 0.28, 0.8];
+/// Full extents of a bin (robosuite's `bin_size`); the floor is 0.04 m thick, its top at 0.82 m.
+pub const BIN_SIZE: Vec3 = [0.39, 0.49, 0.82];
+pub const CAN_RADIUS: f64 = 0.033;
+pub const CAN_HALF_HEIGHT: f64 = 0.05;
+const FLOOR_HALF: f64 = 0.02;
+
+/// The can's target compartment of bin 2: `(x_low, x_high, y_low, y_high)`.
+pub fn target_region() -> (f64, f64, f64, f64) {
+    let (x_low, y_low) = (BIN2_POS[0], BIN2_POS[1]);
+    (x_low, x_low + BIN_SIZE[0] / 2.0, y_low, y_low + BIN_SIZE[1] / 2.0)
+}
+
+/// Centre of the target compartment (where the demonstrator aims).
+pub fn target_center() -> Vec3 {
+    let (x0, x1, y0, y1) = target_region();
+    [(x0 + x1) / 2.0, (y0 + y1) / 2.0, BIN2_POS[2]]
+}
+
+/// robosuite's `not_in_bin` negated for the can.
+pub fn in_target_bin(pos: Vec3) -> bool {
+    let (x0, x1, y0, y1) = target_region();
+    x0 < pos[0] && pos[0] < x1 && y0 < pos[1] && pos[1] < y1 && BIN2_POS[2] < pos[2] && pos[2] < BIN2_POS[2] + 0.1
+}
+
+/// The success check on positions.
+pub fn can_success(can_pos: Vec3, arms: &[ArmState]) -> bool {
+    in_target_bin(can_pos) && released(can_pos, arms)
+}
+
+#[derive(Debug, Default)]
+pub struct Can {
+    can: FreeObject,
+}
+
+fn bin_xml(name: &str, pos: Vec3, divided: bool, rgba: &str) -> String {
+    let (hx, hy) = (BIN_SIZE[0] / 2.0, BIN_SIZE[1] / 2.0);
+    let wall = |px: f64, py: f64, sx: f64, sy: f64| {
+        format!(
+            "<geom class=\"fixture\" type=\"box\" pos=\"{px} {py} 0.05\" size=\"{sx} {sy} 0.05\" rgba=\"{rgba}\"/>\n"
+        )
+    };
+    let mut xml = format!(
+        "<body name=\"{name}\" pos=\"{} {} {}\">\n\
+         <geom name=\"{name}_floor\" class=\"fixture\" type=\"box\" size=\"0.2 0.25 {FLOOR_HALF}\" rgba=\"{rgba}\"/>\n",
+        pos[0], pos[1], pos[2]
+    );
+    xml.push_str(&wall(0.0, 0.25, 0.21, 0.01));
+    xml.push_str(&wall(0.0, -0.25, 0.21, 0.01));
+    xml.push_str(&wall(0.2, 0.0, 0.01, 0.25));
+    xml.push_str(&wall(-0.2, 0.0, 0.01, 0.25));
+    if divided {
+        xml.push_str(&wall(0.0, 0.0, 0.2, 0.01));
+        xml.push_str(&wall(0.0, 0.0, 0.01, 0.25));
+    }
+    for (sx, sy) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)] {
+        xml.push_str(&format!(
+            "<geom class=\"decor\" type=\"cylinder\" pos=\"{} {} -0.4\" size=\"0.01 0.4\" rgba=\"0.5 0.5 0.5 1\"/>\n",
+            sx * (hx - 0.045),
+            sy * (hy - 0.045)
+        ));
+    }
+    xml.push_str("</body>\n");
+    xml
+}
+
+impl Task for Can {
+    fn name(&self) -> &'static str {
+        "can"
+    }
+
+    fn arms(&self) -> Vec<ArmMount> {
+        vec![ArmMount::new(0, [-0.5, -0.1, super::BASE_HEIGHT], 0.0)]
+    }
+
+    fn world_xml(&self) -> String {
+        let mut xml = bin_xml("bin1", BIN1_POS, false, "0.76 0.6 0.42 1");
+        xml.push_str(&bin_xml("bin2", BIN2_POS, true, "0.45 0.3 0.2 1"));
+        xml.push_str(&super::cameras_xml([1.0, 0.0, 1.75]));
+        let c = target_center();
+        xml.push_str(&format!(
+            "<site name=\"can_target\" pos=\"{} {} {}\" size=\"0.02\" rgba=\"0 1 0 0.3\" group=\"1\"/>\n",
+            c[0],
+            c[1],
+            BIN2_POS[2] + FLOOR_HALF + 0.001
+        ));
+        xml.push_str(&format!(
+            "<body name=\"Can\" pos=\"{} {} {}\">\n<freejoint name=\"Can_joint\"/>\n\
+             <geom name=\"Can_geom\" type=\"cylinder\" size=\"{CAN_RADIUS} {CAN_HALF_HEIGHT}\" density=\"400\" \
+             friction=\"0.95 0.3 0.1\" condim=\"4\" rgba=\"0.8 0.1 0.1 1\"/>\n</body>\n",
+            BIN1_POS[0],
+            BIN1_POS[1],
+            BIN1_POS[2] + FLOOR_HALF + CAN_HALF_HEIGHT
+        ));
+        xml
+    }
+
+    fn bind(&mut self, model: &Model) -> Result<(), MjError> {
+        self.can = FreeObject::resolve(model, "Can", "Can_joint")?;
+        Ok(())
+    }
+
+    fn place_objects(&self, sim: &mut Sim, rng: &mut Rng) {
+        // robosuite: x ∈ ±(bin_x/2 − 0.05), y ∈ ±(bin_y/2 − 0.05), object boundary kept inside.
+        let hx = BIN_SIZE[0] / 2.0 - 0.05 - CAN_RADIUS;
+        let hy = BIN_SIZE[1] / 2.0 - 0.05 - CAN_RADIUS;
+        let x = BIN1_POS[0] + rng.uniform(-hx, hx);
+        let y = BIN1_POS[1] + rng.uniform(-hy, hy);
+        let quat = random_yaw(rng);
+        self.can.set_pose(sim, [x, y, BIN1_POS[2] + FLOOR_HALF + CAN_HALF_HEIGHT + 0.002], quat);
+    }
+
+    fn object_obs(&self, sim: &Sim, arms: &[ArmState]) -> Vec<f64> {
+        object_in_gripper_obs(self.can.pos(sim), self.can.quat(sim), &arms[0])
+    }
+
+    fn success(&self, sim: &Sim, arms: &[ArmState]) -> bool {
+        can_success(self.can.pos(sim), arms)
+    }
+}

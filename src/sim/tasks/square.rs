@@ -1,0 +1,102 @@
+//! Square (robosuite `NutAssemblySquare`, robomimic's Square): fit the square nut over the
+//! square peg. Table 0.8 × 0.8 m, top at 0.82 m; the square peg (0.032 m square, 0.2 m tall,
+//! centred 0.85 m high) at (0.23, 0.1); the nut a square ring of four bars (hole 0.0455 m) with a
+//! handle at +0.054 m along its x axis, placed at x ∈ [−0.115, −0.11], y ∈ [0.11, 0.225] with a
+//! random yaw. Success: nut centre within 0.03 m of the peg in x and y, below table + 0.05 m,
+//! and released (robosuite's reach-reward proxy). Object observation (14-D): `SquareNut_pos`,
+//! `SquareNut_quat`, `SquareNut_to_robot0_eef_pos`, `SquareNut_to_robot0_eef_quat`.
+
+use super::{FreeObject, object_in_gripper_obs, random_yaw, released};
+use crate::sim::env::{ArmState, Task};
+use crate::sim::math::Vec3;
+use crate::sim::mj::{MjError, Model, Sim};
+use crate::sim::panda::ArmMount;
+use crate::sim::rng::Rng;
+
+pub const TABLE_TOP: f64 = 0.82;
+pub const TABLE_SIZE: Vec3 = [0.8, 0.8, 0.05];
+pub const PEG_POS: Vec3 = [0.23, 0.1, 0.85];
+pub const PEG_HALF: Vec3 = [0.016, 0.016, 0.1];
+/// Handle centre along the nut's x axis (m).
+pub const HANDLE_OFFSET: f64 = 0.054;
+/// Half thickness of the nut (m).
+pub const NUT_HALF_THICKNESS: f64 = 0.01;
+
+/// robosuite's `on_peg` for the square peg.
+pub fn on_peg(nut_pos: Vec3) -> bool {
+    (nut_pos[0] - PEG_POS[0]).abs() < 0.03
+        && (nut_pos[1] - PEG_POS[1]).abs() < 0.03
+        && nut_pos[2] < TABLE_TOP + 0.05
+}
+
+/// The success check on positions.
+pub fn nut_success(nut_pos: Vec3, arms: &[ArmState]) -> bool {
+    on_peg(nut_pos) && released(nut_pos, arms)
+}
+
+#[derive(Debug, Default)]
+pub struct Square {
+    nut: FreeObject,
+}
+
+impl Task for Square {
+    fn name(&self) -> &'static str {
+        "square"
+    }
+
+    fn arms(&self) -> Vec<ArmMount> {
+        vec![ArmMount::new(0, [-0.16 - TABLE_SIZE[0] / 2.0, 0.0, super::BASE_HEIGHT], 0.0)]
+    }
+
+    fn world_xml(&self) -> String {
+        let mut xml = super::table_xml([0.0, 0.0, TABLE_TOP], TABLE_SIZE, "1 0.005 0.0001");
+        xml.push_str(&super::cameras_xml([0.5, 0.0, 1.35]));
+        xml.push_str(&format!(
+            "<body name=\"peg1\" pos=\"{} {} {}\">\n\
+             <geom name=\"peg1_geom\" class=\"fixture\" type=\"box\" size=\"{} {} {}\" rgba=\"0.8 0.65 0.2 1\"/>\n</body>\n",
+            PEG_POS[0], PEG_POS[1], PEG_POS[2], PEG_HALF[0], PEG_HALF[1], PEG_HALF[2]
+        ));
+        let t = NUT_HALF_THICKNESS;
+        let bar = |name: &str, pos: Vec3, size: Vec3| {
+            format!(
+                "<geom name=\"SquareNut_{name}\" type=\"box\" pos=\"{} {} {}\" size=\"{} {} {}\" density=\"100\" \
+                 friction=\"0.95 0.3 0.1\" condim=\"4\" rgba=\"0.2 0.3 0.8 1\"/>\n",
+                pos[0], pos[1], pos[2], size[0], size[1], size[2]
+            )
+        };
+        xml.push_str(&format!(
+            "<body name=\"SquareNut\" pos=\"-0.11 0.15 {}\">\n<freejoint name=\"SquareNut_joint\"/>\n",
+            TABLE_TOP + t
+        ));
+        xml.push_str(&bar("bar1", [-0.03325, 0.0, 0.0], [0.0105, 0.04375, t]));
+        xml.push_str(&bar("bar2", [0.0, 0.03325, 0.0], [0.03125, 0.0105, t]));
+        xml.push_str(&bar("bar3", [0.0, -0.03325, 0.0], [0.03125, 0.0105, t]));
+        xml.push_str(&bar("bar4", [0.03325, 0.0, 0.0], [0.0105, 0.04375, t]));
+        xml.push_str(&bar("handle", [HANDLE_OFFSET, 0.0, 0.0], [0.02525, 0.015875, t]));
+        xml.push_str(&format!(
+            "<site name=\"SquareNut_handle_site\" pos=\"{HANDLE_OFFSET} 0 0\" size=\"0.005\" rgba=\"0 0 0 0\"/>\n</body>\n"
+        ));
+        xml
+    }
+
+    fn bind(&mut self, model: &Model) -> Result<(), MjError> {
+        self.nut = FreeObject::resolve(model, "SquareNut", "SquareNut_joint")?;
+        Ok(())
+    }
+
+    fn place_objects(&self, sim: &mut Sim, rng: &mut Rng) {
+        let x = rng.uniform(-0.115, -0.11);
+        let y = rng.uniform(0.11, 0.225);
+        let quat = random_yaw(rng);
+        // robosuite's z_offset = 0.02 above the table, dropped onto it.
+        self.nut.set_pose(sim, [x, y, TABLE_TOP + 0.02], quat);
+    }
+
+    fn object_obs(&self, sim: &Sim, arms: &[ArmState]) -> Vec<f64> {
+        object_in_gripper_obs(self.nut.pos(sim), self.nut.quat(sim), &arms[0])
+    }
+
+    fn success(&self, sim: &Sim, arms: &[ArmState]) -> bool {
+        nut_success(self.nut.pos(sim), arms)
+    }
+}

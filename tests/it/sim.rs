@@ -1,0 +1,211 @@
+//! Simulated tasks end to end: the Panda's kinematics as MuJoCo compiles them, the controller,
+//! the success checks, determinism of parallel collection, and the scripted demonstrators.
+
+use pacl::episode::{Environment, Outcome};
+use pacl::sim::env::ArmState;
+use pacl::sim::math;
+use pacl::sim::mj::Obj;
+use pacl::sim::panda::{self, JOINT_LIMITS};
+use pacl::sim::rng::Rng;
+use pacl::sim::tasks::{can, lift, square};
+use pacl::sim::{self as sim, Profile};
+
+#[test]
+fn panda_tcp_matches_the_joint_table_in_every_task() {
+    for task in ["lift", "can", "square"] {
+        let compiled = sim::compile(task).unwrap();
+        let mut env = sim::SimEnv::new(&compiled);
+        env.reset(0);
+        let ids = &compiled.arm_ids[0];
+        let mount = &compiled.mounts[0];
+        let mut rng = Rng::new(11);
+        for _ in 0..20 {
+            let q: [f64; 7] = std::array::from_fn(|k| rng.uniform(JOINT_LIMITS[k].0, JOINT_LIMITS[k].1));
+            let s = env.sim_mut();
+            for k in 0..7 {
+                s.qpos_mut()[ids.qpos[k]] = q[k];
+            }
+            s.forward();
+            let (want_pos, want_rot) = panda::reference_tcp(mount, &q);
+            let got = s.site_pos(ids.ee_site);
+            let dist = math::norm(math::sub(got, want_pos));
+            assert!(dist < 1e-3, "{task}: TCP off by {dist} m at q = {q:?}");
+            let rot_err = math::norm(math::orientation_error(&want_rot, &s.site_mat(ids.ee_site)));
+            assert!(rot_err < 1e-3, "{task}: TCP orientation off by {rot_err} rad");
+        }
+    }
+}
+
+#[test]
+fn panda_names_and_limits_are_in_the_scene() {
+    let compiled = sim::compile("lift").unwrap();
+    let model = &compiled.model;
+    model.id(Obj::Body, "robot0_base").unwrap();
+    model.id(Obj::Site, "robot0_ee").unwrap();
+    for j in 1..=7 {
+        model.id(Obj::Joint, &format!("robot0_joint{j}")).unwrap();
+    }
+    let xml = sim::scene_mjcf("lift").unwrap();
+    assert!(xml.contains("range=\"-3.0718 -0.0698\""), "joint 4 limits");
+    assert!(xml.contains("ctrlrange=\"-12 12\""), "wrist torque limits");
+    // The home pose points the gripper down, above the table centre.
+    let mut env = sim::make_env("lift").unwrap();
+    let obs = env.reset(0);
+    let eef = &obs.low_dim["robot0_eef_pos"];
+    assert!(eef[2] > 0.9 && eef[2] < 1.1 && eef[0].abs() < 0.2, "home TCP {eef:?}");
+}
+
+/// Drives the controller toward a pose with proportional actions, as an operator would.
+fn drive_to(env: &mut sim::SimEnv, target: math::Vec3, target_rot: &math::Mat3, steps: usize) -> (f64, f64) {
+    let mut obs = env.reset(5);
+    for _ in 0..steps {
+        let p = &obs.low_dim["robot0_eef_pos"];
+        let q = &obs.low_dim["robot0_eef_quat"];
+        let rot = math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64]);
+        let e = math::sub(target, [p[0] as f64, p[1] as f64, p[2] as f64]);
+        let r = math::orientation_error(target_rot, &rot);
+        let mut action = vec![0.0f32; 7];
+        for k in 0..3 {
+            action[k] = (e[k] / 0.05).clamp(-1.0, 1.0) as f32;
+            action[3 + k] = (r[k] / 0.5).clamp(-1.0, 1.0) as f32;
+        }
+        action[6] = -1.0;
+        obs = env.step(&action).observation;
+    }
+    let s = env.sim();
+    let ids = &env.controller(0).ids;
+    (
+        math::norm(math::sub(s.site_pos(ids.ee_site), target)),
+        math::norm(math::orientation_error(target_rot, &s.site_mat(ids.ee_site))),
+    )
+}
+
+#[test]
+fn controller_reaches_a_target_pose() {
+    let mut env = sim::make_env("lift").unwrap();
+    env.reset(5);
+    let ids = env.controller(0).ids.clone();
+    let start = env.sim().site_pos(ids.ee_site);
+    let start_rot = env.sim().site_mat(ids.ee_site);
+    let target = math::add(start, [0.12, -0.1, -0.15]);
+    let turn = math::quat_to_mat(math::quat_from_axis_angle([0.0, 0.0, 1.0], 0.6));
+    let target_rot = math::mat_mul(&turn, &start_rot);
+    let (pos_err, rot_err) = drive_to(&mut env, target, &target_rot, 40);
+    assert!(pos_err < 0.005, "position error {pos_err} m");
+    assert!(rot_err < 0.03, "orientation error {rot_err} rad");
+}
+
+#[test]
+fn zero_action_holds_the_pose_and_one_action_moves_about_its_scale() {
+    let mut env = sim::make_env("lift").unwrap();
+    let obs = env.reset(1);
+    let p0 = obs.low_dim["robot0_eef_pos"].clone();
+    let mut obs = obs;
+    for _ in 0..20 {
+        obs = env.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]).observation;
+    }
+    let p1 = &obs.low_dim["robot0_eef_pos"];
+    let drift: f32 = p0.iter().zip(p1).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+    assert!(drift < 0.005, "drift {drift} m with zero actions");
+    // A full +x action asks for 5 cm beyond the achieved pose each step; OSC's critically damped
+    // response settles near kp·0.05/kd ≈ 0.3 m/s, i.e. about 1.5 cm per control step.
+    let x0 = p1[0];
+    let mut x = x0;
+    for _ in 0..10 {
+        x = env.step(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]).observation.low_dim["robot0_eef_pos"][0];
+    }
+    assert!(x - x0 > 0.08 && x - x0 < 0.2, "ten full actions moved {} m", x - x0);
+}
+
+fn arm_at(pos: math::Vec3) -> ArmState {
+    ArmState { eef_pos: pos, eef_rot: math::quat_to_mat([1.0, 0.0, 0.0, 0.0]), gripper_qpos: [0.04, -0.04] }
+}
+
+#[test]
+fn success_checks_on_constructed_states() {
+    // Lift: the cube's centre more than 4 cm above the table top.
+    assert!(lift::cube_lifted(lift::TABLE_TOP + 0.05));
+    assert!(!lift::cube_lifted(lift::TABLE_TOP + 0.021));
+    // Can: inside its compartment of bin 2 and released.
+    let c = can::target_center();
+    let inside = [c[0], c[1], 0.87];
+    assert!(can::can_success(inside, &[arm_at([c[0], c[1], 1.0])]));
+    assert!(!can::can_success(inside, &[arm_at([c[0], c[1], 0.88])]), "still held");
+    assert!(!can::can_success([c[0] - 0.2, c[1], 0.87], &[arm_at([0.0, 0.0, 1.2])]), "wrong compartment");
+    assert!(!can::can_success([c[0], c[1], 0.95], &[arm_at([0.0, 0.0, 1.2])]), "above the bin");
+    assert!(!can::can_success([0.1, -0.25, 0.87], &[arm_at([0.0, 0.0, 1.2])]), "still in bin 1");
+    // Square: around the peg, low, released.
+    let p = square::PEG_POS;
+    assert!(square::nut_success([p[0] + 0.01, p[1] - 0.01, 0.83], &[arm_at([p[0], p[1], 1.0])]));
+    assert!(!square::nut_success([p[0] + 0.04, p[1], 0.83], &[arm_at([p[0], p[1], 1.0])]), "beside the peg");
+    assert!(!square::nut_success([p[0], p[1], 0.9], &[arm_at([p[0], p[1], 1.1])]), "not down");
+    assert!(!square::nut_success([p[0], p[1], 0.83], &[arm_at([p[0], p[1], 0.84])]), "still held");
+}
+
+#[test]
+fn success_checks_read_the_simulated_state() {
+    // Put the object where the check must pass, and where it must not, in the real scenes.
+    let cases: [(&str, &str, [f64; 3], [f64; 3]); 3] = [
+        ("lift", "cube_joint", [0.0, 0.0, 0.9], [0.0, 0.0, 0.822]),
+        ("can", "Can_joint", { let c = can::target_center(); [c[0], c[1], 0.871] }, [0.1, -0.25, 0.871]),
+        ("square", "SquareNut_joint", [square::PEG_POS[0], square::PEG_POS[1], 0.83], [-0.11, 0.15, 0.83]),
+    ];
+    for (task, joint, good, bad) in cases {
+        let compiled = sim::compile(task).unwrap();
+        let mut env = sim::SimEnv::new(&compiled);
+        env.reset(3);
+        let adr = compiled.model.joint_qpos_adr(compiled.model.id(Obj::Joint, joint).unwrap());
+        for (pos, want) in [(good, true), (bad, false)] {
+            let s = env.sim_mut();
+            s.qpos_mut()[adr..adr + 3].copy_from_slice(&pos);
+            s.forward();
+            assert_eq!(env.is_success(), want, "{task} with the object at {pos:?}");
+        }
+    }
+}
+
+#[test]
+fn reset_is_a_function_of_the_seed() {
+    let mut a = sim::make_env("square").unwrap();
+    let mut b = sim::make_env("square").unwrap();
+    assert_eq!(a.reset(42), b.reset(42));
+    assert_ne!(a.reset(42).low_dim["object"], b.reset(43).low_dim["object"]);
+    // Lift's cube size is redrawn each episode: the rest height follows it.
+    let mut lift_env = sim::make_env("lift").unwrap();
+    let heights: Vec<f32> = (0..6).map(|s| lift_env.reset(s).low_dim["object"][2]).collect();
+    assert!(heights.iter().any(|&h| (h - heights[0]).abs() > 1e-4), "cube heights {heights:?}");
+}
+
+#[test]
+fn parallel_collection_is_bit_identical_for_any_worker_count() {
+    let one = sim::collect_demos("lift", 4, 9, Profile::Okay, 1).unwrap();
+    let three = sim::collect_demos("lift", 4, 9, Profile::Okay, 3).unwrap();
+    assert_eq!(one, three);
+    assert!(one.windows(2).all(|w| w[0].meta.seed != w[1].meta.seed));
+}
+
+fn assert_demos_succeed(task: &str, n: usize) {
+    let episodes = sim::collect_demos(task, n, 2024, Profile::Okay, 0).unwrap();
+    let ok = episodes.iter().filter(|e| e.outcome == Outcome::Success).count();
+    let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
+    assert_eq!(ok, n, "{task}: {ok}/{n} scripted episodes succeeded, lengths {lengths:?}");
+    for e in &episodes {
+        assert_eq!(e.obs_dims["object"], if task == "lift" { 10 } else { 14 });
+        assert!(e.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    }
+}
+
+#[test]
+fn lift_demonstrations_succeed() {
+    assert_demos_succeed("lift", 3);
+}
+
+#[test]
+fn can_demonstrations_succeed() {
+    assert_demos_succeed("can", 3);
+}
+
+#[test]
+fn square_demonstrations_succeed() {
+    assert_demos_succeed("square", 3);
+}
