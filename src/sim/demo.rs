@@ -41,21 +41,21 @@ impl Profile {
             Profile::Better => Skill {
                 speed: 1.0,
                 noise: 0.08,
-                hesitation: 0.2,
-                hesitation_steps: (2, 5),
+                hesitation: 0.15,
+                hesitation_steps: (1, 4),
                 offset: 0.002,
                 failed_grasp: 0.03,
             },
             Profile::Okay => Skill {
-                speed: 0.85,
+                speed: 0.95,
                 noise: 0.15,
-                hesitation: 0.35,
-                hesitation_steps: (2, 8),
+                hesitation: 0.3,
+                hesitation_steps: (2, 7),
                 offset: 0.004,
                 failed_grasp: 0.10,
             },
             Profile::Worse => Skill {
-                speed: 0.65,
+                speed: 0.75,
                 noise: 0.3,
                 hesitation: 0.6,
                 hesitation_steps: (3, 12),
@@ -276,7 +276,7 @@ impl Operator {
         } else {
             // Translation: proportional, capped in norm at the operator's speed.
             let err = math::sub(target, v.eef);
-            let mut a = math::scale(err, 1.0 / 0.05 * 1.5);
+            let mut a = math::scale(err, 1.0 / 0.05 * 2.5);
             let n = math::norm(a);
             if n > self.skill.speed {
                 a = math::scale(a, self.skill.speed / n);
@@ -330,7 +330,7 @@ impl Operator {
                 if err[0].hypot(err[1]) > 0.006 {
                     target[2] = v.eef[2];
                 }
-                if (math::norm(err) < 0.007) || self.phase_steps > 30 {
+                if (math::norm(err) < 0.009) || self.phase_steps > 30 {
                     self.enter(Phase::Grasp);
                 }
                 (target, self.grasp_yaw, open)
