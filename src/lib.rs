@@ -9,3 +9,5 @@ pub mod dataset;
 pub mod stats;
 pub mod report;
 pub mod rollout;
+pub mod sim;
+pub mod episode_file;

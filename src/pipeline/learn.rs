@@ -1,0 +1,250 @@
+//! The bridge between the chunk dataset / rollout engine and the burn models: batches built from
+//! [`ChunkDataset`] rows, and the policy and critic behind the rollout engine's
+//! [`ChunkPolicy`] / [`ChunkScorer`] traits. Shapes are written at each conversion.
+
+use std::collections::BTreeMap;
+
+use burn::module::AutodiffModule;
+use burn::optim::{GradientsParams, Optimizer};
+
+use crate::dataset::{ChunkDataset, StepRef};
+use crate::model::adapter::Condition;
+use crate::model::critic::{Critic, CriticBatch, CriticOptions};
+use crate::model::diffusion::NoiseSchedule;
+use crate::model::encoder::ObsInput;
+use crate::model::normalizer::MinMaxNormalizer;
+use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw};
+use crate::model::rng::Rng;
+use crate::model::{Device, Tensor, tensor_from_vec, tensor_to_vec};
+use crate::rollout::{ChunkPolicy, ChunkScorer};
+
+/// Names of the normalisers stored with every checkpoint.
+pub const STATE: &str = "state";
+pub const ACTION: &str = "action";
+
+/// The state and action normalisers of a dataset (min-max to [−1, 1]).
+pub fn fit_normalizers(data: &ChunkDataset) -> BTreeMap<String, MinMaxNormalizer> {
+    BTreeMap::from([
+        (STATE.to_string(), MinMaxNormalizer::fit(&data.states, data.state_dim)),
+        (ACTION.to_string(), MinMaxNormalizer::fit(&data.actions, data.action_dim)),
+    ])
+}
+
+fn obs_windows(data: &ChunkDataset, refs: &[StepRef], obs_horizon: usize, state: &MinMaxNormalizer) -> Vec<f32> {
+    let mut obs = Vec::with_capacity(refs.len() * obs_horizon * data.state_dim);
+    for &r in refs {
+        data.push_obs_window(r, obs_horizon, &mut obs);
+    }
+    state.normalize(&obs)
+}
+
+/// A policy training batch: observations `[B, H_o, D_o]`, the predicted sequence
+/// `[B, H_p, D_a]` starting `H_o − 1` steps back (Chi et al.), normalised, with optional
+/// conditions. Padding is not masked: the DP convention trains on the repeated last action.
+pub fn policy_batch(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    opts: &PolicyOptions,
+    norms: &BTreeMap<String, MinMaxNormalizer>,
+    conditions: Option<Vec<Condition>>,
+    device: &Device,
+) -> PolicyBatch {
+    let (b, h_o, h_p) = (refs.len(), opts.encoder.obs_horizon, opts.horizon);
+    let obs = obs_windows(data, refs, h_o, &norms[STATE]);
+    let (mut actions, mut mask) = (Vec::with_capacity(b * h_p * data.action_dim), Vec::new());
+    for &r in refs {
+        data.push_action_chunk(r, h_p, opts.action_start(), &mut actions, &mut mask);
+    }
+    let actions = norms[ACTION].normalize(&actions);
+    PolicyBatch {
+        obs: ObsInput::lowdim(tensor_from_vec(obs, [b, h_o, data.state_dim], device)),
+        actions: tensor_from_vec(actions, [b, h_p, data.action_dim], device),
+        conditions,
+        action_mask: None,
+    }
+}
+
+/// A critic training batch (SPEC "The predictive action-chunk critic"): `o_t`, the executed
+/// chunk `A_t` `[B, slots, D_a]`, `R_t`, `K_t`, `d_t`, `o_{t+K_t}` and, for the variants with
+/// dynamics, `o_{t+h}` with `h ~ U{1..K_t}` (`h = 1` for predictive-one-step).
+pub fn critic_batch(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    opts: &CriticOptions,
+    norms: &BTreeMap<String, MinMaxNormalizer>,
+    timeout_is_terminal: bool,
+    rng: &mut Rng,
+    device: &Device,
+) -> CriticBatch {
+    let (b, h_o, slots) = (refs.len(), opts.encoder.obs_horizon, opts.action_slots());
+    let mut next = Vec::with_capacity(b);
+    let mut dyn_refs = Vec::with_capacity(b);
+    let (mut reward, mut k, mut done, mut h) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut actions, mut mask) = (Vec::new(), Vec::new());
+    for &r in refs {
+        let target = data.chunk_target(r, opts.td_horizon(), opts.gamma as f32, timeout_is_terminal);
+        reward.push(target.reward);
+        k.push(target.steps);
+        done.push(if target.done { 1.0 } else { 0.0 });
+        next.push(StepRef { episode: r.episode, t: target.next_t as u32 });
+        let step = opts.sample_h(target.steps, rng);
+        h.push(step);
+        dyn_refs.push(data.step_after(r, step));
+        data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
+    }
+    let state = &norms[STATE];
+    let lowdim = |refs: &[StepRef]| {
+        ObsInput::lowdim(tensor_from_vec(obs_windows(data, refs, h_o, state), [b, h_o, data.state_dim], device))
+    };
+    let actions = norms[ACTION].normalize(&actions);
+    CriticBatch {
+        obs: lowdim(refs),
+        actions: tensor_from_vec(actions, [b, slots, data.action_dim], device),
+        reward,
+        k,
+        done,
+        next_obs: lowdim(&next),
+        dyn_obs: opts.variant.has_dynamics().then(|| lowdim(&dyn_refs)),
+        h,
+    }
+}
+
+/// `min_j Q_j(z_t, A_t)` and `V(z_t)` for every step in `refs`, in batches on an inference
+/// device: the label stage's values.
+pub fn critic_values(
+    critic: &Critic,
+    opts: &CriticOptions,
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    norms: &BTreeMap<String, MinMaxNormalizer>,
+    device: &Device,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut q, mut v) = (Vec::with_capacity(refs.len()), Vec::with_capacity(refs.len()));
+    let (h_o, slots) = (opts.encoder.obs_horizon, opts.action_slots());
+    for chunk in refs.chunks(512) {
+        let b = chunk.len();
+        let obs = ObsInput::lowdim(tensor_from_vec(
+            obs_windows(data, chunk, h_o, &norms[STATE]),
+            [b, h_o, data.state_dim],
+            device,
+        ));
+        let (mut actions, mut mask) = (Vec::new(), Vec::new());
+        for &r in chunk {
+            data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
+        }
+        let actions = tensor_from_vec(norms[ACTION].normalize(&actions), [b, slots, data.action_dim], device);
+        q.extend(tensor_to_vec(critic.score(&obs, actions, slots)));
+        v.extend(tensor_to_vec(critic.state_value(&obs)));
+    }
+    (q, v)
+}
+
+/// Post-training's optimiser step with the paper's two learning rates: `encoder_lr` for the
+/// observation encoder, `lr` for the U-Net and the condition adapter (SPEC "The Q-conditioned
+/// actor"). The encoder's gradients are split off and applied by their own AdamW.
+pub struct TwoRateStep {
+    encoder_optim: burn::optim::ModuleOptimizer,
+}
+
+impl TwoRateStep {
+    pub fn new(weight_decay: f32) -> Self {
+        TwoRateStep { encoder_optim: adamw(weight_decay) }
+    }
+
+    pub fn step(&mut self, trainer: &mut PolicyTrainer, batch: &PolicyBatch, lr: f64, encoder_lr: f64, rng: &mut Rng) -> f32 {
+        let loss = trainer.model.loss(batch, &trainer.schedule, rng);
+        let value = tensor_to_vec(loss.clone().detach())[0];
+        let mut grads = loss.backward();
+        let encoder_grads = GradientsParams::from_module(&mut grads, &trainer.model.encoder);
+        let rest = GradientsParams::from_grads(grads, &trainer.model);
+        let model = trainer.optim.step(lr, trainer.model.clone(), rest);
+        trainer.model = self.encoder_optim.step(encoder_lr, model, encoder_grads);
+        trainer.ema.update(&trainer.model);
+        trainer.steps += 1;
+        value
+    }
+}
+
+/// Cosine decay from `base` to zero over `total` steps (SPEC: "cosine decay to zero").
+pub fn cosine_lr(base: f64, step: u64, total: u64) -> f64 {
+    let progress = (step as f64 / total.max(1) as f64).min(1.0);
+    base * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+}
+
+/// The trained Diffusion Policy (its EMA weights) behind the rollout engine.
+pub struct DiffusionChunkPolicy {
+    pub model: DiffusionPolicy,
+    pub opts: PolicyOptions,
+    pub norms: BTreeMap<String, MinMaxNormalizer>,
+    pub schedule: NoiseSchedule,
+    pub ddim_steps: usize,
+    /// `Some(Good)` for a conditioned policy at inference (SPEC: `c = 1`).
+    pub condition: Option<Condition>,
+    pub device: Device,
+}
+
+impl DiffusionChunkPolicy {
+    pub fn new(trainer: PolicyTrainer, norms: BTreeMap<String, MinMaxNormalizer>, ddim_steps: usize, device: &Device) -> Self {
+        let condition = trainer.opts.adapter_embed_dim.map(|_| Condition::Good);
+        DiffusionChunkPolicy {
+            model: trainer.ema.model.valid(),
+            schedule: NoiseSchedule::squaredcos_cap_v2(trainer.opts.train_steps),
+            opts: trainer.opts,
+            norms,
+            ddim_steps: ddim_steps.min(trainer.schedule.train_steps()),
+            condition,
+            device: device.clone(),
+        }
+    }
+}
+
+impl ChunkPolicy for DiffusionChunkPolicy {
+    fn prediction_horizon(&self) -> usize {
+        self.opts.horizon
+    }
+
+    fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
+        // [B, H_o, D_o]
+        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device));
+        // [B·N, H_p, D_a]
+        let noise = tensor_from_vec(noise.to_vec(), [batch * candidates, self.opts.horizon, self.opts.action_dim], &self.device);
+        let chunks = self.model.sample_from_noise(&obs, noise, self.ddim_steps, &self.schedule, self.condition);
+        self.norms[ACTION].unnormalize(&tensor_to_vec(chunks))
+    }
+}
+
+/// The critic's `min_j Q_j` behind the rollout engine.
+pub struct CriticChunkScorer {
+    pub critic: Critic,
+    pub opts: CriticOptions,
+    pub norms: BTreeMap<String, MinMaxNormalizer>,
+    pub device: Device,
+}
+
+impl ChunkScorer for CriticChunkScorer {
+    fn score(&self, obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
+        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
+        let d_a = self.opts.action_dim;
+        let h_a = chunks.len() / (batch * candidates * d_a);
+        // [B, H_o, D_o] → [B·N, H_o, D_o], row b·N + i.
+        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device))
+            .repeat_interleave(candidates);
+        // [B·N, H_a, D_a]
+        let actions = tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
+        tensor_to_vec(self.critic.score(&obs, actions, self.opts.action_slots()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_starts_at_base_and_ends_at_zero() {
+        assert_eq!(cosine_lr(1e-4, 0, 100), 1e-4);
+        assert!((cosine_lr(1e-4, 50, 100) - 5e-5).abs() < 1e-12);
+        assert!(cosine_lr(1e-4, 100, 100).abs() < 1e-18);
+        assert!(cosine_lr(1e-4, 200, 100).abs() < 1e-18);
+    }
+}

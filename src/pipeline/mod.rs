@@ -1,0 +1,749 @@
+//! The pipeline's stages (SPEC.md "Pipeline stages") as the runner's cacheable units: the
+//! [`PaclExecutor`] implements [`StageExecutor`] with the scripted demonstrator, Diffusion
+//! Policy pretraining, deployment rollouts, critic training, labelling, post-training and
+//! closed-loop evaluation. Each stage reads only its declared inputs and writes into the
+//! temporary directory the runner renames into place.
+//!
+//! Stage outputs:
+//! - `demos/`, `deploy/`: `episodes/*.mcap` and `summary.json`;
+//! - `pretrain/`, `posttrain/`: `policy/` (checkpoint) and `metrics.jsonl`;
+//! - `critic/`: `critic/` (checkpoint) and `metrics.jsonl` (`L_Q`, `L_V`, `L_dyn` per epoch);
+//! - `label/`: `labels.json` (per chunk `q`, `V`, condition; the thresholds);
+//! - `evaluate/`: `metrics.json` (success rate with its Wilson interval), `episodes.json`,
+//!   `decision.json` (the first candidate ranking, for the figure).
+
+pub mod learn;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Conditioning, Count, CriticVariant, Experiment, Method};
+use crate::dataset::{ChunkDataset, DataPart, StepRef};
+use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
+use crate::episode_file;
+use crate::model::adapter::Condition;
+use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
+use crate::model::critic::{self as critic_model, CriticOptions, CriticTrainer};
+use crate::model::encoder::EncoderOptions;
+use crate::model::labels::{self, ChunkScore, ChunkSource};
+use crate::model::policy::{PolicyOptions, PolicyTrainer, TrainOptions};
+use crate::model::rng::Rng;
+use crate::model::Device;
+use crate::rollout::{self, RolloutSpec};
+use crate::runner::{StageContext, StageError, StageExecutor, StageKind};
+use crate::sim;
+use crate::stats::{Z_95, wilson_interval};
+
+use learn::{CriticChunkScorer, DiffusionChunkPolicy, TwoRateStep, cosine_lr, fit_normalizers};
+
+/// Hidden and feature widths of the low-dim observation encoder (an MLP, as in the benchmark
+/// network; the paper's image encoders are not used by low-dim runs).
+const ENCODER_HIDDEN: usize = 256;
+const ENCODER_FEATURE: usize = 64;
+/// Width of the condition adapter's embedding.
+const ADAPTER_EMBED: usize = 32;
+
+/// Seed domains: every collection draws its episode seeds from its own domain, so demonstration,
+/// deployment and evaluation initial states never coincide (checked at evaluation).
+const DEPLOY_DOMAIN: u64 = 0xD3_9107;
+const EVAL_DOMAIN: u64 = 0xE7A1_0000;
+
+/// The stages of PACL and its baselines.
+pub struct PaclExecutor {
+    /// Worker threads for rollouts (environments run at once).
+    pub jobs: usize,
+    pub device: Device,
+    /// Show progress bars (off in tests and when stderr is not a terminal).
+    pub progress: bool,
+}
+
+impl PaclExecutor {
+    pub fn new(jobs: usize) -> Self {
+        let jobs = if jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { jobs };
+        PaclExecutor { jobs, device: Device::flex(), progress: std::io::IsTerminal::is_terminal(&std::io::stderr()) }
+    }
+}
+
+impl StageExecutor for PaclExecutor {
+    fn run(&self, stage: StageKind, ctx: &StageContext) -> Result<(), StageError> {
+        let started = Instant::now();
+        let result = match stage {
+            StageKind::Demos => self.demos(ctx),
+            StageKind::Pretrain => self.pretrain(ctx),
+            StageKind::Deploy => self.deploy(ctx),
+            StageKind::Critic => self.critic(ctx),
+            StageKind::Label => self.label(ctx),
+            StageKind::Posttrain => self.posttrain(ctx),
+            StageKind::Evaluate => self.evaluate(ctx),
+        };
+        tracing::info!(stage = stage.name(), seconds = started.elapsed().as_secs_f64(), "stage finished");
+        result
+    }
+}
+
+fn fail(message: impl std::fmt::Display) -> StageError {
+    StageError::Failed(message.to_string())
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), StageError> {
+    let text = serde_json::to_string_pretty(value).map_err(fail)?;
+    std::fs::write(path, text + "\n")?;
+    Ok(())
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, StageError> {
+    let text = std::fs::read_to_string(path).map_err(|e| fail(format!("{}: {e}", path.display())))?;
+    serde_json::from_str(&text).map_err(|e| fail(format!("{}: {e}", path.display())))
+}
+
+fn input<'a>(ctx: &'a StageContext, kind: StageKind) -> Result<&'a Path, StageError> {
+    ctx.input(kind).ok_or_else(|| fail(format!("{} needs the output of {kind}", ctx.stage.kind)))
+}
+
+/// Summary of a collection of episodes (`summary.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CollectionSummary {
+    pub episodes: usize,
+    pub successes: usize,
+    pub mean_length: f64,
+}
+
+fn summarise(episodes: &[Episode]) -> CollectionSummary {
+    CollectionSummary {
+        episodes: episodes.len(),
+        successes: episodes.iter().filter(|e| e.outcome == Outcome::Success).count(),
+        mean_length: episodes.iter().map(|e| e.len() as f64).sum::<f64>() / episodes.len().max(1) as f64,
+    }
+}
+
+fn write_episodes(dir: &Path, episodes: &[Episode]) -> Result<(), StageError> {
+    let files = dir.join("episodes");
+    std::fs::create_dir_all(&files)?;
+    for episode in episodes {
+        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode).map_err(fail)?;
+    }
+    write_json(&dir.join("summary.json"), &summarise(episodes))
+}
+
+fn read_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
+    let mut episodes = episode_file::read_dir(&dir.join("episodes")).map_err(fail)?;
+    episodes.sort_by_key(|e| e.meta.episode_id);
+    Ok(episodes)
+}
+
+fn progress_bar(show: bool, len: u64, what: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// An environment whose horizon is the experiment's `max_steps`.
+struct Limited {
+    inner: sim::SimEnv,
+    horizon: usize,
+}
+
+impl Environment for Limited {
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+    fn horizon(&self) -> usize {
+        self.horizon.min(self.inner.horizon())
+    }
+    fn control_hz(&self) -> f64 {
+        self.inner.control_hz()
+    }
+    fn reset(&mut self, seed: u64) -> Observation {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> StepResult {
+        self.inner.step(action)
+    }
+}
+
+fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>, StageError> {
+    if exp.backend != crate::config::Backend::Sim {
+        return Err(fail("the robot backend has no environment in this version: run with backend = \"sim\""));
+    }
+    let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+    Ok((0..n)
+        .map(|_| Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize }) as Box<dyn Environment>)
+        .collect())
+}
+
+fn task_name(exp: &Experiment) -> &'static str {
+    use crate::config::Task;
+    match exp.task {
+        Task::Lift => "lift",
+        Task::Can => "can",
+        Task::Square => "square",
+        Task::Transport => "transport",
+        Task::ToolHang => "tool_hang",
+    }
+}
+
+fn profile(exp: &Experiment) -> sim::Profile {
+    use crate::config::DemoProfile;
+    match exp.data.profile {
+        DemoProfile::Better => sim::Profile::parse("better"),
+        DemoProfile::Okay => sim::Profile::parse("okay"),
+        DemoProfile::Worse => sim::Profile::parse("worse"),
+    }
+    .expect("every profile of the schema exists in the simulator")
+}
+
+fn policy_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> PolicyOptions {
+    let p = &exp.policy;
+    PolicyOptions {
+        encoder: EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE),
+        action_dim,
+        horizon: p.prediction_horizon.get() as usize,
+        action_steps: p.action_horizon.get() as usize,
+        down_dims: p.down_dims.iter().map(|d| d.get() as usize).collect(),
+        kernel_size: p.kernel_size.get() as usize,
+        n_groups: p.n_groups.get() as usize,
+        step_embed_dim: p.diffusion_step_embed_dim.get() as usize,
+        train_steps: p.diffusion_steps.get() as usize,
+        adapter_embed_dim: None,
+    }
+}
+
+fn critic_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> CriticOptions {
+    let c = &exp.critic;
+    let variant = match c.variant {
+        CriticVariant::OneStep => critic_model::CriticVariant::OneStep,
+        CriticVariant::PredictiveOneStep => critic_model::CriticVariant::PredictiveOneStep,
+        CriticVariant::Chunk => critic_model::CriticVariant::Chunk,
+        CriticVariant::Pacl => critic_model::CriticVariant::Pacl,
+    };
+    let encoder = EncoderOptions::lowdim(exp.policy.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    let mut opts = CriticOptions::new(variant, encoder, action_dim, exp.policy.action_horizon.get() as usize);
+    opts.gamma = c.gamma;
+    opts.expectile = c.expectile;
+    opts.lambda_v = c.lambda_v;
+    opts.lambda_dyn = c.lambda_dyn;
+    opts.target_ema = c.target_ema;
+    opts.lr = c.learning_rate;
+    opts
+}
+
+/// Takes the post-training / critic composition `D_h, D_s, D_f` from the collected episodes:
+/// the first `use_*` episodes of each part, in collection order.
+fn compose(exp: &Experiment, human: Vec<Episode>, rollouts: Vec<Episode>) -> Vec<Episode> {
+    let take = |count: Count, eps: Vec<Episode>| {
+        let n = count.resolve(eps.len() as u32) as usize;
+        eps.into_iter().take(n)
+    };
+    let (success, failure): (Vec<Episode>, Vec<Episode>) =
+        rollouts.into_iter().partition(|e| e.outcome == Outcome::Success);
+    take(exp.data.use_human, human)
+        .chain(take(exp.data.use_success, success))
+        .chain(take(exp.data.use_failure, failure))
+        .collect()
+}
+
+fn shuffled(refs: &[StepRef], rng: &mut Rng) -> Vec<StepRef> {
+    let mut out = refs.to_vec();
+    for i in (1..out.len()).rev() {
+        out.swap(i, rng.below(i + 1));
+    }
+    out
+}
+
+#[derive(Debug, Serialize)]
+struct EpochMetrics {
+    epoch: u32,
+    steps: u64,
+    loss: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    l_q: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    l_v: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    l_dyn: Option<f64>,
+    seconds: f64,
+}
+
+fn append_metrics(path: &Path, metrics: &EpochMetrics) -> Result<(), StageError> {
+    use std::io::Write;
+    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    writeln!(file, "{}", serde_json::to_string(metrics).map_err(fail)?)?;
+    Ok(())
+}
+
+/// What the label stage writes per episode: the chunk values and conditions, by step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpisodeLabels {
+    pub source: Source,
+    pub outcome: Outcome,
+    pub seed: u64,
+    pub episode_id: u64,
+    /// Per step: `q_t = min_j Q_j` (absent for labels that use no critic).
+    pub q: Vec<f32>,
+    pub v: Vec<f32>,
+    /// Per step: 0 bad, 1 good, 2 null.
+    pub condition: Vec<u8>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Labels {
+    pub strategy: String,
+    pub lower: Option<f32>,
+    pub upper: Option<f32>,
+    pub counts: BTreeMap<String, usize>,
+    pub episodes: Vec<EpisodeLabels>,
+}
+
+fn condition_code(c: Condition) -> u8 {
+    match c {
+        Condition::Bad => 0,
+        Condition::Good => 1,
+        Condition::Null => 2,
+    }
+}
+
+fn condition_from_code(c: u8) -> Condition {
+    match c {
+        0 => Condition::Bad,
+        1 => Condition::Good,
+        _ => Condition::Null,
+    }
+}
+
+/// What `evaluate` writes (`metrics.json`), read by `pacl report`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    pub episodes: u64,
+    pub successes: u64,
+    pub success_rate: f64,
+    pub ci_low: f64,
+    pub ci_high: f64,
+    pub mean_length: f64,
+    pub candidates: u32,
+    pub seconds: f64,
+}
+
+impl PaclExecutor {
+    fn demos(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let wanted = exp.data.human.get() as usize;
+        let episodes = if let Some(source) = &exp.data.source {
+            let mut eps = episode_file::read_dir(Path::new(source)).map_err(fail)?;
+            eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
+            if eps.len() < wanted {
+                return Err(fail(format!("{source} holds {} successful demonstrations, data.human asks for {wanted}", eps.len())));
+            }
+            eps.truncate(wanted);
+            eps
+        } else {
+            // D_h holds successful demonstrations only (as robomimic's human datasets do):
+            // collect until `wanted` succeeded, in index order, so the set is deterministic.
+            let bar = progress_bar(self.progress, wanted as u64, "demos");
+            let mut kept = Vec::new();
+            let mut next = 0u64;
+            let mut attempts = 0usize;
+            while kept.len() < wanted {
+                let batch = (wanted - kept.len()).max(self.jobs);
+                let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+                let profile = profile(exp);
+                let eps: Vec<Episode> = {
+                    use rayon::prelude::*;
+                    let pool = rayon::ThreadPoolBuilder::new().num_threads(self.jobs).build().map_err(fail)?;
+                    pool.install(|| {
+                        (next..next + batch as u64)
+                            .into_par_iter()
+                            .map_init(
+                                || sim::SimEnv::new(&compiled),
+                                |env, i| sim::run_demo(env, task_name(exp), profile, sim::episode_seed(exp.data.seed, i), i),
+                            )
+                            .collect()
+                    })
+                };
+                next += batch as u64;
+                attempts += eps.len();
+                for e in eps {
+                    if e.outcome == Outcome::Success && kept.len() < wanted {
+                        kept.push(e);
+                        bar.inc(1);
+                    }
+                }
+                if attempts > 4 * wanted + 16 {
+                    return Err(fail(format!(
+                        "the {:?} demonstrator succeeded only {} times in {attempts} episodes",
+                        exp.data.profile,
+                        kept.len()
+                    )));
+                }
+            }
+            bar.finish_and_clear();
+            tracing::info!(kept = kept.len(), attempts, "demonstrations collected");
+            kept
+        };
+        write_episodes(ctx.output_dir, &episodes)
+    }
+
+    fn pretrain(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let demos = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys).map_err(fail)?;
+        let norms = fit_normalizers(&data);
+        let opts = policy_options(exp, data.state_dim, data.action_dim);
+        let train = TrainOptions { lr: exp.pretrain.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, ..Default::default() };
+        self.device.seed(exp.seed);
+        let mut trainer = PolicyTrainer::new(opts, train, &self.device);
+        let refs = data.step_refs(|_| true);
+        let epochs = exp.pretrain.epochs.get();
+        let batch = exp.pretrain.batch_size.get() as usize;
+        let total = epochs as u64 * refs.len().div_ceil(batch) as u64;
+        let mut rng = Rng::new(exp.seed ^ 0x5052_4554);
+        let bar = progress_bar(self.progress, epochs as u64, "pretrain");
+        let ad = self.device.clone().autodiff();
+        let metrics = ctx.output_dir.join("metrics.jsonl");
+        for epoch in 0..epochs {
+            let started = Instant::now();
+            let (mut sum, mut n) = (0.0, 0);
+            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
+                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, None, &ad);
+                let lr = cosine_lr(trainer.train.lr, trainer.steps, total);
+                sum += trainer.step(&b, Some(lr), &mut rng) as f64;
+                n += 1;
+            }
+            let loss = sum / n.max(1) as f64;
+            bar.set_message(format!("loss {loss:.4}"));
+            bar.inc(1);
+            append_metrics(&metrics, &EpochMetrics { epoch, steps: trainer.steps, loss, l_q: None, l_v: None, l_dyn: None, seconds: started.elapsed().as_secs_f64() })?;
+        }
+        bar.finish_and_clear();
+        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
+    }
+
+    fn load_chunk_policy(&self, dir: &Path, ddim_steps: usize) -> Result<DiffusionChunkPolicy, StageError> {
+        let loaded = load_policy(&dir.join("policy"), &self.device, None).map_err(fail)?;
+        Ok(DiffusionChunkPolicy::new(loaded.trainer, loaded.normalizers, ddim_steps, &self.device))
+    }
+
+    fn rollouts(
+        &self,
+        exp: &Experiment,
+        seeds: &[u64],
+        policy: &DiffusionChunkPolicy,
+        scorer: Option<&CriticChunkScorer>,
+        candidates: usize,
+        source: Source,
+        producer: String,
+        what: &str,
+    ) -> Result<(Vec<Episode>, Option<rollout::Decision>), StageError> {
+        let envs = environments(exp, self.jobs.min(seeds.len()).max(1))?;
+        let spec = RolloutSpec {
+            obs_keys: exp.policy.obs_keys.clone(),
+            obs_horizon: exp.policy.obs_horizon.get() as usize,
+            action_horizon: exp.policy.action_horizon.get() as usize,
+            action_offset: policy.opts.action_start(),
+            candidates,
+            task: task_name(exp).to_string(),
+            source,
+            producer,
+        };
+        let bar = progress_bar(self.progress, seeds.len() as u64, what);
+        let successes = std::sync::atomic::AtomicUsize::new(0);
+        let on_episode = |e: &Episode| {
+            let s = successes.fetch_add((e.outcome == Outcome::Success) as usize, std::sync::atomic::Ordering::Relaxed)
+                + (e.outcome == Outcome::Success) as usize;
+            bar.inc(1);
+            bar.set_message(format!("{s} successes"));
+        };
+        let scorer = scorer.map(|s| s as &dyn rollout::ChunkScorer);
+        let result = rollout::run_episodes(envs, seeds, policy, scorer, &spec, &on_episode);
+        bar.finish_and_clear();
+        Ok(result)
+    }
+
+    fn deploy(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let pretrain = input(ctx, StageKind::Pretrain)?;
+        let policy = self.load_chunk_policy(pretrain, exp.inference.ddim_steps.get() as usize)?;
+        let n = exp.data.rollouts.get() as u64;
+        let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.seed ^ DEPLOY_DOMAIN, i)).collect();
+        let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
+        let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy")?;
+        let summary = summarise(&episodes);
+        tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
+        write_episodes(ctx.output_dir, &episodes)
+    }
+
+    fn critic(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let episodes = compose(exp, human, rollouts);
+        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).map_err(fail)?;
+        let norms = fit_normalizers(&data);
+        let opts = critic_options(exp, data.state_dim, data.action_dim);
+        self.device.seed(exp.seed ^ 0xC217);
+        let mut trainer = CriticTrainer::new(opts, &self.device);
+        let refs = data.step_refs(|_| true);
+        let epochs = exp.critic.epochs.get();
+        let batch = exp.critic.batch_size.get() as usize;
+        let mut rng = Rng::new(exp.seed ^ 0xC217_1C);
+        let ad = self.device.clone().autodiff();
+        let bar = progress_bar(self.progress, epochs as u64, "critic");
+        let metrics = ctx.output_dir.join("metrics.jsonl");
+        for epoch in 0..epochs {
+            let started = Instant::now();
+            let mut sums = [0.0f64; 4];
+            let mut n = 0;
+            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
+                let b = learn::critic_batch(&data, chunk, &trainer.opts, &norms, exp.critic.timeout_is_terminal, &mut rng, &ad);
+                let losses = trainer.step(&b, None, &mut rng);
+                for (s, v) in sums.iter_mut().zip([losses.total, losses.q, losses.v, losses.dynamics]) {
+                    *s += v as f64;
+                }
+                n += 1;
+            }
+            let mean = |i: usize| sums[i] / n.max(1) as f64;
+            bar.set_message(format!("L_Q {:.4} L_V {:.4} L_dyn {:.4}", mean(1), mean(2), mean(3)));
+            bar.inc(1);
+            append_metrics(&metrics, &EpochMetrics {
+                epoch,
+                steps: trainer.steps,
+                loss: mean(0),
+                l_q: Some(mean(1)),
+                l_v: Some(mean(2)),
+                l_dyn: Some(mean(3)),
+                seconds: started.elapsed().as_secs_f64(),
+            })?;
+        }
+        bar.finish_and_clear();
+        save_critic(&ctx.output_dir.join("critic"), &trainer, &norms).map_err(fail)
+    }
+
+    fn load_scorer(&self, dir: &Path) -> Result<CriticChunkScorer, StageError> {
+        use burn::module::AutodiffModule;
+        let loaded = load_critic(&dir.join("critic"), &self.device, None).map_err(fail)?;
+        Ok(CriticChunkScorer {
+            critic: loaded.trainer.model.valid(),
+            opts: loaded.trainer.opts,
+            norms: loaded.normalizers,
+            device: self.device.clone(),
+        })
+    }
+
+    fn label(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let episodes = compose(exp, human, rollouts);
+        let strategy = match exp.actor.conditioning {
+            Conditioning::None => return Err(fail("label runs only for a conditioning other than none")),
+            Conditioning::Source => labels::Conditioning::Source,
+            Conditioning::Outcome => labels::Conditioning::Outcome,
+            Conditioning::QMinusV => labels::Conditioning::QMinusV,
+            Conditioning::Q => labels::Conditioning::Q,
+        };
+        let keys = &exp.policy.obs_keys;
+        let data = ChunkDataset::from_episodes(&episodes, keys).map_err(fail)?;
+        let refs = data.step_refs(|_| true);
+        let (q, v) = match ctx.input(StageKind::Critic) {
+            Some(dir) => {
+                let scorer = self.load_scorer(dir)?;
+                learn::critic_values(&scorer.critic, &scorer.opts, &data, &refs, &scorer.norms, &self.device)
+            }
+            None => (vec![0.0; refs.len()], vec![0.0; refs.len()]),
+        };
+        let scores: Vec<ChunkScore> = refs
+            .iter()
+            .zip(q.iter().zip(&v))
+            .map(|(r, (&q, &v))| ChunkScore {
+                source: match data.episodes[r.episode as usize].part() {
+                    DataPart::Human => ChunkSource::Human,
+                    DataPart::Success => ChunkSource::DeploySuccess,
+                    DataPart::Failure => ChunkSource::DeployFailure,
+                },
+                q,
+                v,
+            })
+            .collect();
+        let [lo, hi] = exp.actor.percentiles;
+        let (conditions, thresholds) =
+            labels::quality_conditions(strategy, &scores, (lo, hi)).ok_or_else(|| fail("no labels for this strategy"))?;
+        let mut counts = BTreeMap::new();
+        for c in &conditions {
+            *counts.entry(format!("{c:?}").to_lowercase()).or_insert(0) += 1;
+        }
+        let mut out = Labels {
+            strategy: format!("{:?}", exp.actor.conditioning).to_lowercase(),
+            lower: thresholds.map(|t| t.lower),
+            upper: thresholds.map(|t| t.upper),
+            counts,
+            episodes: Vec::new(),
+        };
+        let uses_critic = ctx.input(StageKind::Critic).is_some();
+        for (e, span) in data.episodes.iter().enumerate() {
+            let rows: Vec<usize> = (0..refs.len()).filter(|&i| refs[i].episode as usize == e).collect();
+            out.episodes.push(EpisodeLabels {
+                source: span.source,
+                outcome: span.outcome,
+                seed: span.seed,
+                episode_id: span.episode_id,
+                q: if uses_critic { rows.iter().map(|&i| q[i]).collect() } else { Vec::new() },
+                v: if uses_critic { rows.iter().map(|&i| v[i]).collect() } else { Vec::new() },
+                condition: rows.iter().map(|&i| condition_code(conditions[i])).collect(),
+            });
+        }
+        tracing::info!(counts = ?out.counts, lower = ?out.lower, upper = ?out.upper, "labels");
+        write_json(&ctx.output_dir.join("labels.json"), &out)
+    }
+
+    fn posttrain(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = match ctx.input(StageKind::Deploy) {
+            Some(dir) => read_episodes(dir)?,
+            None => Vec::new(),
+        };
+        let labels: Option<Labels> = match ctx.input(StageKind::Label) {
+            Some(dir) => Some(read_json(&dir.join("labels.json"))?),
+            None => None,
+        };
+        let episodes = match exp.actor.method {
+            Method::Dp => return Err(fail("dp is not post-trained")),
+            Method::DpPosttrain => compose(exp, human, Vec::new()),
+            Method::Sub | Method::Pacl => compose(exp, human, rollouts),
+            Method::SelfImitation => {
+                compose(exp, human, rollouts.into_iter().filter(|e| e.outcome == Outcome::Success).collect())
+            }
+            other @ (Method::Ssdf | Method::Dql | Method::Idql | Method::Rise) => {
+                return Err(fail(format!(
+                    "actor.method = {:?} needs its own learning machinery, which this version does not have yet",
+                    other
+                )));
+            }
+        };
+        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).map_err(fail)?;
+        let refs = data.step_refs(|_| true);
+        // Conditions per step, in dataset order, looked up by episode identity.
+        let conditions: Option<Vec<Condition>> = labels.as_ref().map(|labels| {
+            let by_episode: BTreeMap<(bool, u64, u64), &EpisodeLabels> = labels
+                .episodes
+                .iter()
+                .map(|l| ((l.source == Source::Human, l.seed, l.episode_id), l))
+                .collect();
+            refs.iter()
+                .map(|r| {
+                    let span = &data.episodes[r.episode as usize];
+                    by_episode
+                        .get(&(span.source == Source::Human, span.seed, span.episode_id))
+                        .and_then(|l| l.condition.get(r.t as usize))
+                        .map_or(Condition::Null, |&c| condition_from_code(c))
+                })
+                .collect()
+        });
+        let pretrain = input(ctx, StageKind::Pretrain)?;
+        let loaded = load_policy(&pretrain.join("policy"), &self.device, None).map_err(fail)?;
+        let norms = loaded.normalizers;
+        let mut opts = loaded.trainer.opts.clone();
+        let model = loaded.trainer.ema.model;
+        let model = if conditions.is_some() {
+            opts.adapter_embed_dim = Some(ADAPTER_EMBED);
+            model.with_adapter(ADAPTER_EMBED, opts.encoder.feature_dim(), &self.device)
+        } else {
+            model
+        };
+        let train = TrainOptions { lr: exp.actor.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, ..Default::default() };
+        self.device.seed(exp.seed ^ 0x9057);
+        let mut trainer = PolicyTrainer::from_model(opts, train, model);
+        let mut two_rate = TwoRateStep::new(exp.pretrain.weight_decay as f32);
+        let epochs = exp.actor.epochs.get();
+        let batch = exp.actor.batch_size.get() as usize;
+        let total = epochs as u64 * refs.len().div_ceil(batch) as u64;
+        let index: BTreeMap<StepRef, usize> = refs.iter().enumerate().map(|(i, r)| (*r, i)).collect();
+        let mut rng = Rng::new(exp.seed ^ 0x9057_7241);
+        let ad = self.device.clone().autodiff();
+        let bar = progress_bar(self.progress, epochs as u64, "posttrain");
+        let metrics = ctx.output_dir.join("metrics.jsonl");
+        for epoch in 0..epochs {
+            let started = Instant::now();
+            let (mut sum, mut n) = (0.0, 0);
+            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
+                let c = conditions.as_ref().map(|all| chunk.iter().map(|r| all[index[r]]).collect());
+                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, c, &ad);
+                let step = trainer.steps;
+                let lr = cosine_lr(exp.actor.learning_rate, step, total);
+                let encoder_lr = cosine_lr(exp.actor.encoder_learning_rate, step, total);
+                sum += two_rate.step(&mut trainer, &b, lr, encoder_lr, &mut rng) as f64;
+                n += 1;
+            }
+            let loss = sum / n.max(1) as f64;
+            bar.set_message(format!("loss {loss:.4}"));
+            bar.inc(1);
+            append_metrics(&metrics, &EpochMetrics { epoch, steps: trainer.steps, loss, l_q: None, l_v: None, l_dyn: None, seconds: started.elapsed().as_secs_f64() })?;
+        }
+        bar.finish_and_clear();
+        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
+    }
+
+    fn evaluate(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let exp = ctx.experiment;
+        let started = Instant::now();
+        let policy_dir = ctx.input(StageKind::Posttrain).map_or_else(|| input(ctx, StageKind::Pretrain), Ok)?;
+        let policy = self.load_chunk_policy(policy_dir, exp.inference.ddim_steps.get() as usize)?;
+        let candidates = exp.inference.candidates.get() as usize;
+        let scorer = match ctx.input(StageKind::Critic) {
+            Some(dir) if candidates > 1 => Some(self.load_scorer(dir)?),
+            _ => None,
+        };
+        let n = exp.eval.episodes.get() as u64;
+        let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.eval.seed ^ EVAL_DOMAIN, i)).collect();
+        // Evaluation initial states must be new: no demonstration or rollout seed may recur.
+        let mut seen: BTreeSet<u64> = BTreeSet::new();
+        for kind in [StageKind::Demos, StageKind::Deploy] {
+            if let Some(dir) = ctx.input(kind) {
+                seen.extend(read_episodes(dir)?.iter().map(|e| e.meta.seed));
+            }
+        }
+        if let Some(seed) = seeds.iter().find(|s| seen.contains(s)) {
+            return Err(fail(format!("evaluation seed {seed} was already used to collect data")));
+        }
+        let producer = format!("{}:{}", if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" }, ctx.stage.key);
+        let (episodes, decision) =
+            self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
+        let summary = summarise(&episodes);
+        let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
+        let metrics = EvalMetrics {
+            episodes: ci.trials,
+            successes: ci.successes,
+            success_rate: ci.rate,
+            ci_low: ci.low,
+            ci_high: ci.high,
+            mean_length: summary.mean_length,
+            candidates: candidates as u32,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        tracing::info!(success_rate = ci.rate, ci_low = ci.low, ci_high = ci.high, "evaluation");
+        let outcomes: Vec<serde_json::Value> = episodes
+            .iter()
+            .map(|e| serde_json::json!({ "seed": e.meta.seed, "success": e.outcome == Outcome::Success, "length": e.len() }))
+            .collect();
+        write_json(&ctx.output_dir.join("episodes.json"), &outcomes)?;
+        if let (Some(d), Some(first)) = (decision, episodes.first()) {
+            let eef = first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec());
+            write_json(
+                &ctx.output_dir.join("decision.json"),
+                &serde_json::json!({ "step": d.step, "eef_pos": eef, "candidates": d.candidates, "scores": d.scores, "chosen": d.chosen, "action_dim": first.action_dim }),
+            )?;
+        }
+        write_json(&ctx.output_dir.join("metrics.json"), &metrics)
+    }
+}
