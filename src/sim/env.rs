@@ -62,7 +62,7 @@ pub fn scene_xml(task: &dyn Task) -> String {
     xml.push_str(&format!("<mujoco model=\"pacl_{}\">\n", task.name()));
     xml.push_str("<compiler angle=\"radian\" autolimits=\"true\"/>\n");
     xml.push_str(&format!(
-        "<option timestep=\"{TIMESTEP}\" integrator=\"implicitfast\" cone=\"elliptic\" impratio=\"10\"><flag multiccd=\"enable\"/></option>\n"
+        "<option timestep=\"{TIMESTEP}\" integrator=\"implicitfast\" cone=\"elliptic\" impratio=\"10\" tolerance=\"1e-6\" ls_tolerance=\"0.01\"/>\n"
     ));
     xml.push_str(
         "<visual><global offwidth=\"640\" offheight=\"480\"/><quality shadowsize=\"0\" offsamples=\"0\"/></visual>\n",
@@ -234,8 +234,8 @@ impl Environment for SimEnv {
             osc.set_action(&self.sim, &action[7 * k..7 * (k + 1)]);
         }
         self.run_substeps();
-        // Site poses after the last step are those of the state before it; refresh them.
-        self.sim.forward();
+        // Poses after the last step are those of the state before it; refresh them.
+        self.sim.update_poses();
         self.steps += 1;
         let success = self.is_success();
         StepResult { observation: self.observe(), success, done: success || self.steps >= self.horizon() }

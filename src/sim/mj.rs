@@ -140,6 +140,12 @@ impl Sim {
         self.data.forward();
     }
 
+    /// Recomputes poses, centres of mass and Jacobian inputs only (no collision or dynamics):
+    /// what observations and success checks read after a step.
+    pub fn update_poses(&mut self) {
+        self.data.forward_kinematics();
+    }
+
     /// One physics step.
     pub fn step(&mut self) {
         self.data.step();
