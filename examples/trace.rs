@@ -1,30 +1,54 @@
+//! Runs scripted operator episodes and prints each one's phase timeline: a tool for tuning the
+//! demonstrators and the physics.
+//!
+//! `cargo run --release --example trace -- TASK EPISODES [PROFILE] [--all] [--seed S]`
+//! prints failed episodes (all with `--all`) and the success count and mean length; the seeds are
+//! those of `pacl demos --seed S` (default 1).
+
 use pacl::episode::Environment;
-use pacl::sim::{self, demo::Operator, Profile};
+use pacl::sim::{self, Profile, demo::Operator};
+
 fn main() {
-    let args: Vec<String> = std::env::args().collect();
-    let task = &args[1];
-    let n: u64 = args[2].parse().unwrap();
-    let profile = Profile::parse(args.get(3).map(|s| s.as_str()).unwrap_or("okay")).unwrap();
-    let verbose = args.len() > 4;
-    let mut env = sim::make_env(task).unwrap();
-    let mut ok = 0; let mut lens = vec![];
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: trace TASK EPISODES [PROFILE] [--all] [--seed S]";
+    let task = args.first().expect(usage).clone();
+    let n: u64 = args.get(1).and_then(|s| s.parse().ok()).expect(usage);
+    let profile = args.get(2).and_then(|s| Profile::parse(s)).unwrap_or(Profile::Okay);
+    let all = args.iter().any(|a| a == "--all");
+    let base_seed: u64 = args
+        .iter()
+        .position(|a| a == "--seed")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let mut env = sim::make_env(&task).expect("known task");
+    let (mut successes, mut total_len) = (0, 0);
     for i in 0..n {
-        let seed = sim::episode_seed(1, i);
-        let mut op = Operator::new(task, profile, seed);
+        let seed = sim::episode_seed(base_seed, i);
+        let mut operator = Operator::new(&task, profile, seed);
         let mut obs = env.reset(seed);
-        let mut last = String::new(); let mut t = 0; let mut succ = false;
-        let mut log = String::new();
+        let (mut timeline, mut last, mut len, mut success) = (String::new(), String::new(), 0, false);
         for step in 0..env.horizon() {
-            let a = op.act(&obs);
-            let ph = op.phase_name();
-            if ph != last { log.push_str(&format!(" {step}:{ph}")); last = ph; }
-            let r = env.step(&a); obs = r.observation; t = step + 1;
-            if r.success { succ = true; }
-            if r.done { break; }
+            let action = operator.act(&obs);
+            let phase = operator.phase_name();
+            if phase != last {
+                timeline.push_str(&format!(" {step}:{phase}"));
+                last = phase;
+            }
+            let result = env.step(&action);
+            obs = result.observation;
+            len = step + 1;
+            success |= result.success;
+            if result.done {
+                break;
+            }
         }
-        if succ { ok += 1; }
-        lens.push(t);
-        if verbose || !succ { println!("ep {i} {} len {t}:{log} obj {:?} eef {:?}", if succ {"OK"} else {"FAIL"}, &obs.low_dim["object"][..3], obs.low_dim["robot0_eef_pos"]); }
+        successes += success as usize;
+        total_len += len;
+        if all || !success {
+            let object = &obs.low_dim["object"][..3];
+            println!("episode {i} {} in {len} steps:{timeline}; object at {object:?}", if success { "ok" } else { "FAILED" });
+        }
     }
-    println!("{task} {}: {ok}/{n} mean len {:.1}", profile.name(), lens.iter().sum::<usize>() as f64 / n as f64);
+    println!("{task} {profile}: {successes}/{n} successful, mean length {:.1}", total_len as f64 / n as f64);
 }
