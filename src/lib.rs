@@ -5,3 +5,6 @@
 //! executes each run's stages, sharing what runs have in common. See `docs/ARCHITECTURE.md`.
 
 pub mod episode;
+pub mod cli;
+pub mod config;
+pub mod runner;

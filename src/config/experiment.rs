@@ -1,0 +1,185 @@
+//! [`Experiment`]: one run's fully resolved configuration, what the runner and the stages read.
+//! Built from a validated [`ExperimentFile`] and one point of its sweep; every default is filled
+//! in and every implied choice (the conditioning of a method, the episode horizon) is made.
+
+use std::num::NonZeroU32;
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::raw::ExperimentFile;
+use super::sections::{
+    Backend, Conditioning, Critic, Data, Eval, Inference, Method, Policy, Pretrain, Robot, Task,
+};
+
+/// One run's resolved configuration (written to `runs/<name>/<run_id>/config.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    pub description: Option<String>,
+    pub task: Task,
+    pub backend: Backend,
+    /// This run's training seed (one of the file's `seeds`).
+    pub seed: u64,
+    /// Episode horizon `T_max` in control steps.
+    pub max_steps: u32,
+    pub data: Data,
+    pub policy: Policy,
+    pub pretrain: Pretrain,
+    pub critic: Critic,
+    pub actor: ResolvedActor,
+    pub inference: Inference,
+    pub eval: Eval,
+    pub robot: Option<Robot>,
+}
+
+/// `[actor]` with the conditioning decided.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ResolvedActor {
+    pub method: Method,
+    pub conditioning: Conditioning,
+    pub percentiles: [f64; 2],
+    pub epochs: NonZeroU32,
+    pub batch_size: NonZeroU32,
+    pub learning_rate: f64,
+    pub encoder_learning_rate: f64,
+}
+
+impl Experiment {
+    /// Resolves one run of `file` (whose sweep point is already applied) for `seed`.
+    pub fn resolve(file: &ExperimentFile, seed: u64) -> Experiment {
+        let actor = &file.actor;
+        Experiment {
+            name: file.name.clone(),
+            description: file.description.clone(),
+            task: file.task,
+            backend: file.backend,
+            seed,
+            max_steps: file.max_steps.map_or(file.task.default_max_steps(), NonZeroU32::get),
+            data: file.data.clone(),
+            policy: file.policy.clone(),
+            pretrain: file.pretrain.clone(),
+            critic: file.critic.clone(),
+            actor: ResolvedActor {
+                method: actor.method,
+                conditioning: actor.conditioning.unwrap_or(actor.method.default_conditioning()),
+                percentiles: actor.percentiles,
+                epochs: actor.epochs,
+                batch_size: actor.batch_size,
+                learning_rate: actor.learning_rate,
+                encoder_learning_rate: actor.encoder_learning_rate,
+            },
+            inference: file.inference.clone(),
+            eval: file.eval.clone(),
+            robot: file.robot.clone(),
+        }
+    }
+
+    /// The configuration as canonical JSON (sorted keys): what hashes are computed over.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("an experiment serialises to JSON")
+    }
+
+    /// The value at a dotted field path of [`Experiment::to_json`], `null` when absent.
+    pub fn field(&self, path: &str) -> serde_json::Value {
+        lookup(&self.to_json(), path)
+    }
+
+    /// Whether the critic is trained: for ranking candidates (`N > 1`), for Q-based labels, or
+    /// because the method is built on a critic.
+    pub fn uses_critic(&self) -> bool {
+        self.inference.candidates.get() > 1
+            || self.actor.conditioning.uses_critic()
+            || matches!(self.actor.method, Method::Dql | Method::Idql | Method::Rise)
+    }
+
+    /// Whether the policy is post-trained (every method but `dp`).
+    pub fn posttrains(&self) -> bool {
+        self.actor.method != Method::Dp
+    }
+
+    /// Whether post-training reads deployment rollouts.
+    pub fn posttrain_uses_rollouts(&self) -> bool {
+        self.posttrains() && self.actor.method != Method::DpPosttrain
+    }
+
+    /// Whether chunks are labelled with quality conditions.
+    pub fn labels(&self) -> bool {
+        self.posttrains() && self.actor.conditioning != Conditioning::None
+    }
+}
+
+/// The value at a dotted path of a JSON object, `null` when absent.
+pub fn lookup(value: &serde_json::Value, path: &str) -> serde_json::Value {
+    let mut v = value;
+    for key in path.split('.') {
+        match v.get(key) {
+            Some(next) => v = next,
+            None => return serde_json::Value::Null,
+        }
+    }
+    v.clone()
+}
+
+/// A stable hash of a JSON value: SHA-256 over `domain` and the value's canonical text (object
+/// keys sorted at every level, whatever serde_json's map order), as 16 hex digits.
+pub fn stable_hash(domain: &str, value: &serde_json::Value) -> String {
+    use sha2::{Digest, Sha256};
+    let mut text = String::new();
+    canonical_json(value, &mut text);
+    let mut hasher = Sha256::new();
+    hasher.update(domain.as_bytes());
+    hasher.update([0u8]);
+    hasher.update(text.as_bytes());
+    let digest = hasher.finalize();
+    digest[..8].iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Writes `value` as JSON with object keys sorted, no whitespace.
+pub fn canonical_json(value: &serde_json::Value, out: &mut String) {
+    use serde_json::Value;
+    match value {
+        Value::Object(map) => {
+            let mut entries: Vec<(&String, &Value)> = map.iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(b.0));
+            out.push('{');
+            for (i, (k, v)) in entries.into_iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                out.push_str(&Value::String(k.clone()).to_string());
+                out.push(':');
+                canonical_json(v, out);
+            }
+            out.push('}');
+        }
+        Value::Array(items) => {
+            out.push('[');
+            for (i, v) in items.iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                canonical_json(v, out);
+            }
+            out.push(']');
+        }
+        scalar => out.push_str(&scalar.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stable_hash_ignores_key_order_and_separates_domains() {
+        let a = serde_json::json!({"b": 1, "a": {"y": [1, 2], "x": "s"}});
+        let b: serde_json::Value = serde_json::from_str(r#"{"a": {"x": "s", "y": [1, 2]}, "b": 1}"#).unwrap();
+        assert_eq!(stable_hash("run", &a), stable_hash("run", &b));
+        assert_ne!(stable_hash("run", &a), stable_hash("stage", &a));
+        assert_ne!(stable_hash("run", &a), stable_hash("run", &serde_json::json!({"b": 2})));
+        assert_eq!(stable_hash("run", &a).len(), 16);
+    }
+}

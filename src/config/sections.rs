@@ -1,0 +1,461 @@
+//! The sections of an experiment file (`[data]`, `[policy]`, `[critic]`, ...) and their enums.
+//!
+//! These types are the schema: their doc comments become the JSON Schema descriptions, their
+//! `Default` impls are the paper's values (SPEC.md), and serde checks the *form* of every value
+//! (types, enum names, positive counts) with `deny_unknown_fields`. Cross-field rules live in
+//! `config::validate`. Field names are fixed by issue 2; other code and users rely on them.
+
+use std::num::NonZeroU32;
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+fn nz(n: u32) -> NonZeroU32 {
+    NonZeroU32::new(n).expect("default counts are positive")
+}
+
+/// A simulated manipulation task (robomimic names).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    /// Lift a cube (single arm, shortest horizon).
+    Lift,
+    /// Pick a can and place it into its bin.
+    Can,
+    /// Pick a square nut and insert it onto its peg.
+    Square,
+    /// Two arms hand over and transport an object (14-D actions).
+    Transport,
+    /// Assemble a hanging frame and hang a tool on it.
+    ToolHang,
+}
+
+impl Task {
+    /// The paper's episode horizon `T_max` in control steps (robomimic's for `lift`).
+    pub fn default_max_steps(self) -> u32 {
+        match self {
+            Task::Lift => 400,
+            Task::Can | Task::Square => 400,
+            Task::Transport | Task::ToolHang => 700,
+        }
+    }
+}
+
+/// Where episodes are collected and evaluated.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// The built-in MuJoCo simulation of the task.
+    #[default]
+    Sim,
+    /// A real robot, configured in `[robot]`.
+    Robot,
+}
+
+/// Skill of the scripted demonstrator that stands in for the human operators of `D_h`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum DemoProfile {
+    /// Smooth and fast, like robomimic's "better" operators.
+    Better,
+    /// Average operators: some hesitation and noise.
+    #[default]
+    Okay,
+    /// Slow, noisy, occasionally regrasping: the hardest data to imitate.
+    Worse,
+}
+
+/// A count of episodes to use, or every episode available.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Count {
+    /// Every episode of that kind.
+    All,
+    /// At most this many episodes.
+    Exactly(u32),
+}
+
+impl Count {
+    /// The number used when `available` episodes exist.
+    pub fn resolve(self, available: u32) -> u32 {
+        match self {
+            Count::All => available,
+            Count::Exactly(n) => n.min(available),
+        }
+    }
+}
+
+impl Serialize for Count {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Count::All => serializer.serialize_str("all"),
+            Count::Exactly(n) => serializer.serialize_u32(*n),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Count {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = Count;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a non-negative episode count or \"all\"")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Count, E> {
+                u32::try_from(v)
+                    .map(Count::Exactly)
+                    .map_err(|_| E::invalid_value(serde::de::Unexpected::Unsigned(v), &self))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Count, E> {
+                if v < 0 {
+                    return Err(E::invalid_value(serde::de::Unexpected::Signed(v), &self));
+                }
+                self.visit_u64(v as u64)
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Count, E> {
+                if v == "all" {
+                    Ok(Count::All)
+                } else {
+                    Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
+                }
+            }
+        }
+        deserializer.deserialize_any(Visitor)
+    }
+}
+
+impl JsonSchema for Count {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Count".into()
+    }
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "description": "A number of episodes, or \"all\" of them.",
+            "oneOf": [
+                { "type": "integer", "minimum": 0, "maximum": u32::MAX },
+                { "const": "all" }
+            ]
+        })
+    }
+}
+
+/// `[data]`: how many episodes are collected and which of them post-training uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Data {
+    /// Number of demonstrations in `D_h` (paper: 200).
+    pub human: NonZeroU32,
+    /// Number of autonomous deployment rollouts of the pretrained policy, `D_s ∪ D_f` (paper: 500).
+    pub rollouts: NonZeroU32,
+    /// How many demonstrations of `D_h` post-training uses: a count or "all".
+    pub use_human: Count,
+    /// How many successful rollouts (`D_s`) post-training uses: a count or "all".
+    pub use_success: Count,
+    /// How many failed rollouts (`D_f`) post-training uses: a count or "all".
+    pub use_failure: Count,
+    /// A directory of recorded demonstrations to use instead of the scripted demonstrator.
+    pub source: Option<String>,
+    /// Skill of the scripted demonstrator (ignored when `source` is set).
+    pub profile: DemoProfile,
+    /// Seed of the scripted demonstrator, fixed across run seeds so that runs share `D_h`.
+    pub seed: u64,
+}
+
+impl Default for Data {
+    fn default() -> Self {
+        Data {
+            human: nz(200),
+            rollouts: nz(500),
+            use_human: Count::All,
+            use_success: Count::All,
+            use_failure: Count::All,
+            source: None,
+            profile: DemoProfile::Okay,
+            seed: 0,
+        }
+    }
+}
+
+/// `[policy]`: the Diffusion Policy (Chi et al.), its horizons, U-Net and observations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Policy {
+    /// Observation horizon `H_o`: frames the policy conditions on (paper: 2).
+    pub obs_horizon: NonZeroU32,
+    /// Executed action chunk `H_a`: actions run before observing again (paper: 8).
+    pub action_horizon: NonZeroU32,
+    /// Actions the DP predicts per sample (Chi et al.: 16); the executed chunk starts at the
+    /// current frame, so `obs_horizon - 1 + action_horizon <= prediction_horizon`.
+    pub prediction_horizon: NonZeroU32,
+    /// Denoising steps of the DDPM noise schedule used in training (paper: 100).
+    pub diffusion_steps: NonZeroU32,
+    /// Channel widths of the 1-D conditional U-Net's down path (Chi et al.: [512, 1024, 2048]).
+    pub down_dims: Vec<NonZeroU32>,
+    /// Temporal convolution kernel size of the U-Net (Chi et al.: 5).
+    pub kernel_size: NonZeroU32,
+    /// Groups of the U-Net's GroupNorm; must divide every entry of `down_dims` (Chi et al.: 8).
+    pub n_groups: NonZeroU32,
+    /// Width of the sinusoidal diffusion-step embedding (Chi et al.: 128).
+    pub diffusion_step_embed_dim: NonZeroU32,
+    /// Low-dimensional observation keys, concatenated in this order (robomimic names).
+    pub obs_keys: Vec<String>,
+    /// Cameras rendered and fed to the image encoder; empty means a low-dim policy and no rendering.
+    pub cameras: Vec<String>,
+    /// Side length in pixels of the square camera images (robomimic: 84).
+    pub image_size: NonZeroU32,
+}
+
+impl Default for Policy {
+    fn default() -> Self {
+        Policy {
+            obs_horizon: nz(2),
+            action_horizon: nz(8),
+            prediction_horizon: nz(16),
+            diffusion_steps: nz(100),
+            down_dims: vec![nz(512), nz(1024), nz(2048)],
+            kernel_size: nz(5),
+            n_groups: nz(8),
+            diffusion_step_embed_dim: nz(128),
+            obs_keys: ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+                .map(String::from)
+                .to_vec(),
+            cameras: Vec::new(),
+            image_size: nz(84),
+        }
+    }
+}
+
+/// `[pretrain]`: imitation learning of `π_θ0` on `D_h`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Pretrain {
+    /// Training epochs over `D_h` (paper: 200; 50 on Can).
+    pub epochs: NonZeroU32,
+    /// Chunks per gradient step (paper: 100 per GPU).
+    pub batch_size: NonZeroU32,
+    /// AdamW learning rate, cosine-decayed (Chi et al.: 1e-4).
+    pub learning_rate: f64,
+    /// AdamW weight decay (Chi et al.: 1e-6).
+    pub weight_decay: f64,
+}
+
+impl Default for Pretrain {
+    fn default() -> Self {
+        Pretrain { epochs: nz(200), batch_size: nz(100), learning_rate: 1e-4, weight_decay: 1e-6 }
+    }
+}
+
+/// Which critic is trained (Table "critic design").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticVariant {
+    /// Q over the single action `a_t`, one-step TD, no dynamics loss.
+    OneStep,
+    /// Q over `a_t`, one-step TD, next-frame latent prediction (`h = 1`).
+    PredictiveOneStep,
+    /// Q over the chunk `A_t`, chunk TD (`K_t` steps), no dynamics loss.
+    Chunk,
+    /// Q over the chunk, chunk TD, latent prediction after a random prefix `h ∈ {1..K_t}`.
+    #[default]
+    Pacl,
+}
+
+/// `[critic]`: the predictive action-chunk critic (paper §III-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Critic {
+    /// Critic design: one-step, predictive-one-step, chunk or pacl.
+    pub variant: CriticVariant,
+    /// IQL expectile `τ` of the value loss `L_V`, in (0, 1) (paper: 0.9).
+    pub expectile: f64,
+    /// Weight `λ_V` of the value loss (paper: 1.0).
+    pub lambda_v: f64,
+    /// Weight `λ_dyn` of the latent dynamics loss (paper: 0.5).
+    pub lambda_dyn: f64,
+    /// Discount `γ` per control step, in (0, 1] (paper: 0.99).
+    pub gamma: f64,
+    /// Polyak rate of the target encoder and Q heads, in (0, 1] (SPEC: 0.005).
+    pub target_ema: f64,
+    /// Training epochs over `D` (the paper does not say; 50 like post-training).
+    pub epochs: NonZeroU32,
+    /// Chunks per gradient step.
+    pub batch_size: NonZeroU32,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Whether a failure that hits `T_max` is terminal (`d = 1`), as SPEC.md defaults.
+    pub timeout_is_terminal: bool,
+}
+
+impl Default for Critic {
+    fn default() -> Self {
+        Critic {
+            variant: CriticVariant::Pacl,
+            expectile: 0.9,
+            lambda_v: 1.0,
+            lambda_dyn: 0.5,
+            gamma: 0.99,
+            target_ema: 0.005,
+            epochs: nz(50),
+            batch_size: nz(100),
+            learning_rate: 1e-4,
+            timeout_is_terminal: true,
+        }
+    }
+}
+
+/// The post-training method (Table "main results").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The pretrained policy `π_θ0` itself, not post-trained.
+    Dp,
+    /// More imitation epochs on `D_h` only.
+    DpPosttrain,
+    /// Fine-tune on all of `D` without quality distinction (SUB).
+    Sub,
+    /// Fine-tune on `D_h ∪ D_s`.
+    SelfImitation,
+    /// Self-supervised segment scoring of failed rollouts, weighted imitation (SSDF).
+    Ssdf,
+    /// Diffusion-QL: denoising loss plus Q-maximisation through the sampled chunk.
+    Dql,
+    /// IDQL: sample from the fine-tuned DP and pick by a one-step IQL critic (needs N > 1).
+    Idql,
+    /// RISE: offline RL with a Lipschitz-regularised critic and action augmentation.
+    Rise,
+    /// PACL: the Q-conditioned actor (paper §III-C).
+    #[default]
+    Pacl,
+}
+
+impl Method {
+    /// The conditioning a method implies when `actor.conditioning` is not given.
+    pub fn default_conditioning(self) -> Conditioning {
+        match self {
+            Method::Pacl => Conditioning::Q,
+            _ => Conditioning::None,
+        }
+    }
+}
+
+/// How chunks are labelled good / bad / null for the conditioned actor (paper §III-C).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Conditioning {
+    /// No condition adapter: a plain fine-tune.
+    None,
+    /// Good = `D_h`, bad = every deployment chunk.
+    Source,
+    /// Good = `D_h ∪ D_s`, bad = `D_f`.
+    Outcome,
+    /// By the advantage `q − V` against the percentile thresholds.
+    QMinusV,
+    /// By the chunk Q value `q` against the percentile thresholds; `D_h` is always good.
+    Q,
+}
+
+impl Conditioning {
+    /// Whether labels need the critic's values.
+    pub fn uses_critic(self) -> bool {
+        matches!(self, Conditioning::QMinusV | Conditioning::Q)
+    }
+}
+
+/// `[actor]`: post-training of the policy, warm-started from `π_θ0`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Actor {
+    /// Post-training method (`dp` means no post-training).
+    pub method: Method,
+    /// Quality conditioning; defaults to `q` for `pacl` and `none` for every other method.
+    pub conditioning: Option<Conditioning>,
+    /// Lower and upper percentiles `δ_l, δ_u` of deployment-chunk values, `0 < l ≤ u < 100`
+    /// (paper: [40, 60]).
+    pub percentiles: [f64; 2],
+    /// Post-training epochs (paper: 50).
+    pub epochs: NonZeroU32,
+    /// Chunks per gradient step (paper: 100 per GPU).
+    pub batch_size: NonZeroU32,
+    /// Learning rate of the U-Net and condition adapter, cosine-decayed to zero (paper: 1e-4).
+    pub learning_rate: f64,
+    /// Learning rate of the observation encoder (paper: 1e-5).
+    pub encoder_learning_rate: f64,
+}
+
+impl Default for Actor {
+    fn default() -> Self {
+        Actor {
+            method: Method::Pacl,
+            conditioning: None,
+            percentiles: [40.0, 60.0],
+            epochs: nz(50),
+            batch_size: nz(100),
+            learning_rate: 1e-4,
+            encoder_learning_rate: 1e-5,
+        }
+    }
+}
+
+/// `[inference]`: how the deployed policy picks its chunk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Inference {
+    /// Candidate chunks `N` sampled per decision and ranked by the critic; 1 means no critic
+    /// (paper: 12).
+    pub candidates: NonZeroU32,
+    /// DDIM denoising steps per sample, at most `policy.diffusion_steps` (paper: 100).
+    pub ddim_steps: NonZeroU32,
+}
+
+impl Default for Inference {
+    fn default() -> Self {
+        Inference { candidates: nz(12), ddim_steps: nz(100) }
+    }
+}
+
+/// `[eval]`: closed-loop evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Eval {
+    /// Evaluation episodes (paper: 250 in simulation, 25 on the robot).
+    pub episodes: NonZeroU32,
+    /// Seed of the evaluation initial states, shared by every method so comparisons are paired.
+    pub seed: u64,
+}
+
+impl Default for Eval {
+    fn default() -> Self {
+        Eval { episodes: nz(250), seed: 100_000 }
+    }
+}
+
+/// `[robot]`: the real-robot backend; required and validated only when `backend = "robot"`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Robot {
+    /// Address of the robot controller, `host:port` (required).
+    pub address: String,
+    /// Control rate in Hz (SPEC: 20).
+    pub control_rate_hz: f64,
+    /// Largest end-effector speed in m/s; faster commands are clipped.
+    pub max_linear_speed: f64,
+    /// Largest end-effector angular speed in rad/s; faster commands are clipped.
+    pub max_angular_speed: f64,
+    /// Lower corner `[x, y, z]` of the allowed end-effector box in metres (base frame).
+    pub workspace_min: Option<[f64; 3]>,
+    /// Upper corner `[x, y, z]` of the allowed end-effector box in metres (base frame).
+    pub workspace_max: Option<[f64; 3]>,
+}
+
+impl Default for Robot {
+    fn default() -> Self {
+        Robot {
+            address: String::new(),
+            control_rate_hz: 20.0,
+            max_linear_speed: 0.25,
+            max_angular_speed: 1.0,
+            workspace_min: None,
+            workspace_max: None,
+        }
+    }
+}

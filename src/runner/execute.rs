@@ -1,0 +1,286 @@
+//! Executing a [`Plan`]: the stage DAG runs level by level in pipeline order (every input of a
+//! stage is an earlier stage), the independent executions of a level in parallel on a rayon pool
+//! of `--jobs` threads. A stage writes into a temporary directory that is renamed to its final
+//! place only on success, so a finished output is never partial and a killed run resumes by
+//! skipping what exists. What a stage *does* is the [`StageExecutor`]'s business: the runner owns
+//! keys, caching, resume and bookkeeping.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::config::Experiment;
+
+use super::plan::Plan;
+use super::stages::{StageInstance, StageKind};
+use super::store::{Store, relative, write_atomic};
+
+/// What a stage executor gets.
+pub struct StageContext<'a> {
+    /// The resolved configuration of (one of) the runs sharing this stage. Only the fields in
+    /// `stage.reads` are guaranteed equal across those runs: read nothing else.
+    pub experiment: &'a Experiment,
+    /// The stage's key, the values of the fields it reads and its inputs' keys.
+    pub stage: &'a StageInstance,
+    /// Where to write the output: a temporary directory, renamed into place on success.
+    pub output_dir: &'a Path,
+    /// The finished output directories of the stage's inputs.
+    pub inputs: &'a BTreeMap<StageKind, PathBuf>,
+}
+
+impl StageContext<'_> {
+    /// The finished output of input stage `kind`, if this stage takes it.
+    pub fn input(&self, kind: StageKind) -> Option<&Path> {
+        self.inputs.get(&kind).map(PathBuf::as_path)
+    }
+}
+
+/// Why a stage failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("{0}")]
+    Failed(String),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Other(Box<dyn std::error::Error + Send + Sync>),
+}
+
+/// The work of the stages. A later pipeline plugs in simulation rollouts and training by
+/// implementing this; caching, resume and the plan do not change.
+pub trait StageExecutor: Sync {
+    fn run(&self, stage: StageKind, ctx: &StageContext) -> Result<(), StageError>;
+}
+
+/// The executor of this milestone: each stage records what it would compute from (the fields it
+/// read and its inputs' keys) as `record.json`. No simulation or training happens.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct RecordingExecutor;
+
+impl StageExecutor for RecordingExecutor {
+    fn run(&self, stage: StageKind, ctx: &StageContext) -> Result<(), StageError> {
+        let inputs: BTreeMap<&str, &str> =
+            ctx.stage.inputs.iter().map(|(kind, key)| (kind.name(), key.as_str())).collect();
+        let record = serde_json::json!({
+            "stage": stage.name(),
+            "key": ctx.stage.key,
+            "reads": ctx.stage.reads,
+            "inputs": inputs,
+        });
+        let text = serde_json::to_string_pretty(&record).expect("JSON");
+        std::fs::write(ctx.output_dir.join("record.json"), text + "\n")?;
+        Ok(())
+    }
+}
+
+/// How a stage of a run was obtained in this invocation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    /// Executed now.
+    Ran,
+    /// A finished output existed before this invocation.
+    Cached,
+    /// The executor returned an error.
+    Failed,
+    /// Not executed because an input failed.
+    Skipped,
+}
+
+/// The result of one execution.
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeResult {
+    pub outcome: Outcome,
+    pub seconds: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// What an invocation did.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    /// One result per plan node.
+    pub results: Vec<NodeResult>,
+}
+
+impl Summary {
+    pub fn count(&self, outcome: Outcome) -> usize {
+        self.results.iter().filter(|r| r.outcome == outcome).count()
+    }
+}
+
+/// A run that did not complete.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("cannot write the run store: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("{failed} stage(s) failed, {skipped} skipped:\n{details}")]
+    StagesFailed { failed: usize, skipped: usize, details: String, summary: Summary },
+    #[error("cannot start {jobs} worker threads: {message}")]
+    Pool { jobs: usize, message: String },
+}
+
+#[derive(Serialize)]
+struct RunRecord<'a> {
+    run_id: &'a str,
+    name: &'a str,
+    axes: &'a BTreeMap<String, serde_json::Value>,
+    stages: Vec<RunStage>,
+}
+
+#[derive(Serialize)]
+struct RunStage {
+    stage: StageKind,
+    key: String,
+    /// The output directory, relative to the run directory.
+    dir: PathBuf,
+}
+
+/// Writes each run's `config.toml` and `run.json`, executes the pending stages, then writes each
+/// run's `timings.json`.
+pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: usize) -> Result<Summary, RunError> {
+    for run in &plan.runs {
+        write_run_files(plan, store, run)?;
+    }
+
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(jobs.max(1))
+        .build()
+        .map_err(|e| RunError::Pool { jobs, message: e.to_string() })?;
+
+    let results: Vec<Mutex<Option<NodeResult>>> = plan
+        .nodes
+        .iter()
+        .map(|n| Mutex::new(n.cached.then_some(NodeResult { outcome: Outcome::Cached, seconds: 0.0, error: None })))
+        .collect();
+    let outcome_of = |kind: StageKind, key: &str| -> Option<Outcome> {
+        let n = plan.nodes.iter().position(|n| n.instance.kind == kind && n.instance.key == key)?;
+        results[n].lock().expect("lock").as_ref().map(|r| r.outcome)
+    };
+
+    for kind in StageKind::ALL {
+        let level: Vec<usize> =
+            (0..plan.nodes.len()).filter(|&n| plan.nodes[n].instance.kind == kind && !plan.nodes[n].cached).collect();
+        if level.is_empty() {
+            continue;
+        }
+        // Inputs are earlier levels, so their outcomes are settled.
+        let (ready, blocked): (Vec<usize>, Vec<usize>) = level.into_iter().partition(|&n| {
+            plan.nodes[n]
+                .instance
+                .inputs
+                .iter()
+                .all(|(k, key)| matches!(outcome_of(*k, key), Some(Outcome::Ran | Outcome::Cached)))
+        });
+        for n in blocked {
+            *results[n].lock().expect("lock") = Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, error: None });
+        }
+        tracing::info!("{kind}: {} to run", ready.len());
+        pool.install(|| {
+            ready.par_iter().for_each(|&n| {
+                let result = run_node(plan, store, executor, n);
+                *results[n].lock().expect("lock") = Some(result);
+            })
+        });
+    }
+
+    let results: Vec<NodeResult> =
+        results.into_iter().map(|m| m.into_inner().expect("lock").expect("every node settled")).collect();
+    let summary = Summary { results };
+    for run in &plan.runs {
+        write_timings(plan, store, run, &summary)?;
+    }
+    let failed = summary.count(Outcome::Failed);
+    if failed > 0 {
+        let mut details = String::new();
+        for (n, r) in summary.results.iter().enumerate() {
+            if let Some(err) = &r.error {
+                let node = &plan.nodes[n].instance;
+                details.push_str(&format!("  {} [{}]: {err}\n", node.kind, node.key));
+            }
+        }
+        return Err(RunError::StagesFailed { failed, skipped: summary.count(Outcome::Skipped), details, summary });
+    }
+    Ok(summary)
+}
+
+fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) -> NodeResult {
+    let node = &plan.nodes[n];
+    let instance = &node.instance;
+    let experiment = &plan.runs[node.runs[0]].run.experiment;
+    let start = Instant::now();
+    tracing::info!(
+        "{} [{}] started{}",
+        instance.kind,
+        instance.key,
+        if node.runs.len() > 1 { format!(" (shared by {} runs)", node.runs.len()) } else { String::new() }
+    );
+    let attempt = || -> Result<(), StageError> {
+        let temp = store.temp_stage_dir(instance.kind, &instance.key)?;
+        let inputs: BTreeMap<StageKind, PathBuf> =
+            instance.inputs.iter().map(|(k, key)| (*k, store.stage_dir(*k, key))).collect();
+        let ctx = StageContext { experiment, stage: instance, output_dir: &temp, inputs: &inputs };
+        let result = executor.run(instance.kind, &ctx).and_then(|()| {
+            let meta = serde_json::to_string_pretty(instance).expect("JSON");
+            std::fs::write(temp.join("stage.json"), meta + "\n")?;
+            store.commit_stage_dir(&temp, instance.kind, &instance.key)?;
+            Ok(())
+        });
+        if result.is_err() {
+            let _ = std::fs::remove_dir_all(&temp);
+        }
+        result
+    };
+    let result = attempt();
+    let seconds = start.elapsed().as_secs_f64();
+    match result {
+        Ok(()) => {
+            tracing::info!("{} [{}] finished in {seconds:.2} s", instance.kind, instance.key);
+            NodeResult { outcome: Outcome::Ran, seconds, error: None }
+        }
+        Err(err) => {
+            tracing::error!("{} [{}] failed after {seconds:.2} s: {err}", instance.kind, instance.key);
+            NodeResult { outcome: Outcome::Failed, seconds, error: Some(err.to_string()) }
+        }
+    }
+}
+
+fn write_run_files(plan: &Plan, store: &Store, run: &super::plan::PlannedRun) -> std::io::Result<()> {
+    let dir = store.run_dir(&plan.name, &run.run.run_id);
+    std::fs::create_dir_all(&dir)?;
+    let config = toml::to_string(&run.run.experiment).map_err(std::io::Error::other)?;
+    let header = format!("# Resolved configuration of run {} of experiment {}.\n", run.run.run_id, plan.name);
+    write_atomic(&dir.join("config.toml"), (header + &config).as_bytes())?;
+    let stages = run
+        .stages
+        .iter()
+        .map(|(kind, n)| {
+            let key = plan.nodes[*n].instance.key.clone();
+            RunStage { stage: *kind, dir: relative(&dir, &store.stage_dir(*kind, &key)), key }
+        })
+        .collect();
+    let record = RunRecord { run_id: &run.run.run_id, name: &plan.name, axes: &run.run.axes, stages };
+    let text = serde_json::to_string_pretty(&record).expect("JSON") + "\n";
+    write_atomic(&dir.join("run.json"), text.as_bytes())
+}
+
+fn write_timings(plan: &Plan, store: &Store, run: &super::plan::PlannedRun, summary: &Summary) -> std::io::Result<()> {
+    let dir = store.run_dir(&plan.name, &run.run.run_id);
+    let mut stages = serde_json::Map::new();
+    let mut total = 0.0;
+    for (kind, n) in &run.stages {
+        let r = &summary.results[*n];
+        total += r.seconds;
+        let mut entry = serde_json::to_value(r).expect("JSON");
+        entry["key"] = plan.nodes[*n].instance.key.clone().into();
+        entry["shared_by_runs"] = plan.nodes[*n].runs.len().into();
+        stages.insert(kind.name().to_string(), entry);
+    }
+    let record = serde_json::json!({ "run_id": run.run.run_id, "stages": stages, "total_seconds": total });
+    let text = serde_json::to_string_pretty(&record).expect("JSON") + "\n";
+    write_atomic(&dir.join("timings.json"), text.as_bytes())
+}

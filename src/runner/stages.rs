@@ -1,0 +1,297 @@
+//! The pipeline's stages and the ONE table that says, for each stage, which configuration fields
+//! it reads and which stages feed it. A stage's key is the hash of exactly those fields plus its
+//! inputs' keys, so two runs that agree on them share the stage's output.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Experiment, stable_hash};
+
+/// Bump when the meaning of a stage's output changes, so every cached output is recomputed.
+pub const STAGE_FORMAT_VERSION: u32 = 1;
+
+/// A stage of a run, in pipeline order (SPEC.md "Pipeline stages").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StageKind {
+    /// Collect `D_h` with the scripted demonstrator (or import a recorded dataset).
+    Demos,
+    /// Train the Diffusion Policy `π_θ0` on `D_h`.
+    Pretrain,
+    /// Roll out `π_θ0` autonomously: `D_s ∪ D_f` with outcomes.
+    Deploy,
+    /// Train the critic on `D`.
+    Critic,
+    /// Turn critic values into quality conditions `c_t`.
+    Label,
+    /// Fine-tune the policy from `π_θ0`.
+    Posttrain,
+    /// Closed-loop success rate with `N` candidates.
+    Evaluate,
+}
+
+impl StageKind {
+    pub const ALL: [StageKind; 7] = [
+        StageKind::Demos,
+        StageKind::Pretrain,
+        StageKind::Deploy,
+        StageKind::Critic,
+        StageKind::Label,
+        StageKind::Posttrain,
+        StageKind::Evaluate,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            StageKind::Demos => "demos",
+            StageKind::Pretrain => "pretrain",
+            StageKind::Deploy => "deploy",
+            StageKind::Critic => "critic",
+            StageKind::Label => "label",
+            StageKind::Posttrain => "posttrain",
+            StageKind::Evaluate => "evaluate",
+        }
+    }
+
+    /// This stage's row of [`STAGES`].
+    pub fn spec(self) -> &'static StageSpec {
+        &STAGES[self as usize]
+    }
+}
+
+impl std::fmt::Display for StageKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A condition on a run's configuration: when a stage runs, or when it takes an input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum When {
+    Always,
+    /// A critic is trained (`N > 1`, Q-based labels, or a critic-based method).
+    UsesCritic,
+    /// Deployment rollouts are needed (by the critic or by post-training).
+    UsesRollouts,
+    /// Chunks get quality conditions (`actor.conditioning != "none"`).
+    Labels,
+    /// Labels are computed from critic values (`q`, `q-minus-v`).
+    QLabels,
+    /// The policy is post-trained (`actor.method != "dp"`).
+    Posttrains,
+    /// Post-training reads rollouts (every method but `dp`, `dp-posttrain`).
+    PosttrainUsesRollouts,
+    /// The post-training method itself uses the critic's Q (`dql`, `rise`).
+    MethodUsesQ,
+    /// Candidates are ranked by the critic at inference (`N > 1`).
+    RanksCandidates,
+}
+
+impl When {
+    pub fn holds(self, exp: &Experiment) -> bool {
+        use crate::config::Method;
+        match self {
+            When::Always => true,
+            When::UsesCritic => exp.uses_critic(),
+            When::UsesRollouts => exp.uses_critic() || exp.posttrain_uses_rollouts(),
+            When::Labels => exp.labels(),
+            When::QLabels => exp.labels() && exp.actor.conditioning.uses_critic(),
+            When::Posttrains => exp.posttrains(),
+            When::PosttrainUsesRollouts => exp.posttrain_uses_rollouts(),
+            When::MethodUsesQ => matches!(exp.actor.method, Method::Dql | Method::Rise),
+            When::RanksCandidates => exp.inference.candidates.get() > 1,
+        }
+    }
+}
+
+/// One row of the stage table.
+#[derive(Debug)]
+pub struct StageSpec {
+    pub kind: StageKind,
+    /// When a run has this stage.
+    pub runs_when: When,
+    /// The configuration fields the stage reads (dotted paths of [`Experiment`]; a section name
+    /// means all of its fields). Executors must read nothing else: it is all that is guaranteed
+    /// equal across the runs that share the stage.
+    pub reads: &'static [&'static str],
+    /// The stages whose outputs it reads, each under a condition.
+    pub inputs: &'static [(StageKind, When)],
+}
+
+use StageKind as S;
+
+/// The stage table: stage → the fields it reads → its input stages.
+pub static STAGES: [StageSpec; 7] = [
+    StageSpec {
+        kind: S::Demos,
+        runs_when: When::Always,
+        reads: &[
+            "task", "backend", "robot", "max_steps", "data.human", "data.source", "data.profile", "data.seed",
+            "policy.cameras", "policy.image_size",
+        ],
+        inputs: &[],
+    },
+    StageSpec {
+        kind: S::Pretrain,
+        runs_when: When::Always,
+        reads: &["task", "policy", "pretrain", "seed"],
+        inputs: &[(S::Demos, When::Always)],
+    },
+    StageSpec {
+        kind: S::Deploy,
+        runs_when: When::UsesRollouts,
+        reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
+        inputs: &[(S::Pretrain, When::Always)],
+    },
+    StageSpec {
+        kind: S::Critic,
+        runs_when: When::UsesCritic,
+        reads: &[
+            "critic", "data.use_human", "data.use_success", "data.use_failure", "policy.obs_horizon",
+            "policy.action_horizon", "policy.obs_keys", "policy.cameras", "policy.image_size", "seed",
+        ],
+        inputs: &[(S::Demos, When::Always), (S::Deploy, When::Always)],
+    },
+    StageSpec {
+        kind: S::Label,
+        runs_when: When::Labels,
+        reads: &["actor.conditioning", "actor.percentiles", "data.use_human", "data.use_success", "data.use_failure"],
+        inputs: &[(S::Demos, When::Always), (S::Deploy, When::Always), (S::Critic, When::QLabels)],
+    },
+    StageSpec {
+        kind: S::Posttrain,
+        runs_when: When::Posttrains,
+        reads: &[
+            "actor.method", "actor.conditioning", "actor.epochs", "actor.batch_size", "actor.learning_rate",
+            "actor.encoder_learning_rate", "data.use_human", "data.use_success", "data.use_failure", "seed",
+        ],
+        inputs: &[
+            (S::Demos, When::Always),
+            (S::Pretrain, When::Always),
+            (S::Deploy, When::PosttrainUsesRollouts),
+            (S::Label, When::Labels),
+            (S::Critic, When::MethodUsesQ),
+        ],
+    },
+    StageSpec {
+        kind: S::Evaluate,
+        runs_when: When::Always,
+        reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
+        inputs: &[(S::Pretrain, When::Always), (S::Posttrain, When::Posttrains), (S::Critic, When::RanksCandidates)],
+    },
+];
+
+/// A stage's cache key (16 hex digits).
+pub type StageKey = String;
+
+/// One stage of one run, with its key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageInstance {
+    pub kind: StageKind,
+    pub key: StageKey,
+    /// The values of the fields it reads, by path.
+    pub reads: BTreeMap<String, serde_json::Value>,
+    /// Its input stages' keys.
+    pub inputs: BTreeMap<StageKind, StageKey>,
+}
+
+/// The stages a run has, in pipeline order, with their keys.
+pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
+    let json = exp.to_json();
+    let mut keys: BTreeMap<StageKind, StageKey> = BTreeMap::new();
+    let mut out = Vec::new();
+    for spec in &STAGES {
+        if !spec.runs_when.holds(exp) {
+            continue;
+        }
+        let reads: BTreeMap<String, serde_json::Value> = spec
+            .reads
+            .iter()
+            .map(|path| (path.to_string(), crate::config::experiment::lookup(&json, path)))
+            .collect();
+        let inputs: BTreeMap<StageKind, StageKey> = spec
+            .inputs
+            .iter()
+            .filter(|(_, when)| when.holds(exp))
+            .map(|(kind, _)| {
+                let key = keys.get(kind).unwrap_or_else(|| panic!("{} reads {kind}, which the run lacks", spec.kind));
+                (*kind, key.clone())
+            })
+            .collect();
+        let key = stable_hash(
+            &format!("stage/{}/v{STAGE_FORMAT_VERSION}", spec.kind),
+            &serde_json::json!({ "reads": reads, "inputs": inputs }),
+        );
+        keys.insert(spec.kind, key.clone());
+        out.push(StageInstance { kind: spec.kind, key, reads, inputs });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{ExperimentFile, fields};
+
+    fn exp(extra: &str) -> Experiment {
+        let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\ntask = \"square\"\n{extra}")).unwrap();
+        Experiment::resolve(&file, 0)
+    }
+
+    fn key(e: &Experiment, kind: StageKind) -> Option<String> {
+        stages_of(e).into_iter().find(|s| s.kind == kind).map(|s| s.key)
+    }
+
+    #[test]
+    fn table_rows_are_in_pipeline_order_and_read_real_fields() {
+        for (i, spec) in STAGES.iter().enumerate() {
+            assert_eq!(spec.kind as usize, i);
+            for path in spec.reads {
+                assert!(path == &"seed" || fields::get(path).is_some(), "{} reads unknown field {path}", spec.kind);
+            }
+            for (input, _) in spec.inputs {
+                assert!(*input < spec.kind, "{} takes a later stage {input} as input", spec.kind);
+            }
+        }
+    }
+
+    #[test]
+    fn pacl_has_every_stage_and_dp_only_three() {
+        let all: Vec<StageKind> = stages_of(&exp("")).iter().map(|s| s.kind).collect();
+        assert_eq!(all, StageKind::ALL);
+        let dp: Vec<StageKind> =
+            stages_of(&exp("[actor]\nmethod = \"dp\"\n[inference]\ncandidates = 1")).iter().map(|s| s.kind).collect();
+        assert_eq!(dp, [S::Demos, S::Pretrain, S::Evaluate]);
+    }
+
+    #[test]
+    fn keys_change_exactly_with_what_a_stage_reads() {
+        let base = exp("");
+        let n4 = exp("[inference]\ncandidates = 4");
+        for kind in [S::Demos, S::Pretrain, S::Deploy, S::Critic, S::Label, S::Posttrain] {
+            assert_eq!(key(&base, kind), key(&n4, kind), "{kind} must not depend on N");
+        }
+        assert_ne!(key(&base, S::Evaluate), key(&n4, S::Evaluate));
+
+        let chunk = exp("[critic]\nvariant = \"chunk\"");
+        assert_eq!(key(&base, S::Deploy), key(&chunk, S::Deploy));
+        assert_ne!(key(&base, S::Critic), key(&chunk, S::Critic));
+        // Labels read critic values, so everything downstream of the critic changes.
+        assert_ne!(key(&base, S::Label), key(&chunk, S::Label));
+        assert_ne!(key(&base, S::Posttrain), key(&chunk, S::Posttrain));
+
+        // Source labels do not read the critic.
+        let source = exp("[actor]\nconditioning = \"source\"");
+        let source_chunk = exp("[actor]\nconditioning = \"source\"\n[critic]\nvariant = \"chunk\"");
+        assert_eq!(key(&source, S::Label), key(&source_chunk, S::Label));
+
+        let epochs = exp("[pretrain]\nepochs = 3");
+        assert_eq!(key(&base, S::Demos), key(&epochs, S::Demos));
+        assert_ne!(key(&base, S::Pretrain), key(&epochs, S::Pretrain));
+        assert_ne!(key(&base, S::Evaluate), key(&epochs, S::Evaluate), "inputs' keys propagate");
+
+        let other_name = exp("description = \"other\"");
+        assert_eq!(stages_of(&base), stages_of(&other_name), "stages never read the description");
+    }
+}

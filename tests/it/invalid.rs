@@ -1,0 +1,65 @@
+//! One fixture per class of invalid input in `tests/fixtures/invalid/`, each run through
+//! `pacl check` with a snapshot (insta) of its exit status and rendered error. A fixture's
+//! leading `# args:` / `# env:` comment lines give extra command-line arguments and variables.
+
+use std::path::PathBuf;
+
+use crate::{pacl, root};
+
+fn fixtures() -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("tests/fixtures/invalid"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    files.sort();
+    files
+}
+
+fn directives(text: &str, name: &str) -> Vec<String> {
+    let prefix = format!("# {name}:");
+    text.lines()
+        .take_while(|l| l.starts_with('#'))
+        .filter_map(|l| l.strip_prefix(&prefix))
+        .flat_map(|rest| rest.split_whitespace().map(str::to_string).collect::<Vec<_>>())
+        .collect()
+}
+
+#[test]
+fn at_least_fifteen_classes() {
+    assert!(fixtures().len() >= 15, "only {} invalid fixtures", fixtures().len());
+}
+
+#[test]
+fn every_invalid_fixture_fails_with_status_2_and_a_located_error() {
+    for file in fixtures() {
+        let name = file.file_stem().unwrap().to_string_lossy().into_owned();
+        let text = std::fs::read_to_string(&file).unwrap();
+        let relative = file.strip_prefix(root()).unwrap().to_path_buf();
+        let args = directives(&text, "args");
+        let env = directives(&text, "env");
+        let mut cmd = pacl();
+        cmd.arg("check").arg(&relative).args(&args);
+        for pair in &env {
+            let (k, v) = pair.split_once('=').unwrap();
+            cmd.env(k, v);
+        }
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name}: expected status 2, stderr:\n{stderr}");
+        assert!(stderr.contains("error: "), "{name}: no error line:\n{stderr}");
+        // A file problem names FILE:LINE:COL; an override problem names the override.
+        let path = relative.display().to_string();
+        assert!(
+            stderr.contains(&format!("{path}:")) || stderr.contains("--set ") || stderr.contains("--profile ")
+                || stderr.contains("environment variable"),
+            "{name}: the error is not located:\n{stderr}"
+        );
+        let mut report = format!("command: pacl check {}\n", std::iter::once(path.clone()).chain(args.iter().cloned()).collect::<Vec<_>>().join(" "));
+        if !env.is_empty() {
+            report.push_str(&format!("env: {}\n", env.join(" ")));
+        }
+        report.push_str(&format!("status: {}\n--- stderr ---\n{stderr}", out.status.code().unwrap()));
+        insta::assert_snapshot!(name.as_str(), report);
+    }
+}

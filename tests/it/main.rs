@@ -1,0 +1,48 @@
+//! Integration tests: one binary, one module per area (ripgrep/uv style).
+
+mod cache;
+mod cli;
+mod experiments;
+mod invalid;
+mod schema;
+mod sweep;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The crate root: fixtures and experiments are addressed relative to it.
+pub fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The `pacl` binary, run from the crate root with no `PACL_` variables of the caller's.
+pub fn pacl() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_pacl"));
+    cmd.current_dir(root());
+    for (key, _) in std::env::vars() {
+        if key.starts_with("PACL_") {
+            cmd.env_remove(key);
+        }
+    }
+    cmd.env_remove("RUST_LOG");
+    cmd
+}
+
+/// A fresh empty directory under the target directory, unique to `name`.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = root().join("target").join("test-scratch").join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The shipped experiment files.
+pub fn experiment_files() -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("experiments"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    files.sort();
+    files
+}
