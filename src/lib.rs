@@ -11,3 +11,6 @@ pub mod report;
 pub mod rollout;
 pub mod sim;
 pub mod episode_file;
+pub mod cli;
+pub mod config;
+pub mod runner;
