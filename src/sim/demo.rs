@@ -211,7 +211,8 @@ impl Operator {
     }
 
     fn new_attempt(&mut self, first: bool) {
-        let s = self.skill.offset;
+        // A can held off its axis rolls out between flat pads: operators centre round objects.
+        let s = self.skill.offset * if self.task == TaskKind::Can { 0.4 } else { 1.0 };
         self.offset = [s * self.rng.normal(), s * self.rng.normal(), 0.0];
         // A regrasp is done with more care.
         let p = if first { self.skill.failed_grasp } else { self.skill.failed_grasp / 3.0 };
@@ -255,7 +256,7 @@ impl Operator {
         match self.task {
             TaskKind::Lift => -0.003,
             TaskKind::Can => 0.01,
-            TaskKind::Square => 0.012,
+            TaskKind::Square => 0.01,
         }
     }
 
@@ -327,10 +328,11 @@ impl Operator {
                 let mut target = math::add(grasp, [0.0, 0.0, depth]);
                 let err = math::sub(target, v.eef);
                 // Go down only while centred over the grasp point.
-                if err[0].hypot(err[1]) > 0.006 {
+                let centred = if self.task == TaskKind::Can { 0.004 } else { 0.006 };
+                if err[0].hypot(err[1]) > centred {
                     target[2] = v.eef[2];
                 }
-                if (math::norm(err) < 0.009) || self.phase_steps > 30 {
+                if (err[0].hypot(err[1]) < centred + 0.001 && err[2].abs() < 0.004) || self.phase_steps > 30 {
                     self.enter(Phase::Grasp);
                 }
                 (target, self.grasp_yaw, open)

@@ -164,9 +164,9 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
              <inertial pos=\"0 {:.4} 0.03\" mass=\"0.015\" diaginertia=\"2e-5 2e-5 5e-6\"/>\n\
              <joint name=\"{p}finger_joint{finger}\" type=\"slide\" axis=\"0 1 0\" range=\"{range}\" \
              damping=\"2\" armature=\"0.01\"/>\n\
-             <geom class=\"panda_collision\" type=\"box\" pos=\"0 {:.4} 0.022\" size=\"0.008 0.008 0.022\"/>\n\
+             <geom class=\"panda_collision\" type=\"box\" pos=\"0 {:.4} 0.022\" size=\"0.012 0.008 0.022\"/>\n\
              <geom name=\"{p}finger{finger}_pad\" class=\"panda_pad\" type=\"box\" pos=\"0 {:.4} 0.045\" \
-             size=\"0.008 0.0035 0.0175\"/>\n\
+             size=\"0.012 0.0035 0.0175\"/>\n\
              </body>\n",
             sign * 0.012,
             sign * 0.0155,
@@ -194,7 +194,7 @@ pub const DEFAULT_CLASSES: &str = r#"
 </default>
 <default class="panda_pad">
   <geom contype="1" conaffinity="1" group="0" condim="4" rgba="0.1 0.1 0.1 1" mass="0"
-        friction="1.5 0.02 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001" priority="1"/>
+        friction="1.5 0.02 0.0001" priority="1"/>
 </default>
 "#;
 
