@@ -265,6 +265,14 @@ impl Operator {
         format!("{:?}", self.phase).to_lowercase()
     }
 
+    /// How much too high a failed grasp closes: the pads pass just above the object's top.
+    fn miss_height(&self) -> f64 {
+        match self.task {
+            TaskKind::Can => 0.075,
+            _ => 0.045,
+        }
+    }
+
     /// The action for the next control step.
     pub fn act(&mut self, obs: &Observation) -> Vec<f32> {
         let v = view(obs);
@@ -324,7 +332,7 @@ impl Operator {
             }
             Phase::Descend => {
                 let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { 0.045 } else { 0.0 };
+                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
                 let mut target = math::add(grasp, [0.0, 0.0, depth]);
                 let err = math::sub(target, v.eef);
                 // Go down only while centred over the grasp point.
@@ -339,7 +347,7 @@ impl Operator {
             }
             Phase::Grasp => {
                 let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { 0.045 } else { 0.0 };
+                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
                 let target = math::add(grasp, [0.0, 0.0, depth]);
                 if self.phase_steps >= 9 {
                     self.grasp_eef_z = v.eef[2];

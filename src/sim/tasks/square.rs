@@ -60,7 +60,7 @@ impl Task for Square {
         let bar = |name: &str, pos: Vec3, size: Vec3| {
             format!(
                 "<geom name=\"SquareNut_{name}\" type=\"box\" pos=\"{} {} {}\" size=\"{} {} {}\" density=\"100\" \
-                 friction=\"0.95 0.3 0.1\" condim=\"4\" rgba=\"0.2 0.3 0.8 1\"/>\n",
+                 friction=\"0.95 0.3 0.1\" condim=\"3\" rgba=\"0.2 0.3 0.8 1\"/>\n",
                 pos[0], pos[1], pos[2], size[0], size[1], size[2]
             )
         };
