@@ -241,3 +241,60 @@ impl Environment for SimEnv {
         StepResult { observation: self.observe(), success, done: success || self.steps >= self.horizon() }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::mj::Obj;
+
+    /// A task whose only purpose is to place two arms: the second arm is a parameter of the
+    /// same generator, not a copy (Transport will use this).
+    struct TwoArms;
+
+    impl Task for TwoArms {
+        fn name(&self) -> &'static str {
+            "two_arms"
+        }
+        fn arms(&self) -> Vec<ArmMount> {
+            vec![
+                ArmMount::new(0, [0.0, -0.6, 0.912], std::f64::consts::FRAC_PI_2),
+                ArmMount::new(1, [0.0, 0.6, 0.912], -std::f64::consts::FRAC_PI_2),
+            ]
+        }
+        fn world_xml(&self) -> String {
+            String::new()
+        }
+        fn bind(&mut self, _model: &Model) -> Result<(), MjError> {
+            Ok(())
+        }
+        fn place_objects(&self, _sim: &mut Sim, _rng: &mut Rng) {}
+        fn object_obs(&self, _sim: &Sim, arms: &[ArmState]) -> Vec<f64> {
+            arms.iter().flat_map(|a| a.eef_pos).collect()
+        }
+        fn success(&self, _sim: &Sim, _arms: &[ArmState]) -> bool {
+            false
+        }
+    }
+
+    #[test]
+    fn a_second_arm_is_a_prefix_and_a_base_pose() {
+        let compiled = CompiledTask::compile(Box::new(TwoArms)).unwrap();
+        compiled.model.id(Obj::Body, "robot1_base").unwrap();
+        compiled.model.id(Obj::Site, "robot1_ee").unwrap();
+        let mut env = SimEnv::new(&compiled);
+        assert_eq!(env.action_dim(), 14);
+        let obs = env.reset(0);
+        assert_eq!(obs.low_dim["robot1_eef_pos"].len(), 3);
+        // Both arms hold their poses under zero actions, each through its own controller.
+        let mut action = vec![0.0f32; 14];
+        action[6] = -1.0;
+        action[13] = -1.0;
+        let after = (0..5).fold(obs.clone(), |_, _| env.step(&action).observation);
+        for key in ["robot0_eef_pos", "robot1_eef_pos"] {
+            let drift: f32 = obs.low_dim[key].iter().zip(&after.low_dim[key]).map(|(a, b)| (a - b).abs()).sum();
+            assert!(drift < 0.01, "{key} drifted {drift}");
+        }
+        // Mirror-image mounts: the hands start on opposite sides of y = 0.
+        assert!(obs.low_dim["robot0_eef_pos"][1] < 0.0 && obs.low_dim["robot1_eef_pos"][1] > 0.0);
+    }
+}
