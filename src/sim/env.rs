@@ -34,6 +34,17 @@ pub struct ArmState {
     pub gripper_qpos: [f64; 2],
 }
 
+/// Why cameras could not be added to an environment.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("camera images need pacl built with `--features render` (EGL offscreen rendering)")]
+    NotBuilt,
+    #[error("image size {width}×{height} outside 1×1 ..= 640×480 (the scenes' offscreen buffer)")]
+    Size { width: u32, height: u32 },
+    #[error(transparent)]
+    MuJoCo(#[from] MjError),
+}
+
 /// A task: its scene, its randomisation, its object observation and its success check.
 /// Implementations are stateless apart from resolved ids, so one instance serves all workers.
 pub trait Task: Send + Sync {
@@ -115,6 +126,9 @@ pub struct SimEnv {
     sim: Sim,
     arms: Vec<Osc>,
     steps: usize,
+    /// Cameras rendered into every observation (name, id), and the image size.
+    cameras: Vec<(String, usize)>,
+    image_size: (u32, u32),
 }
 
 impl SimEnv {
@@ -125,7 +139,24 @@ impl SimEnv {
             .iter()
             .map(|ids| Osc::new(&compiled.model, ids.clone(), OscGains::default()))
             .collect();
-        Self { compiled: compiled.clone(), sim, arms, steps: 0 }
+        Self { compiled: compiled.clone(), sim, arms, steps: 0, cameras: Vec::new(), image_size: (84, 84) }
+    }
+
+    /// Adds camera images (`agentview`, `robot0_eye_in_hand`, ...) of `width × height` to every
+    /// observation. Needs the `render` cargo feature; low-dim environments render nothing.
+    pub fn with_cameras(mut self, names: &[&str], width: u32, height: u32) -> Result<Self, CameraError> {
+        if !cfg!(feature = "render") {
+            return Err(CameraError::NotBuilt);
+        }
+        if width == 0 || height == 0 || width > 640 || height > 480 {
+            return Err(CameraError::Size { width, height });
+        }
+        self.cameras = names
+            .iter()
+            .map(|n| Ok((n.to_string(), self.compiled.model.id(super::mj::Obj::Camera, n)?)))
+            .collect::<Result<_, MjError>>()?;
+        self.image_size = (width, height);
+        Ok(self)
     }
 
     pub fn task(&self) -> &dyn Task {
@@ -169,6 +200,20 @@ impl SimEnv {
         let object = self.task().object_obs(&self.sim, &arms);
         low_dim.insert("object".to_string(), object.iter().map(|&x| x as f32).collect());
         Observation { low_dim, images: BTreeMap::new() }
+    }
+
+    /// [`observe`](Self::observe) plus the configured camera images.
+    #[cfg_attr(not(feature = "render"), allow(unused_mut))]
+    fn observe_with_images(&mut self) -> Observation {
+        let mut obs = self.observe();
+        #[cfg(feature = "render")]
+        for (name, id) in &self.cameras {
+            let (width, height) = self.image_size;
+            // A camera that rendered once keeps working; a failure here is a broken GL setup.
+            let rgb = self.sim.render_rgb(*id, width, height).unwrap_or_else(|e| panic!("camera `{name}`: {e}"));
+            obs.images.insert(name.clone(), crate::episode::Image { width, height, rgb });
+        }
+        obs
     }
 
     /// The task's success check on the current state.
@@ -225,7 +270,7 @@ impl Environment for SimEnv {
             osc.reset(&self.sim);
         }
         self.steps = 0;
-        self.observe()
+        self.observe_with_images()
     }
 
     fn step(&mut self, action: &[f32]) -> StepResult {
@@ -238,7 +283,7 @@ impl Environment for SimEnv {
         self.sim.update_poses();
         self.steps += 1;
         let success = self.is_success();
-        StepResult { observation: self.observe(), success, done: success || self.steps >= self.horizon() }
+        StepResult { observation: self.observe_with_images(), success, done: success || self.steps >= self.horizon() }
     }
 }
 

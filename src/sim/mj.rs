@@ -17,6 +17,8 @@ pub enum MjError {
     Compile(String),
     #[error("the scene has no {kind} named `{name}`")]
     MissingName { kind: &'static str, name: String },
+    #[error("offscreen rendering failed: {0}")]
+    Render(String),
 }
 
 /// Kinds of named objects looked up in a scene.
@@ -27,6 +29,7 @@ pub enum Obj {
     Geom,
     Site,
     Actuator,
+    Camera,
 }
 
 impl Obj {
@@ -37,6 +40,7 @@ impl Obj {
             Obj::Geom => MjtObjBase::mjOBJ_GEOM,
             Obj::Site => MjtObjBase::mjOBJ_SITE,
             Obj::Actuator => MjtObjBase::mjOBJ_ACTUATOR,
+            Obj::Camera => MjtObjBase::mjOBJ_CAMERA,
         }
     }
 
@@ -47,6 +51,7 @@ impl Obj {
             Obj::Geom => "geom",
             Obj::Site => "site",
             Obj::Actuator => "actuator",
+            Obj::Camera => "camera",
         }
     }
 }
@@ -205,6 +210,39 @@ impl Sim {
     /// The dense joint-space inertia matrix `[nv, nv]` into `dst`.
     pub fn mass_matrix(&self, dst: &mut [f64]) {
         self.data.full_m(dst).expect("destination holds nv × nv values");
+    }
+
+    /// Renders fixed camera `camera` offscreen: `[height, width, 3]` RGB bytes, top row first.
+    /// GL contexts are bound to threads, so each thread keeps its own renderers (one per image
+    /// size), created on first use; shadows and multisampling are off in our scenes.
+    #[cfg(feature = "render")]
+    pub fn render_rgb(&mut self, camera: usize, width: u32, height: u32) -> Result<Vec<u8>, MjError> {
+        use mujoco_rs::renderer::MjRenderer;
+        use std::cell::RefCell;
+        thread_local! {
+            static RENDERERS: RefCell<Vec<((u32, u32), MjRenderer)>> = const { RefCell::new(Vec::new()) };
+        }
+        let err = |e: mujoco_rs::renderer::RendererError| MjError::Render(e.to_string());
+        RENDERERS.with(|cell| {
+            let mut renderers = cell.borrow_mut();
+            let index = match renderers.iter().position(|(size, _)| *size == (width, height)) {
+                Some(i) => i,
+                None => {
+                    let renderer = MjRenderer::builder()
+                        .width(width)
+                        .height(height)
+                        .build(self.data.model())
+                        .map_err(err)?;
+                    renderers.push(((width, height), renderer));
+                    renderers.len() - 1
+                }
+            };
+            let renderer = &mut renderers[index].1;
+            renderer.set_camera(MjvCamera::new_fixed(camera));
+            renderer.sync_data(&mut self.data).map_err(err)?;
+            renderer.render().map_err(err)?;
+            renderer.rgb_flat().map(<[u8]>::to_vec).ok_or_else(|| MjError::Render("no RGB buffer".into()))
+        })
     }
 
     /// Whether geoms `a` and `b` are in contact now.

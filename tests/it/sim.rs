@@ -209,3 +209,31 @@ fn can_demonstrations_succeed() {
 fn square_demonstrations_succeed() {
     assert_demos_succeed("square", 3);
 }
+
+#[test]
+fn cameras_need_the_render_feature_or_render_images() {
+    let env = sim::make_env("lift").unwrap();
+    let result = env.with_cameras(&["agentview", "robot0_eye_in_hand"], 84, 84);
+    if cfg!(feature = "render") {
+        let mut env = result.unwrap();
+        let obs = env.reset(0);
+        for camera in ["agentview", "robot0_eye_in_hand"] {
+            let image = &obs.images[camera];
+            assert_eq!((image.width, image.height, image.rgb.len()), (84, 84, 84 * 84 * 3));
+            let distinct: std::collections::BTreeSet<_> = image.rgb.chunks(3).collect();
+            assert!(distinct.len() > 10, "{camera} rendered a flat image");
+        }
+    } else {
+        let err = result.err().expect("cameras refused without the render feature");
+        assert!(err.to_string().contains("--features render"), "{err}");
+    }
+}
+
+#[test]
+fn unknown_cameras_and_tasks_are_refused_by_name() {
+    assert!(sim::make_env("stack").err().unwrap().to_string().contains("unknown task `stack`"));
+    if cfg!(feature = "render") {
+        let err = sim::make_env("lift").unwrap().with_cameras(&["sideview"], 84, 84).err().unwrap();
+        assert!(err.to_string().contains("sideview"), "{err}");
+    }
+}
