@@ -75,6 +75,13 @@ pub struct DemosArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
+    /// Cameras to record, comma-separated (`agentview,robot0_eye_in_hand`); needs a build with
+    /// `--features render`.
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels for `--cameras`.
+    #[arg(long, default_value_t = 84)]
+    pub image_size: u32,
 }
 
 fn parse_profile(s: &str) -> Result<Profile, String> {
@@ -104,7 +111,9 @@ pub fn run_demos(args: &DemosArgs) -> anyhow::Result<()> {
         bar.set_message(format!("{} successful", successes.load(std::sync::atomic::Ordering::Relaxed)));
         bar.inc(1);
     };
-    let episodes = super::collect_demos_with(&args.task, args.episodes, args.seed, args.profile, args.jobs, &on_done)?;
+    let cameras = super::Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
+    let episodes =
+        super::collect_demos_with(&args.task, args.episodes, args.seed, args.profile, args.jobs, &cameras, &on_done)?;
     bar.finish();
     if let Some(e) = write_error.into_inner().expect("lock") {
         return Err(e.into());

@@ -22,7 +22,7 @@ use std::collections::BTreeMap;
 use rayon::prelude::*;
 
 pub use demo::Profile;
-pub use env::{CompiledTask, SimEnv};
+pub use env::{CameraError, CompiledTask, SimEnv};
 
 use crate::episode::{Environment, Episode, EpisodeMeta, Outcome, Source, EPISODE_SCHEMA_VERSION};
 
@@ -40,6 +40,33 @@ pub enum SimError {
     UnknownTask { name: String, known: String },
     #[error(transparent)]
     MuJoCo(#[from] mj::MjError),
+    #[error(transparent)]
+    Camera(#[from] env::CameraError),
+}
+
+/// Camera images to record with each observation (none by default: low-dim runs render
+/// nothing).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Cameras {
+    pub names: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Default for Cameras {
+    fn default() -> Self {
+        Self { names: Vec::new(), width: 84, height: 84 }
+    }
+}
+
+impl Cameras {
+    fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
+        if self.names.is_empty() {
+            return Ok(env);
+        }
+        let names: Vec<&str> = self.names.iter().map(String::as_str).collect();
+        env.with_cameras(&names, self.width, self.height)
+    }
 }
 
 fn new_task(name: &str) -> Result<Box<dyn env::Task>, SimError> {
@@ -123,16 +150,19 @@ pub fn collect_demos_with(
     seed: u64,
     profile: Profile,
     jobs: usize,
+    cameras: &Cameras,
     on_done: &(dyn Fn(&Episode) + Sync),
 ) -> Result<Vec<Episode>, SimError> {
     let compiled = compile(task)?;
+    // Check the camera request once here, so that workers cannot fail on it.
+    cameras.apply(SimEnv::new(&compiled))?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(jobs).build().expect("thread pool");
     let compiled = Arc::new(compiled);
     let episodes = pool.install(|| {
         (0..n as u64)
             .into_par_iter()
             .map_init(
-                || SimEnv::new(&compiled),
+                || cameras.apply(SimEnv::new(&compiled)).expect("cameras checked above"),
                 |env, i| {
                     let episode = run_demo(env, task, profile, episode_seed(seed, i), i);
                     on_done(&episode);
@@ -146,5 +176,5 @@ pub fn collect_demos_with(
 
 /// [`collect_demos_with`] without progress reporting.
 pub fn collect_demos(task: &str, n: usize, seed: u64, profile: Profile, jobs: usize) -> Result<Vec<Episode>, SimError> {
-    collect_demos_with(task, n, seed, profile, jobs, &|_| {})
+    collect_demos_with(task, n, seed, profile, jobs, &Cameras::default(), &|_| {})
 }

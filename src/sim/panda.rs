@@ -147,7 +147,7 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
          <geom class=\"panda_collision\" type=\"box\" pos=\"0 0 0.03\" size=\"0.025 0.095 0.028\"/>\n\
          <geom class=\"panda_collision\" type=\"cylinder\" pos=\"0 0 0.004\" size=\"0.045 0.004\"/>\n\
          <site name=\"{p}ee\" pos=\"0 0 {TCP_OFFSET}\" size=\"0.005\" rgba=\"1 0 0 0.5\" group=\"3\"/>\n\
-         <camera name=\"{p}eye_in_hand\" pos=\"0.05 0 0.0\" quat=\"0 1 0 0\" fovy=\"75\"/>\n",
+         <camera name=\"{p}eye_in_hand\" pos=\"0.05 0 0.0\" quat=\"0 0.7071068 0.7071068 0\" fovy=\"75\"/>\n",
         fmt_v(flange),
         fmt_q(hand_q),
         LINK_MASSES[7]
