@@ -28,7 +28,7 @@ use crate::episode::{Environment, Episode, EpisodeMeta, Outcome, Source, EPISODE
 
 /// The tasks this module provides, with a one-line description each.
 pub const TASKS: [(&str, &str); 3] = [
-    ("lift", "Lift a cube (4 cm) 4 cm off the table; 1 Panda, horizon 400"),
+    ("lift", "Lift a ~4 cm cube until its centre is 4 cm above the table; 1 Panda, horizon 400"),
     ("can", "Move a can from bin 1 into its compartment of bin 2; 1 Panda, horizon 400"),
     ("square", "Fit the square nut over the square peg; 1 Panda, horizon 400"),
 ];
