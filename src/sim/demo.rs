@@ -211,7 +211,8 @@ impl Operator {
     }
 
     fn new_attempt(&mut self, first: bool) {
-        let s = self.skill.offset;
+        // A can held off its axis rolls out between flat pads: operators centre round objects.
+        let s = self.skill.offset * if self.task == TaskKind::Can { 0.4 } else { 1.0 };
         self.offset = [s * self.rng.normal(), s * self.rng.normal(), 0.0];
         // A regrasp is done with more care.
         let p = if first { self.skill.failed_grasp } else { self.skill.failed_grasp / 3.0 };
@@ -255,13 +256,21 @@ impl Operator {
         match self.task {
             TaskKind::Lift => -0.003,
             TaskKind::Can => 0.01,
-            TaskKind::Square => 0.012,
+            TaskKind::Square => 0.01,
         }
     }
 
     /// The current phase, for diagnostics (`approach`, `descend`, `grasp`, ...).
     pub fn phase_name(&self) -> String {
         format!("{:?}", self.phase).to_lowercase()
+    }
+
+    /// How much too high a failed grasp closes: the pads pass just above the object's top.
+    fn miss_height(&self) -> f64 {
+        match self.task {
+            TaskKind::Can => 0.075,
+            _ => 0.045,
+        }
     }
 
     /// The action for the next control step.
@@ -323,21 +332,22 @@ impl Operator {
             }
             Phase::Descend => {
                 let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { 0.045 } else { 0.0 };
+                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
                 let mut target = math::add(grasp, [0.0, 0.0, depth]);
                 let err = math::sub(target, v.eef);
                 // Go down only while centred over the grasp point.
-                if err[0].hypot(err[1]) > 0.006 {
+                let centred = if self.task == TaskKind::Can { 0.004 } else { 0.006 };
+                if err[0].hypot(err[1]) > centred {
                     target[2] = v.eef[2];
                 }
-                if (math::norm(err) < 0.009) || self.phase_steps > 30 {
+                if (err[0].hypot(err[1]) < centred + 0.001 && err[2].abs() < 0.004) || self.phase_steps > 30 {
                     self.enter(Phase::Grasp);
                 }
                 (target, self.grasp_yaw, open)
             }
             Phase::Grasp => {
                 let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { 0.045 } else { 0.0 };
+                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
                 let target = math::add(grasp, [0.0, 0.0, depth]);
                 if self.phase_steps >= 9 {
                     self.grasp_eef_z = v.eef[2];
