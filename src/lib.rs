@@ -5,3 +5,4 @@
 //! executes each run's stages, sharing what runs have in common. See `docs/ARCHITECTURE.md`.
 
 pub mod episode;
+pub mod model;

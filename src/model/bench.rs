@@ -1,0 +1,179 @@
+//! `pacl bench model`: times the fixed benchmark network (Chi et al.'s U-Net at down dims
+//! (64, 128, 256) over a 40-D state MLP, 16 × 7 action chunks, 5,527,367 parameters) on the
+//! chosen backend, so that it can be compared with `benches/dp_bench.py` (the same network in
+//! PyTorch eager) on the same threads.
+//!
+//! Figures: `train_step_b256` (forward, MSE, backward, AdamW step at batch 256),
+//! `sample_n12_ddim10` and `sample_n12_ddim100` (12 candidates for one observation), and
+//! `critic_score_n12` (min of twin Q over 12 candidate chunks). Median of `--iters` runs after
+//! `--warmup` runs.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+
+use super::backend::BackendKind;
+use super::critic::{Critic, CriticOptions, CriticVariant};
+use super::diffusion::{NoiseSchedule, normal_tensor};
+use super::encoder::{EncoderOptions, ObsInput};
+use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw};
+use super::rng::Rng;
+use super::{tensor_from_vec, tensor_to_vec};
+
+/// Parameters of the benchmark network; PyTorch's count of the same network.
+pub const BENCH_PARAMS: usize = 5_527_367;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Print one JSON object per figure.
+    #[arg(long)]
+    pub json: bool,
+    /// Backend: flex, tch, tch-cuda or cuda.
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+    /// Worker threads of the CPU backend (0: the machine's default).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Timed runs per figure (the median is reported).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// Untimed runs before timing.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Only these figures (comma separated names); all by default.
+    #[arg(long)]
+    pub only: Option<String>,
+}
+
+/// The fixed benchmark network's options.
+pub fn bench_policy_options() -> PolicyOptions {
+    let mut o = PolicyOptions::chi(EncoderOptions::lowdim(1, 40, 256, 64), 7);
+    o.down_dims = vec![64, 128, 256];
+    o
+}
+
+/// The benchmark critic: the same state MLP, latent 64, hidden 256, Q over 8 × 7 actions.
+pub fn bench_critic_options() -> CriticOptions {
+    let mut o = CriticOptions::new(CriticVariant::Pacl, EncoderOptions::lowdim(1, 40, 256, 64), 7, 8);
+    o.latent_dim = 64;
+    o.hidden_dim = 256;
+    o
+}
+
+/// One measured figure.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Figure {
+    pub name: String,
+    pub ms: f64,
+    pub params: usize,
+    pub backend: String,
+    pub threads: usize,
+}
+
+fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) -> f64 {
+    for _ in 0..warmup {
+        f();
+    }
+    let mut times: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            device.sync().expect("device sync");
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(|a, b| a.total_cmp(b));
+    let n = times.len();
+    if n % 2 == 1 { times[n / 2] } else { (times[n / 2 - 1] + times[n / 2]) / 2.0 }
+}
+
+/// Runs the benchmark and returns the figures.
+pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
+    if args.threads > 0 {
+        // The flex backend runs on rayon's global pool; it may already exist (tests).
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
+    }
+    let kind = BackendKind::parse(&args.backend)?;
+    let device = kind.device()?;
+    let wanted = |name: &str| args.only.as_ref().is_none_or(|o| o.split(',').any(|x| x.trim() == name));
+    device.seed(0);
+    let opts = bench_policy_options();
+    let ad = device.clone().autodiff();
+    let mut model = DiffusionPolicy::new(&opts, &ad);
+    let params = model.num_params();
+    anyhow::ensure!(params == BENCH_PARAMS, "benchmark network has {params} parameters, expected {BENCH_PARAMS}");
+    let schedule = NoiseSchedule::squaredcos_cap_v2(100);
+    let mut rng = Rng::new(0);
+    let mut figures = Vec::new();
+    let mut push = |name: &str, ms: f64, params: usize| {
+        figures.push(Figure { name: name.into(), ms, params, backend: kind.name().into(), threads: args.threads })
+    };
+
+    if wanted("train_step_b256") {
+        let b = 256;
+        let obs = tensor_from_vec(rng.normals(b * 40), [b, 1, 40], &ad);
+        let actions = tensor_from_vec(rng.normals(b * 16 * 7).iter().map(|v| v.clamp(-1.0, 1.0)).collect(), [b, 16, 7], &ad);
+        let batch = PolicyBatch { obs: ObsInput::lowdim(obs), actions, conditions: None, action_mask: None };
+        let mut optim = adamw(1e-6);
+        let ms = median_ms(args.warmup, args.iters, &device, || {
+            let loss = model.loss(&batch, &schedule, &mut rng);
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-4, model.clone(), grads);
+        });
+        push("train_step_b256", ms, params);
+    }
+
+    let eval = model.valid();
+    let obs1 = ObsInput::lowdim(tensor_from_vec(rng.normals(40), [1, 1, 40], &device));
+    for steps in [10usize, 100] {
+        let name = format!("sample_n12_ddim{steps}");
+        if wanted(&name) {
+            let ms = median_ms(args.warmup.min(2), args.iters, &device, || {
+                let noise = normal_tensor(&mut rng, [12, 16, 7], &device);
+                let out = eval.sample_from_noise(&obs1, noise, steps, &schedule, None);
+                let _ = tensor_to_vec(out);
+            });
+            push(&name, ms, params);
+        }
+    }
+
+    if wanted("critic_score_n12") {
+        let copts = bench_critic_options();
+        let critic = Critic::new(&copts, &device);
+        let cparams = critic.num_params();
+        let obs12 = obs1.repeat_interleave(12);
+        let chunks: Tensor<3> = tensor_from_vec(rng.normals(12 * 8 * 7), [12, 8, 7], &device);
+        let ms = median_ms(args.warmup, args.iters, &device, || {
+            let _ = tensor_to_vec(critic.score(&obs12, chunks.clone(), copts.action_slots()));
+        });
+        push("critic_score_n12", ms, cparams);
+    }
+    Ok(figures)
+}
+
+/// Entry point of `pacl bench model`.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let figures = measure(args)?;
+    for f in &figures {
+        if args.json {
+            println!("{}", serde_json::to_string(f)?);
+        } else {
+            println!("{:<20} {:>10.2} ms  params {:>9}  backend {} ({} threads)", f.name, f.ms, f.params, f.backend, f.threads);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn benchmark_network_has_the_reference_parameter_count() {
+        let device = Device::flex();
+        let model = DiffusionPolicy::new(&bench_policy_options(), &device);
+        assert_eq!(model.num_params(), BENCH_PARAMS);
+    }
+}
