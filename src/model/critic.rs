@@ -562,14 +562,14 @@ mod tests {
         opts.hidden_dim = 32;
         opts.horizon_embed_dim = 4;
         opts.gamma = 0.9;
-        opts.target_ema = 0.05;
+        opts.target_ema = 0.1;
         opts.lr = 3e-3;
         let mut trainer = CriticTrainer::new(opts.clone(), &device);
         let mut rewards = vec![0.0; T];
         rewards[T - 1] = 1.0;
         let one_hot = |i: usize| (0..T).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
         let mut rng = Rng::new(3);
-        for _ in 0..steps {
+        for step in 0..steps {
             let tr: Vec<ChunkTransition> = (0..T).map(|t| chunk_transition(&rewards, t, opts.td_horizon(), opts.gamma, true)).collect();
             let h: Vec<usize> = tr.iter().map(|x| opts.sample_h(x.k, &mut rng)).collect();
             let rows = |idx: Vec<usize>| ObsInput::lowdim(tensor_from_vec(idx.into_iter().flat_map(one_hot).collect(), [T, 1, T], &ad));
@@ -583,7 +583,9 @@ mod tests {
                 dyn_obs: Some(rows((0..T).map(|t| (t + h[t]).min(T - 1)).collect())),
                 h,
             };
-            trainer.step(&batch, None, &mut rng);
+            // A lower rate at the end: Adam's jitter would otherwise bias the τ = 0.9 expectile up.
+            let lr = if step < steps * 7 / 10 { opts.lr } else { opts.lr / 10.0 };
+            trainer.step(&batch, Some(lr), &mut rng);
         }
         let critic = trainer.model.valid();
         let all = ObsInput::lowdim(tensor_from_vec((0..T).flat_map(one_hot).collect(), [T, 1, T], &device));
@@ -594,8 +596,8 @@ mod tests {
 
     #[test]
     fn tiny_critic_learns_a_sparse_reward_chain() {
-        for variant in [CriticVariant::Pacl, CriticVariant::OneStep] {
-            let (values, truth) = train_chain(variant, 500);
+        for (variant, steps) in [(CriticVariant::Pacl, 400), (CriticVariant::OneStep, 1000)] {
+            let (values, truth) = train_chain(variant, steps);
             for (t, (v, want)) in values.iter().zip(&truth).enumerate() {
                 assert!((v - want).abs() < 0.08, "{variant:?} V(s_{t}) = {v}, want {want}: {values:?}");
             }

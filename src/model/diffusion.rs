@@ -118,8 +118,8 @@ mod tests {
     fn schedule_matches_diffusers_values() {
         let s = NoiseSchedule::squaredcos_cap_v2(100);
         assert_eq!(s.train_steps(), 100);
-        // diffusers DDPMScheduler(100, beta_schedule="squaredcos_cap_v2").betas[0] ≈ 4.1194e-4
-        assert!((s.betas[0] - 4.1194e-4).abs() < 2e-6, "{}", s.betas[0]);
+        // β_0 = 1 − cos²(0.018/1.008 · π/2) / cos²(0.008/1.008 · π/2) ≈ 6.3128e-4
+        assert!((s.betas[0] - 6.3128e-4).abs() < 1e-7, "{}", s.betas[0]);
         assert!((s.betas[99] - 0.999).abs() < 1e-12);
         assert!(s.alphas_cumprod.windows(2).all(|w| w[1] < w[0]));
     }

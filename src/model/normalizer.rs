@@ -88,7 +88,10 @@ mod tests {
         let data = [0.0, 5.0, 10.0, 5.0, 4.0, 5.0];
         let n = MinMaxNormalizer::fit(&data, 2);
         let y = n.normalize(&data);
-        assert_eq!(y, vec![-1.0, 0.0, 1.0, 0.0, 0.6, 0.0]);
+        let want = [-1.0, 0.0, 1.0, 0.0, -0.2, 0.0]; // the constant second dimension maps to 0
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{y:?}");
+        }
         let back = n.unnormalize(&y);
         for (a, b) in back.iter().zip(data) {
             assert!((a - b).abs() < 1e-5);
