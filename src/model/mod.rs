@@ -17,6 +17,7 @@ pub mod diffusion;
 pub mod ema;
 pub mod encoder;
 pub mod labels;
+pub mod layers;
 pub mod normalizer;
 pub mod policy;
 pub mod rng;

@@ -7,9 +7,10 @@
 //! stored but never consumed.
 
 use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, activation};
+
+use super::layers::{Conv1dCl, Downsample1dCl, GroupNormCl, Upsample1dCl};
 
 /// Options of the U-Net (plain struct: the experiment schema maps onto it).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -43,29 +44,19 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     activation::mish(x)
 }
 
-fn conv1d(c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize, device: &Device) -> Conv1d {
-    Conv1dConfig::new(c_in, c_out, kernel)
-        .with_stride(stride)
-        .with_padding(PaddingConfig1d::Explicit(padding, padding))
-        .init(device)
-}
-
-/// Conv1d → GroupNorm → Mish.
+/// Conv1d → GroupNorm → Mish (channels-last: `[B, T, C]`).
 #[derive(Module, Debug)]
 pub struct Conv1dBlock {
-    conv: Conv1d,
-    norm: GroupNorm,
+    conv: Conv1dCl,
+    norm: GroupNormCl,
 }
 
 impl Conv1dBlock {
     pub fn new(c_in: usize, c_out: usize, kernel: usize, n_groups: usize, device: &Device) -> Self {
-        Self {
-            conv: conv1d(c_in, c_out, kernel, 1, kernel / 2, device),
-            norm: GroupNormConfig::new(n_groups, c_out).init(device),
-        }
+        Self { conv: Conv1dCl::new(c_in, c_out, kernel, device), norm: GroupNormCl::new(n_groups, c_out, device) }
     }
 
-    // [B, C_in, T] -> [B, C_out, T]
+    // [B, T, C_in] -> [B, T, C_out]
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         mish(self.norm.forward(self.conv.forward(x)))
     }
@@ -78,7 +69,7 @@ pub struct ConditionalResidualBlock1d {
     block0: Conv1dBlock,
     block1: Conv1dBlock,
     cond_encoder: Linear,
-    residual: Option<Conv1d>,
+    residual: Option<Conv1dCl>,
     out_channels: usize,
 }
 
@@ -88,19 +79,19 @@ impl ConditionalResidualBlock1d {
             block0: Conv1dBlock::new(c_in, c_out, kernel, n_groups, device),
             block1: Conv1dBlock::new(c_out, c_out, kernel, n_groups, device),
             cond_encoder: LinearConfig::new(cond_dim, 2 * c_out).init(device),
-            residual: (c_in != c_out).then(|| conv1d(c_in, c_out, 1, 1, 0, device)),
+            residual: (c_in != c_out).then(|| Conv1dCl::new(c_in, c_out, 1, device)),
             out_channels: c_out,
         }
     }
 
-    /// `x`: `[B, C_in, T]`, `cond_activated`: `mish(cond)`, `[B, cond_dim]` (Chi's cond encoder is
+    /// `x`: `[B, T, C_in]`, `cond_activated`: `mish(cond)`, `[B, cond_dim]` (Chi's cond encoder is
     /// Mish → Linear; the Mish is shared by all blocks, so the caller applies it once).
-    /// Returns `[B, C_out, T]`.
+    /// Returns `[B, T, C_out]`.
     pub fn forward(&self, x: Tensor<3>, cond_activated: Tensor<2>) -> Tensor<3> {
         let out = self.block0.forward(x.clone());
-        let embed = self.cond_encoder.forward(cond_activated).unsqueeze_dim::<3>(2); // [B, 2*C_out, 1]
-        let scale = embed.clone().narrow(1, 0, self.out_channels);
-        let bias = embed.narrow(1, self.out_channels, self.out_channels);
+        let embed = self.cond_encoder.forward(cond_activated).unsqueeze_dim::<3>(1); // [B, 1, 2·C_out]
+        let scale = embed.clone().narrow(2, 0, self.out_channels);
+        let bias = embed.narrow(2, self.out_channels, self.out_channels);
         let out = self.block1.forward(out * scale + bias);
         let skip = match &self.residual {
             Some(conv) => conv.forward(x),
@@ -130,14 +121,14 @@ pub fn sinusoidal_embedding(timesteps: &[f32], dim: usize, device: &Device) -> T
 struct DownLevel {
     res0: ConditionalResidualBlock1d,
     res1: ConditionalResidualBlock1d,
-    downsample: Option<Conv1d>,
+    downsample: Option<Downsample1dCl>,
 }
 
 #[derive(Module, Debug)]
 struct UpLevel {
     res0: ConditionalResidualBlock1d,
     res1: ConditionalResidualBlock1d,
-    upsample: ConvTranspose1d,
+    upsample: Upsample1dCl,
 }
 
 /// The conditional 1-D U-Net: predicts the noise of a noisy action chunk.
@@ -149,7 +140,7 @@ pub struct ConditionalUnet1d {
     mid: Vec<ConditionalResidualBlock1d>,
     up: Vec<UpLevel>,
     final_block: Conv1dBlock,
-    final_conv: Conv1d,
+    final_conv: Conv1dCl,
     step_embed_dim: usize,
 }
 
@@ -168,7 +159,7 @@ impl ConditionalUnet1d {
             .map(|(i, &(c_in, c_out))| DownLevel {
                 res0: ConditionalResidualBlock1d::new(c_in, c_out, cond_dim, k, g, device),
                 res1: ConditionalResidualBlock1d::new(c_out, c_out, cond_dim, k, g, device),
-                downsample: (i + 1 < n_levels).then(|| conv1d(c_out, c_out, 3, 2, 1, device)),
+                downsample: (i + 1 < n_levels).then(|| Downsample1dCl::new(c_out, c_out, device)),
             })
             .collect();
         let mid_dim = *opts.down_dims.last().expect("down_dims must not be empty");
@@ -181,10 +172,7 @@ impl ConditionalUnet1d {
             .map(|&(c_in, c_out)| UpLevel {
                 res0: ConditionalResidualBlock1d::new(2 * c_out, c_in, cond_dim, k, g, device),
                 res1: ConditionalResidualBlock1d::new(c_in, c_in, cond_dim, k, g, device),
-                upsample: ConvTranspose1dConfig::new([c_in, c_in], 4)
-                    .with_stride(2)
-                    .with_padding(1)
-                    .init(device),
+                upsample: Upsample1dCl::new(c_in, c_in, device),
             })
             .collect();
         let start = opts.down_dims[0];
@@ -195,7 +183,7 @@ impl ConditionalUnet1d {
             mid,
             up,
             final_block: Conv1dBlock::new(start, start, k, g, device),
-            final_conv: conv1d(start, opts.action_dim, 1, 1, 0, device),
+            final_conv: Conv1dCl::new(start, opts.action_dim, 1, device),
             step_embed_dim: dsed,
         }
     }
@@ -211,7 +199,8 @@ impl ConditionalUnet1d {
         // [B, dsed + global_cond_dim], activated once for every block's Mish → Linear.
         let cond = mish(Tensor::cat(vec![step, global_cond], 1));
 
-        let mut x = sample.swap_dims(1, 2); // [B, D_a, T]
+        // Channels-last throughout: [B, T, C] (see `layers`).
+        let mut x = sample;
         let mut skips = Vec::with_capacity(self.down.len());
         for level in &self.down {
             x = level.res0.forward(x, cond.clone());
@@ -226,13 +215,12 @@ impl ConditionalUnet1d {
         }
         for level in &self.up {
             let skip = skips.pop().expect("one skip per up level");
-            x = Tensor::cat(vec![x, skip], 1);
+            x = Tensor::cat(vec![x, skip], 2);
             x = level.res0.forward(x, cond.clone());
             x = level.res1.forward(x, cond.clone());
             x = level.upsample.forward(x);
         }
-        let x = self.final_conv.forward(self.final_block.forward(x));
-        x.swap_dims(1, 2) // [B, T, D_a]
+        self.final_conv.forward(self.final_block.forward(x)) // [B, T, D_a]
     }
 }
 

@@ -1,0 +1,226 @@
+//! Channels-last 1-D layers for the U-Net, written as one large matrix product each so that the
+//! CPU backend runs them as a single GEMM over `batch × time` rows instead of one small
+//! convolution per sample (profiling burn-flex showed its conv1d spending most of the step in
+//! 1-row GEMM micro-kernels at these short horizons).
+//!
+//! Activations are `[B, T, C]`. Parameters keep PyTorch's shapes and initialisation
+//! (`Conv1d.weight: [C_out, C_in, k]`, `ConvTranspose1d.weight: [C_in, C_out, k]`, uniform
+//! `±1/√fan_in`), so the parameter count equals the PyTorch network's.
+
+use burn::module::{Module, Param};
+use burn::nn::Initializer;
+use burn::tensor::{Device, Tensor};
+
+fn uniform_init<const D: usize>(shape: [usize; D], fan_in: usize, fan_out: usize, device: &Device) -> Param<Tensor<D>> {
+    Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false }.init_with(shape, Some(fan_in), Some(fan_out), device)
+}
+
+/// `[B, T, C]` → `[B, T + left + right, C]` with zero rows.
+fn pad_time(x: Tensor<3>, left: usize, right: usize) -> Tensor<3> {
+    let [b, _, c] = x.dims();
+    let device = x.device();
+    let mut parts = Vec::with_capacity(3);
+    if left > 0 {
+        parts.push(Tensor::zeros([b, left, c], &device));
+    }
+    parts.push(x);
+    if right > 0 {
+        parts.push(Tensor::zeros([b, right, c], &device));
+    }
+    if parts.len() == 1 { parts.pop().unwrap() } else { Tensor::cat(parts, 1) }
+}
+
+/// `[B, T, F] @ [F, C_out] + bias` as one GEMM over `B·T` rows.
+fn rows_matmul(x: Tensor<3>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3> {
+    let [b, t, f] = x.dims();
+    let c_out = w.dims()[1];
+    let y = x.reshape([b * t, f]).matmul(w);
+    let y = match bias {
+        Some(bias) => y + bias.unsqueeze_dim::<2>(0),
+        None => y,
+    };
+    y.reshape([b, t, c_out])
+}
+
+/// Stride-1 Conv1d with `k/2` zero padding on each side (odd `k`).
+#[derive(Module, Debug)]
+pub struct Conv1dCl {
+    /// `[C_out, C_in, k]`.
+    pub weight: Param<Tensor<3>>,
+    pub bias: Param<Tensor<1>>,
+    kernel: usize,
+}
+
+impl Conv1dCl {
+    pub fn new(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Self {
+        Self {
+            weight: uniform_init([c_out, c_in, kernel], c_in * kernel, c_out * kernel, device),
+            bias: uniform_init([c_out], c_in * kernel, c_out * kernel, device),
+            kernel,
+        }
+    }
+
+    /// `[C_out, C_in, k]` → `[k·C_in, C_out]`, row `j·C_in + c` (matches the unfolded input).
+    fn matrix(&self) -> Tensor<2> {
+        let [c_out, c_in, k] = self.weight.dims();
+        self.weight.val().permute([2, 1, 0]).reshape([k * c_in, c_out])
+    }
+
+    // [B, T, C_in] -> [B, T, C_out]
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let k = self.kernel;
+        let [_, t, _] = x.dims();
+        let unfolded = if k == 1 {
+            x
+        } else {
+            let padded = pad_time(x, k / 2, k / 2);
+            Tensor::cat((0..k).map(|j| padded.clone().narrow(1, j, t)).collect(), 2) // [B, T, k·C_in]
+        };
+        rows_matmul(unfolded, self.matrix(), Some(self.bias.val()))
+    }
+}
+
+/// Conv1d(k = 3, stride 2, padding 1): `[B, T, C]` → `[B, T/2, C_out]` (even `T`).
+#[derive(Module, Debug)]
+pub struct Downsample1dCl {
+    /// `[C_out, C_in, 3]`.
+    pub weight: Param<Tensor<3>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+impl Downsample1dCl {
+    pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
+        Self { weight: uniform_init([c_out, c_in, 3], c_in * 3, c_out * 3, device), bias: uniform_init([c_out], c_in * 3, c_out * 3, device) }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, t, c] = x.dims();
+        assert!(t % 2 == 0, "stride-2 downsampling needs an even horizon, got {t}");
+        let half = t / 2;
+        // Padded rows 2m, 2m+1, 2m+2 feed output m: pair the rows, then take the next pair's first.
+        let pairs = pad_time(x, 1, 1).reshape([b, half + 1, 2 * c]);
+        let taps = Tensor::cat(vec![pairs.clone().narrow(1, 0, half), pairs.narrow(1, 1, half).narrow(2, 0, c)], 2); // [B, T/2, 3C]
+        let [c_out, c_in, k] = self.weight.dims();
+        let w = self.weight.val().permute([2, 1, 0]).reshape([k * c_in, c_out]);
+        rows_matmul(taps, w, Some(self.bias.val()))
+    }
+}
+
+/// ConvTranspose1d(k = 4, stride 2, padding 1): `[B, T, C_in]` → `[B, 2T, C_out]`.
+///
+/// Output `2m` is `x[m]·W₁ + x[m−1]·W₃`, output `2m+1` is `x[m+1]·W₀ + x[m]·W₂`; both come from
+/// one GEMM over `[x[m−1], x[m], x[m+1]]` with a `[3·C_in, 2·C_out]` block weight.
+#[derive(Module, Debug)]
+pub struct Upsample1dCl {
+    /// `[C_in, C_out, 4]` (PyTorch's transposed-convolution layout).
+    pub weight: Param<Tensor<3>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+impl Upsample1dCl {
+    pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
+        // PyTorch computes the transposed conv's fan-in from weight.size(1) · k = C_out · k.
+        Self { weight: uniform_init([c_in, c_out, 4], c_out * 4, c_in * 4, device), bias: uniform_init([c_out], c_out * 4, c_in * 4, device) }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, t, c_in] = x.dims();
+        let w = self.weight.val();
+        let [_, c_out, _] = w.dims();
+        let device = x.device();
+        let tap = |j: usize| w.clone().narrow(2, j, 1).reshape([c_in, c_out]); // [C_in, C_out]
+        let zeros = Tensor::<2>::zeros([c_in, c_out], &device);
+        // Rows: x[m−1], x[m], x[m+1]; columns: even output, odd output.
+        let even = Tensor::cat(vec![tap(3), tap(1), zeros.clone()], 0); // [3C_in, C_out]
+        let odd = Tensor::cat(vec![zeros, tap(2), tap(0)], 0);
+        let block = Tensor::cat(vec![even, odd], 1); // [3C_in, 2C_out]
+        let padded = pad_time(x, 1, 1);
+        let taps = Tensor::cat(vec![padded.clone().narrow(1, 0, t), padded.clone().narrow(1, 1, t), padded.narrow(1, 2, t)], 2);
+        let bias = self.bias.val();
+        let y = rows_matmul(taps, block, Some(Tensor::cat(vec![bias.clone(), bias], 0))); // [B, T, 2C_out]
+        y.reshape([b, 2 * t, c_out])
+    }
+}
+
+/// GroupNorm over channels-last input `[B, T, C]`: statistics per sample and group over time and
+/// the group's channels, then a per-channel affine map.
+#[derive(Module, Debug)]
+pub struct GroupNormCl {
+    pub gamma: Param<Tensor<1>>,
+    pub beta: Param<Tensor<1>>,
+    groups: usize,
+}
+
+impl GroupNormCl {
+    pub fn new(groups: usize, channels: usize, device: &Device) -> Self {
+        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
+        Self {
+            gamma: Initializer::Ones.init_with([channels], None, None, device),
+            beta: Initializer::Zeros.init_with([channels], None, None, device),
+            groups,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, t, c] = x.dims();
+        let g = self.groups;
+        let xg = x.reshape([b, t, g, c / g]).swap_dims(1, 2).reshape([b, g, t * (c / g)]); // [B, G, T·C/G]
+        let mean = xg.clone().mean_dim(2);
+        let centered = xg - mean;
+        let var = centered.clone().square().mean_dim(2);
+        let normed = centered / var.add_scalar(1e-5).sqrt();
+        let normed = normed.reshape([b, g, t, c / g]).swap_dims(1, 2).reshape([b, t, c]);
+        normed * self.gamma.val().reshape([1, 1, c]) + self.beta.val().reshape([1, 1, c])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{tensor_from_vec, tensor_to_vec};
+    use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
+    use burn::nn::{GroupNormConfig, PaddingConfig1d};
+
+    fn close(a: &[f32], b: &[f32]) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+        }
+    }
+
+    fn input(b: usize, c: usize, t: usize, device: &Device) -> Tensor<3> {
+        // [B, C, T]
+        tensor_from_vec((0..b * c * t).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect(), [b, c, t], device)
+    }
+
+    #[test]
+    fn channels_last_layers_match_burn_reference_layers() {
+        let device = Device::flex();
+        device.seed(3);
+        let x = input(2, 3, 8, &device); // [B, C, T]
+        let xl = x.clone().swap_dims(1, 2); // [B, T, C]
+
+        let mine = Conv1dCl::new(3, 4, 5, &device);
+        let mut reference = Conv1dConfig::new(3, 4, 5).with_padding(PaddingConfig1d::Explicit(2, 2)).init(&device);
+        reference.weight = Param::from_tensor(mine.weight.val());
+        reference.bias = Some(Param::from_tensor(mine.bias.val()));
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+
+        let mine = Downsample1dCl::new(3, 4, &device);
+        let mut reference = Conv1dConfig::new(3, 4, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
+        reference.weight = Param::from_tensor(mine.weight.val());
+        reference.bias = Some(Param::from_tensor(mine.bias.val()));
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+
+        let mine = Upsample1dCl::new(3, 4, &device);
+        let mut reference = ConvTranspose1dConfig::new([3, 4], 4).with_stride(2).with_padding(1).init(&device);
+        reference.weight = Param::from_tensor(mine.weight.val());
+        reference.bias = Some(Param::from_tensor(mine.bias.val()));
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+
+        let x6 = input(2, 6, 5, &device);
+        let mine = GroupNormCl::new(3, 6, &device);
+        let reference = GroupNormConfig::new(3, 6).init(&device);
+        close(&tensor_to_vec(mine.forward(x6.clone().swap_dims(1, 2))), &tensor_to_vec(reference.forward(x6).swap_dims(1, 2)));
+    }
+}
