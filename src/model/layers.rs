@@ -45,8 +45,9 @@ fn rows_matmul(x: Tensor<3>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<3>
 /// Stride-1 Conv1d with `k/2` zero padding on each side (odd `k`).
 #[derive(Module, Debug)]
 pub struct Conv1dCl {
-    /// `[C_out, C_in, k]`.
-    pub weight: Param<Tensor<3>>,
+    /// `[k·C_in, C_out]`: row `j·C_in + c` holds PyTorch's `weight[:, c, j]`, so the forward pass
+    /// needs no per-call transpose.
+    pub weight: Param<Tensor<2>>,
     pub bias: Param<Tensor<1>>,
     kernel: usize,
 }
@@ -54,16 +55,10 @@ pub struct Conv1dCl {
 impl Conv1dCl {
     pub fn new(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Self {
         Self {
-            weight: uniform_init([c_out, c_in, kernel], c_in * kernel, c_out * kernel, device),
+            weight: uniform_init([kernel * c_in, c_out], c_in * kernel, c_out * kernel, device),
             bias: uniform_init([c_out], c_in * kernel, c_out * kernel, device),
             kernel,
         }
-    }
-
-    /// `[C_out, C_in, k]` → `[k·C_in, C_out]`, row `j·C_in + c` (matches the unfolded input).
-    fn matrix(&self) -> Tensor<2> {
-        let [c_out, c_in, k] = self.weight.dims();
-        self.weight.val().permute([2, 1, 0]).reshape([k * c_in, c_out])
     }
 
     // [B, T, C_in] -> [B, T, C_out]
@@ -76,21 +71,21 @@ impl Conv1dCl {
             let padded = pad_time(x, k / 2, k / 2);
             Tensor::cat((0..k).map(|j| padded.clone().narrow(1, j, t)).collect(), 2) // [B, T, k·C_in]
         };
-        rows_matmul(unfolded, self.matrix(), Some(self.bias.val()))
+        rows_matmul(unfolded, self.weight.val(), Some(self.bias.val()))
     }
 }
 
 /// Conv1d(k = 3, stride 2, padding 1): `[B, T, C]` → `[B, T/2, C_out]` (even `T`).
 #[derive(Module, Debug)]
 pub struct Downsample1dCl {
-    /// `[C_out, C_in, 3]`.
-    pub weight: Param<Tensor<3>>,
+    /// `[3·C_in, C_out]`, laid out as in [`Conv1dCl`].
+    pub weight: Param<Tensor<2>>,
     pub bias: Param<Tensor<1>>,
 }
 
 impl Downsample1dCl {
     pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
-        Self { weight: uniform_init([c_out, c_in, 3], c_in * 3, c_out * 3, device), bias: uniform_init([c_out], c_in * 3, c_out * 3, device) }
+        Self { weight: uniform_init([3 * c_in, c_out], c_in * 3, c_out * 3, device), bias: uniform_init([c_out], c_in * 3, c_out * 3, device) }
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
@@ -100,45 +95,41 @@ impl Downsample1dCl {
         // Padded rows 2m, 2m+1, 2m+2 feed output m: pair the rows, then take the next pair's first.
         let pairs = pad_time(x, 1, 1).reshape([b, half + 1, 2 * c]);
         let taps = Tensor::cat(vec![pairs.clone().narrow(1, 0, half), pairs.narrow(1, 1, half).narrow(2, 0, c)], 2); // [B, T/2, 3C]
-        let [c_out, c_in, k] = self.weight.dims();
-        let w = self.weight.val().permute([2, 1, 0]).reshape([k * c_in, c_out]);
-        rows_matmul(taps, w, Some(self.bias.val()))
+        rows_matmul(taps, self.weight.val(), Some(self.bias.val()))
     }
 }
 
 /// ConvTranspose1d(k = 4, stride 2, padding 1): `[B, T, C_in]` → `[B, 2T, C_out]`.
 ///
-/// Output `2m` is `x[m]·W₁ + x[m−1]·W₃`, output `2m+1` is `x[m+1]·W₀ + x[m]·W₂`; both come from
-/// one GEMM over `[x[m−1], x[m], x[m+1]]` with a `[3·C_in, 2·C_out]` block weight.
+/// Output `2m` is `x[m−1]·W₃ + x[m]·W₁`, output `2m+1` is `x[m]·W₂ + x[m+1]·W₀` (`W_j` =
+/// PyTorch's `weight[:, :, j]`): two GEMMs over neighbouring rows.
 #[derive(Module, Debug)]
 pub struct Upsample1dCl {
-    /// `[C_in, C_out, 4]` (PyTorch's transposed-convolution layout).
-    pub weight: Param<Tensor<3>>,
+    /// `[4·C_in, C_out]`: the taps in the order `W₃, W₁, W₂, W₀`, so that the even and the odd
+    /// outputs each use one contiguous half.
+    pub weight: Param<Tensor<2>>,
     pub bias: Param<Tensor<1>>,
 }
 
 impl Upsample1dCl {
     pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
         // PyTorch computes the transposed conv's fan-in from weight.size(1) · k = C_out · k.
-        Self { weight: uniform_init([c_in, c_out, 4], c_out * 4, c_in * 4, device), bias: uniform_init([c_out], c_out * 4, c_in * 4, device) }
+        Self { weight: uniform_init([4 * c_in, c_out], c_out * 4, c_in * 4, device), bias: uniform_init([c_out], c_out * 4, c_in * 4, device) }
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, t, c_in] = x.dims();
         let w = self.weight.val();
-        let [_, c_out, _] = w.dims();
-        let device = x.device();
-        let tap = |j: usize| w.clone().narrow(2, j, 1).reshape([c_in, c_out]); // [C_in, C_out]
-        let zeros = Tensor::<2>::zeros([c_in, c_out], &device);
-        // Rows: x[m−1], x[m], x[m+1]; columns: even output, odd output.
-        let even = Tensor::cat(vec![tap(3), tap(1), zeros.clone()], 0); // [3C_in, C_out]
-        let odd = Tensor::cat(vec![zeros, tap(2), tap(0)], 0);
-        let block = Tensor::cat(vec![even, odd], 1); // [3C_in, 2C_out]
-        let padded = pad_time(x, 1, 1);
-        let taps = Tensor::cat(vec![padded.clone().narrow(1, 0, t), padded.clone().narrow(1, 1, t), padded.narrow(1, 2, t)], 2);
+        let c_out = w.dims()[1];
+        let padded = pad_time(x, 1, 1); // row m + 1 is x[m]
+        let prev = padded.clone().narrow(1, 0, t);
+        let cur = padded.clone().narrow(1, 1, t);
+        let next = padded.narrow(1, 2, t);
         let bias = self.bias.val();
-        let y = rows_matmul(taps, block, Some(Tensor::cat(vec![bias.clone(), bias], 0))); // [B, T, 2C_out]
-        y.reshape([b, 2 * t, c_out])
+        let even = rows_matmul(Tensor::cat(vec![prev, cur.clone()], 2), w.clone().narrow(0, 0, 2 * c_in), Some(bias.clone()));
+        let odd = rows_matmul(Tensor::cat(vec![cur, next], 2), w.narrow(0, 2 * c_in, 2 * c_in), Some(bias));
+        // [B, T, 2, C_out] → [B, 2T, C_out]: row 2m even, 2m+1 odd.
+        Tensor::cat(vec![even.unsqueeze_dim::<4>(2), odd.unsqueeze_dim::<4>(2)], 2).reshape([b, 2 * t, c_out])
     }
 }
 
@@ -164,12 +155,12 @@ impl GroupNormCl {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, t, c] = x.dims();
         let g = self.groups;
-        let xg = x.reshape([b, t, g, c / g]).swap_dims(1, 2).reshape([b, g, t * (c / g)]); // [B, G, T·C/G]
-        let mean = xg.clone().mean_dim(2);
+        // Statistics over time and the group's channels without moving the data: [B, T, G, C/G].
+        let xg = x.reshape([b, t, g, c / g]);
+        let mean = xg.clone().mean_dim(3).mean_dim(1); // [B, 1, G, 1]
         let centered = xg - mean;
-        let var = centered.clone().square().mean_dim(2);
-        let normed = centered / var.add_scalar(1e-5).sqrt();
-        let normed = normed.reshape([b, g, t, c / g]).swap_dims(1, 2).reshape([b, t, c]);
+        let var = centered.clone().square().mean_dim(3).mean_dim(1);
+        let normed = (centered / var.add_scalar(1e-5).sqrt()).reshape([b, t, c]);
         normed * self.gamma.val().reshape([1, 1, c]) + self.beta.val().reshape([1, 1, c])
     }
 }
@@ -200,21 +191,25 @@ mod tests {
         let x = input(2, 3, 8, &device); // [B, C, T]
         let xl = x.clone().swap_dims(1, 2); // [B, T, C]
 
+        // [k·C_in, C_out] → PyTorch's [C_out, C_in, k]
+        let torch_layout = |w: Tensor<2>, k: usize, c_in: usize| w.reshape([k, c_in, 4]).permute([2, 1, 0]);
         let mine = Conv1dCl::new(3, 4, 5, &device);
         let mut reference = Conv1dConfig::new(3, 4, 5).with_padding(PaddingConfig1d::Explicit(2, 2)).init(&device);
-        reference.weight = Param::from_tensor(mine.weight.val());
+        reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 5, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
         close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 
         let mine = Downsample1dCl::new(3, 4, &device);
         let mut reference = Conv1dConfig::new(3, 4, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
-        reference.weight = Param::from_tensor(mine.weight.val());
+        reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 3, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
         close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 
         let mine = Upsample1dCl::new(3, 4, &device);
         let mut reference = ConvTranspose1dConfig::new([3, 4], 4).with_stride(2).with_padding(1).init(&device);
-        reference.weight = Param::from_tensor(mine.weight.val());
+        // Stored order W₃, W₁, W₂, W₀ → [C_in, C_out, 4] with tap j at index j.
+        let tap = |pos: usize| mine.weight.val().narrow(0, pos * 3, 3).unsqueeze_dim::<3>(2); // [C_in, C_out, 1]
+        reference.weight = Param::from_tensor(Tensor::cat(vec![tap(3), tap(1), tap(2), tap(0)], 2));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
         close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 

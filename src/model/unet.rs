@@ -39,8 +39,18 @@ impl UnetOptions {
     }
 }
 
-/// `x * tanh(softplus(x))`.
+/// Mish, `x · tanh(softplus(x))`, written with one `exp`: with `e = eˣ`,
+/// `tanh(ln(1 + e)) = (e² + 2e) / (e² + 2e + 2)`. (burn's `softplus` goes through `log1p` and
+/// `expm1`, scalar libm calls that showed up in the profile.) `x` is capped at 20 inside the
+/// exponential, where the ratio is 1 in f32 anyway.
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let e = x.clone().clamp_max(20.0).exp();
+    let n = e.clone() * e.add_scalar(2.0);
+    x * n.clone() / n.add_scalar(2.0)
+}
+
+/// burn's reference Mish (used by the tests).
+pub fn mish_reference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     activation::mish(x)
 }
 
@@ -235,6 +245,17 @@ mod tests {
         let unet = ConditionalUnet1d::new(&opts, &device);
         let out = unet.forward(Tensor::zeros([2, 8, 3], &device), &[1.0, 50.0], Tensor::ones([2, 5], &device));
         assert_eq!(out.dims(), [2, 8, 3]);
+    }
+
+    #[test]
+    fn mish_matches_burn() {
+        let device = Device::flex();
+        let x = super::super::tensor_from_vec((0..81).map(|i| (i as f32 - 40.0) * 0.75).collect(), [81], &device);
+        let a = super::super::tensor_to_vec(mish(x.clone()));
+        let b = super::super::tensor_to_vec(mish_reference(x));
+        for (p, q) in a.iter().zip(&b) {
+            assert!((p - q).abs() <= 1e-5 * q.abs().max(1.0), "{p} vs {q}");
+        }
     }
 
     #[test]
