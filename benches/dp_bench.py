@@ -179,7 +179,12 @@ def main():
     figures = []
 
     def emit(name, ms, n):
-        figures.append({"name": name, "ms": ms, "params": n, "backend": f"torch-{torch.__version__}-{dev.type}", "threads": a.threads})
+        f = {"name": name, "ms": ms, "params": n, "backend": f"torch-{torch.__version__}-{dev.type}", "threads": a.threads}
+        figures.append(f)
+        if a.json:
+            print(json.dumps(f), flush=True)
+        else:
+            print(f"{f['name']:<20} {f['ms']:>10.2f} ms  params {f['params']:>9}  backend {f['backend']} ({f['threads']} threads)", flush=True)
 
     if wanted("train_step_b256"):
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
@@ -233,11 +238,6 @@ def main():
 
         emit("critic_score_n12", median_ms(a.warmup, a.iters, score), cparams)
 
-    for f in figures:
-        if a.json:
-            print(json.dumps(f))
-        else:
-            print(f"{f['name']:<20} {f['ms']:>10.2f} ms  params {f['params']:>9}  backend {f['backend']} ({f['threads']} threads)")
 
 
 if __name__ == "__main__":
