@@ -26,6 +26,8 @@ enum BenchWhat {
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
-        Command::Bench { what: BenchWhat::Model(args) } => pacl::model::bench::run(&args),
+        Command::Bench {
+            what: BenchWhat::Model(args),
+        } => pacl::model::bench::run(&args),
     }
 }

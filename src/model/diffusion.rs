@@ -16,10 +16,17 @@ impl NoiseSchedule {
     /// `squaredcos_cap_v2` (Nichol & Dhariwal): `ᾱ(t) = cos²((t + 0.008)/1.008 · π/2)`,
     /// `β_i = min(1 − ᾱ((i+1)/T)/ᾱ(i/T), 0.999)`.
     pub fn squaredcos_cap_v2(train_steps: usize) -> Self {
-        let alpha_bar = |t: f64| ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let alpha_bar = |t: f64| {
+            ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
         let betas: Vec<f64> = (0..train_steps)
             .map(|i| {
-                let (t1, t2) = (i as f64 / train_steps as f64, (i + 1) as f64 / train_steps as f64);
+                let (t1, t2) = (
+                    i as f64 / train_steps as f64,
+                    (i + 1) as f64 / train_steps as f64,
+                );
                 (1.0 - alpha_bar(t2) / alpha_bar(t1)).min(0.999)
             })
             .collect();
@@ -31,7 +38,10 @@ impl NoiseSchedule {
                 acc
             })
             .collect();
-        Self { betas, alphas_cumprod }
+        Self {
+            betas,
+            alphas_cumprod,
+        }
     }
 
     pub fn train_steps(&self) -> usize {
@@ -69,7 +79,14 @@ impl NoiseSchedule {
 
     /// One deterministic DDIM step (η = 0) from `x_t` given the predicted noise; `x̂_0` is clipped
     /// to `[−1, 1]`. Returns `x_{t_prev}`.
-    pub fn ddim_step(&self, sample: Tensor<3>, eps: Tensor<3>, t: usize, t_prev: Option<usize>, clip: bool) -> Tensor<3> {
+    pub fn ddim_step(
+        &self,
+        sample: Tensor<3>,
+        eps: Tensor<3>,
+        t: usize,
+        t_prev: Option<usize>,
+        clip: bool,
+    ) -> Tensor<3> {
         let a_t = self.alphas_cumprod[t];
         let a_prev = t_prev.map(|p| self.alphas_cumprod[p]).unwrap_or(1.0);
         let x0 = (sample - eps.clone().mul_scalar((1.0 - a_t).sqrt())).div_scalar(a_t.sqrt());
@@ -78,7 +95,13 @@ impl NoiseSchedule {
     }
 
     /// Runs DDIM from `noise` `[B, T, D]` with `predict_eps(x_t, t)`.
-    pub fn ddim_sample(&self, noise: Tensor<3>, steps: usize, clip: bool, mut predict_eps: impl FnMut(Tensor<3>, usize) -> Tensor<3>) -> Tensor<3> {
+    pub fn ddim_sample(
+        &self,
+        noise: Tensor<3>,
+        steps: usize,
+        clip: bool,
+        mut predict_eps: impl FnMut(Tensor<3>, usize) -> Tensor<3>,
+    ) -> Tensor<3> {
         let ts = self.ddim_timesteps(steps);
         let mut x = noise;
         for (i, &t) in ts.iter().enumerate() {
@@ -127,7 +150,10 @@ mod tests {
     #[test]
     fn ddim_timesteps_leading() {
         let s = NoiseSchedule::squaredcos_cap_v2(100);
-        assert_eq!(s.ddim_timesteps(10), vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
+        assert_eq!(
+            s.ddim_timesteps(10),
+            vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+        );
         assert_eq!(s.ddim_timesteps(100).len(), 100);
     }
 

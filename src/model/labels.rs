@@ -9,8 +9,8 @@
 //! so an uninformative critic labels every deployment chunk null instead of calling all of them
 //! good.
 
-use super::adapter::Condition;
 use super::ModelError;
+use super::adapter::Condition;
 
 /// Where a chunk comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -43,7 +43,9 @@ impl Conditioning {
             "outcome" => Ok(Self::Outcome),
             "q-minus-v" => Ok(Self::QMinusV),
             "q" => Ok(Self::Q),
-            other => Err(ModelError::Option(format!("unknown conditioning `{other}`, expected one of none, source, outcome, q-minus-v, q"))),
+            other => Err(ModelError::Option(format!(
+                "unknown conditioning `{other}`, expected one of none, source, outcome, q-minus-v, q"
+            ))),
         }
     }
 }
@@ -92,20 +94,53 @@ pub struct Thresholds {
 
 /// Labels every chunk for a strategy; `None` for `none` (plain fine-tuning, no adapter).
 /// `percentiles` is `actor.percentiles` (SPEC default `(40, 60)`).
-pub fn quality_conditions(strategy: Conditioning, chunks: &[ChunkScore], percentiles: (f64, f64)) -> Option<(Vec<Condition>, Option<Thresholds>)> {
+pub fn quality_conditions(
+    strategy: Conditioning,
+    chunks: &[ChunkScore],
+    percentiles: (f64, f64),
+) -> Option<(Vec<Condition>, Option<Thresholds>)> {
     use ChunkSource::*;
     let deploy = |c: &ChunkScore| c.source != Human;
     match strategy {
         Conditioning::None => None,
-        Conditioning::Source => Some((chunks.iter().map(|c| if deploy(c) { Condition::Bad } else { Condition::Good }).collect(), None)),
+        Conditioning::Source => Some((
+            chunks
+                .iter()
+                .map(|c| {
+                    if deploy(c) {
+                        Condition::Bad
+                    } else {
+                        Condition::Good
+                    }
+                })
+                .collect(),
+            None,
+        )),
         Conditioning::Outcome => Some((
-            chunks.iter().map(|c| if c.source == DeployFailure { Condition::Bad } else { Condition::Good }).collect(),
+            chunks
+                .iter()
+                .map(|c| {
+                    if c.source == DeployFailure {
+                        Condition::Bad
+                    } else {
+                        Condition::Good
+                    }
+                })
+                .collect(),
             None,
         )),
         Conditioning::Q | Conditioning::QMinusV => {
-            let score = |c: &ChunkScore| if strategy == Conditioning::Q { c.q } else { c.q - c.v };
+            let score = |c: &ChunkScore| {
+                if strategy == Conditioning::Q {
+                    c.q
+                } else {
+                    c.q - c.v
+                }
+            };
             let deployed: Vec<f32> = chunks.iter().filter(|c| deploy(c)).map(score).collect();
-            let thresholds = percentile(&deployed, percentiles.0).zip(percentile(&deployed, percentiles.1)).map(|(lower, upper)| Thresholds { lower, upper });
+            let thresholds = percentile(&deployed, percentiles.0)
+                .zip(percentile(&deployed, percentiles.1))
+                .map(|(lower, upper)| Thresholds { lower, upper });
             let labels = chunks
                 .iter()
                 .map(|c| match (c.source, thresholds) {
@@ -141,22 +176,51 @@ mod tests {
     #[test]
     fn q_labels_use_deployment_percentiles_only() {
         // Deployment q: 0..=9 → δ_l = 3.6, δ_u = 5.4; the human chunk's huge q must not move them.
-        let mut chunks: Vec<ChunkScore> = (0..10).map(|i| chunk(if i % 2 == 0 { DeploySuccess } else { DeployFailure }, i as f32, 0.0)).collect();
+        let mut chunks: Vec<ChunkScore> = (0..10)
+            .map(|i| {
+                chunk(
+                    if i % 2 == 0 {
+                        DeploySuccess
+                    } else {
+                        DeployFailure
+                    },
+                    i as f32,
+                    0.0,
+                )
+            })
+            .collect();
         chunks.push(chunk(Human, -100.0, 0.0));
         let (labels, t) = quality_conditions(Conditioning::Q, &chunks, (40.0, 60.0)).unwrap();
         let t = t.unwrap();
         assert!((t.lower - 3.6).abs() < 1e-6 && (t.upper - 5.4).abs() < 1e-6);
-        let expect: Vec<Condition> = (0..10).map(|i| if i <= 3 { Condition::Bad } else if i >= 6 { Condition::Good } else { Condition::Null }).collect();
+        let expect: Vec<Condition> = (0..10)
+            .map(|i| {
+                if i <= 3 {
+                    Condition::Bad
+                } else if i >= 6 {
+                    Condition::Good
+                } else {
+                    Condition::Null
+                }
+            })
+            .collect();
         assert_eq!(&labels[..10], &expect[..]);
         assert_eq!(labels[10], Condition::Good, "every D_h chunk is good");
     }
 
     #[test]
     fn q_minus_v_uses_the_advantage() {
-        let chunks = vec![chunk(DeployFailure, 5.0, 5.0), chunk(DeployFailure, 1.0, 0.0), chunk(DeploySuccess, 3.0, 4.0)];
+        let chunks = vec![
+            chunk(DeployFailure, 5.0, 5.0),
+            chunk(DeployFailure, 1.0, 0.0),
+            chunk(DeploySuccess, 3.0, 4.0),
+        ];
         // advantages 0, 1, −1 → δ_l = −0.2, δ_u = 0.2
         let (labels, _) = quality_conditions(Conditioning::QMinusV, &chunks, (40.0, 60.0)).unwrap();
-        assert_eq!(labels, vec![Condition::Null, Condition::Good, Condition::Bad]);
+        assert_eq!(
+            labels,
+            vec![Condition::Null, Condition::Good, Condition::Bad]
+        );
     }
 
     #[test]
@@ -165,7 +229,10 @@ mod tests {
         let (labels, _) = quality_conditions(Conditioning::Q, &all_equal, (40.0, 60.0)).unwrap();
         assert!(labels.iter().all(|c| *c == Condition::Null), "{labels:?}");
         // Heavy ties at the threshold: values above are good, below bad, at it null.
-        let tied: Vec<ChunkScore> = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0].iter().map(|&q| chunk(DeployFailure, q, 0.0)).collect();
+        let tied: Vec<ChunkScore> = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0]
+            .iter()
+            .map(|&q| chunk(DeployFailure, q, 0.0))
+            .collect();
         let (labels, t) = quality_conditions(Conditioning::Q, &tied, (40.0, 60.0)).unwrap();
         assert_eq!((t.unwrap().lower, t.unwrap().upper), (1.0, 1.0));
         assert_eq!(labels[0], Condition::Bad);
@@ -175,13 +242,18 @@ mod tests {
         assert_eq!(threshold_condition(2.0, 1.0, 2.0), Condition::Good);
         assert_eq!(threshold_condition(1.0, 1.0, 2.0), Condition::Bad);
         // No deployment chunks: human chunks good, nothing else to label.
-        let (labels, t) = quality_conditions(Conditioning::Q, &[chunk(Human, 1.0, 0.0)], (40.0, 60.0)).unwrap();
+        let (labels, t) =
+            quality_conditions(Conditioning::Q, &[chunk(Human, 1.0, 0.0)], (40.0, 60.0)).unwrap();
         assert_eq!((labels, t), (vec![Condition::Good], None));
     }
 
     #[test]
     fn source_and_outcome_strategies() {
-        let chunks = vec![chunk(Human, 0.0, 0.0), chunk(DeploySuccess, 0.0, 0.0), chunk(DeployFailure, 0.0, 0.0)];
+        let chunks = vec![
+            chunk(Human, 0.0, 0.0),
+            chunk(DeploySuccess, 0.0, 0.0),
+            chunk(DeployFailure, 0.0, 0.0),
+        ];
         let (s, _) = quality_conditions(Conditioning::Source, &chunks, (40.0, 60.0)).unwrap();
         assert_eq!(s, vec![Condition::Good, Condition::Bad, Condition::Bad]);
         let (o, _) = quality_conditions(Conditioning::Outcome, &chunks, (40.0, 60.0)).unwrap();

@@ -11,8 +11,17 @@ use burn::module::{Module, Param};
 use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
-fn uniform_init<const D: usize>(shape: [usize; D], fan_in: usize, fan_out: usize, device: &Device) -> Param<Tensor<D>> {
-    Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false }.init_with(shape, Some(fan_in), Some(fan_out), device)
+fn uniform_init<const D: usize>(
+    shape: [usize; D],
+    fan_in: usize,
+    fan_out: usize,
+    device: &Device,
+) -> Param<Tensor<D>> {
+    Initializer::KaimingUniform {
+        gain: 1.0 / 3f64.sqrt(),
+        fan_out_only: false,
+    }
+    .init_with(shape, Some(fan_in), Some(fan_out), device)
 }
 
 /// `[B, T, C]` → `[B, T + left + right, C]` with zero rows.
@@ -27,7 +36,11 @@ fn pad_time(x: Tensor<3>, left: usize, right: usize) -> Tensor<3> {
     if right > 0 {
         parts.push(Tensor::zeros([b, right, c], &device));
     }
-    if parts.len() == 1 { parts.pop().unwrap() } else { Tensor::cat(parts, 1) }
+    if parts.len() == 1 {
+        parts.pop().unwrap()
+    } else {
+        Tensor::cat(parts, 1)
+    }
 }
 
 /// `[B, T, F] @ [F, C_out] + bias` as one GEMM over `B·T` rows.
@@ -55,7 +68,12 @@ pub struct Conv1dCl {
 impl Conv1dCl {
     pub fn new(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Self {
         Self {
-            weight: uniform_init([kernel * c_in, c_out], c_in * kernel, c_out * kernel, device),
+            weight: uniform_init(
+                [kernel * c_in, c_out],
+                c_in * kernel,
+                c_out * kernel,
+                device,
+            ),
             bias: uniform_init([c_out], c_in * kernel, c_out * kernel, device),
             kernel,
         }
@@ -85,16 +103,28 @@ pub struct Downsample1dCl {
 
 impl Downsample1dCl {
     pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
-        Self { weight: uniform_init([3 * c_in, c_out], c_in * 3, c_out * 3, device), bias: uniform_init([c_out], c_in * 3, c_out * 3, device) }
+        Self {
+            weight: uniform_init([3 * c_in, c_out], c_in * 3, c_out * 3, device),
+            bias: uniform_init([c_out], c_in * 3, c_out * 3, device),
+        }
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, t, c] = x.dims();
-        assert!(t % 2 == 0, "stride-2 downsampling needs an even horizon, got {t}");
+        assert!(
+            t % 2 == 0,
+            "stride-2 downsampling needs an even horizon, got {t}"
+        );
         let half = t / 2;
         // Padded rows 2m, 2m+1, 2m+2 feed output m: pair the rows, then take the next pair's first.
         let pairs = pad_time(x, 1, 1).reshape([b, half + 1, 2 * c]);
-        let taps = Tensor::cat(vec![pairs.clone().narrow(1, 0, half), pairs.narrow(1, 1, half).narrow(2, 0, c)], 2); // [B, T/2, 3C]
+        let taps = Tensor::cat(
+            vec![
+                pairs.clone().narrow(1, 0, half),
+                pairs.narrow(1, 1, half).narrow(2, 0, c),
+            ],
+            2,
+        ); // [B, T/2, 3C]
         rows_matmul(taps, self.weight.val(), Some(self.bias.val()))
     }
 }
@@ -114,7 +144,10 @@ pub struct Upsample1dCl {
 impl Upsample1dCl {
     pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
         // PyTorch computes the transposed conv's fan-in from weight.size(1) · k = C_out · k.
-        Self { weight: uniform_init([4 * c_in, c_out], c_out * 4, c_in * 4, device), bias: uniform_init([c_out], c_out * 4, c_in * 4, device) }
+        Self {
+            weight: uniform_init([4 * c_in, c_out], c_out * 4, c_in * 4, device),
+            bias: uniform_init([c_out], c_out * 4, c_in * 4, device),
+        }
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
@@ -126,10 +159,22 @@ impl Upsample1dCl {
         let cur = padded.clone().narrow(1, 1, t);
         let next = padded.narrow(1, 2, t);
         let bias = self.bias.val();
-        let even = rows_matmul(Tensor::cat(vec![prev, cur.clone()], 2), w.clone().narrow(0, 0, 2 * c_in), Some(bias.clone()));
-        let odd = rows_matmul(Tensor::cat(vec![cur, next], 2), w.narrow(0, 2 * c_in, 2 * c_in), Some(bias));
+        let even = rows_matmul(
+            Tensor::cat(vec![prev, cur.clone()], 2),
+            w.clone().narrow(0, 0, 2 * c_in),
+            Some(bias.clone()),
+        );
+        let odd = rows_matmul(
+            Tensor::cat(vec![cur, next], 2),
+            w.narrow(0, 2 * c_in, 2 * c_in),
+            Some(bias),
+        );
         // [B, T, 2, C_out] → [B, 2T, C_out]: row 2m even, 2m+1 odd.
-        Tensor::cat(vec![even.unsqueeze_dim::<4>(2), odd.unsqueeze_dim::<4>(2)], 2).reshape([b, 2 * t, c_out])
+        Tensor::cat(
+            vec![even.unsqueeze_dim::<4>(2), odd.unsqueeze_dim::<4>(2)],
+            2,
+        )
+        .reshape([b, 2 * t, c_out])
     }
 }
 
@@ -144,7 +189,10 @@ pub struct GroupNormCl {
 
 impl GroupNormCl {
     pub fn new(groups: usize, channels: usize, device: &Device) -> Self {
-        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
+        assert!(
+            channels % groups == 0,
+            "{channels} channels do not split into {groups} groups"
+        );
         Self {
             gamma: Initializer::Ones.init_with([channels], None, None, device),
             beta: Initializer::Zeros.init_with([channels], None, None, device),
@@ -181,7 +229,13 @@ mod tests {
 
     fn input(b: usize, c: usize, t: usize, device: &Device) -> Tensor<3> {
         // [B, C, T]
-        tensor_from_vec((0..b * c * t).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect(), [b, c, t], device)
+        tensor_from_vec(
+            (0..b * c * t)
+                .map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0)
+                .collect(),
+            [b, c, t],
+            device,
+        )
     }
 
     #[test]
@@ -192,30 +246,56 @@ mod tests {
         let xl = x.clone().swap_dims(1, 2); // [B, T, C]
 
         // [k·C_in, C_out] → PyTorch's [C_out, C_in, k]
-        let torch_layout = |w: Tensor<2>, k: usize, c_in: usize| w.reshape([k, c_in, 4]).permute([2, 1, 0]);
+        let torch_layout =
+            |w: Tensor<2>, k: usize, c_in: usize| w.reshape([k, c_in, 4]).permute([2, 1, 0]);
         let mine = Conv1dCl::new(3, 4, 5, &device);
-        let mut reference = Conv1dConfig::new(3, 4, 5).with_padding(PaddingConfig1d::Explicit(2, 2)).init(&device);
+        let mut reference = Conv1dConfig::new(3, 4, 5)
+            .with_padding(PaddingConfig1d::Explicit(2, 2))
+            .init(&device);
         reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 5, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+        close(
+            &tensor_to_vec(mine.forward(xl.clone())),
+            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
+        );
 
         let mine = Downsample1dCl::new(3, 4, &device);
-        let mut reference = Conv1dConfig::new(3, 4, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
+        let mut reference = Conv1dConfig::new(3, 4, 3)
+            .with_stride(2)
+            .with_padding(PaddingConfig1d::Explicit(1, 1))
+            .init(&device);
         reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 3, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+        close(
+            &tensor_to_vec(mine.forward(xl.clone())),
+            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
+        );
 
         let mine = Upsample1dCl::new(3, 4, &device);
-        let mut reference = ConvTranspose1dConfig::new([3, 4], 4).with_stride(2).with_padding(1).init(&device);
+        let mut reference = ConvTranspose1dConfig::new([3, 4], 4)
+            .with_stride(2)
+            .with_padding(1)
+            .init(&device);
         // Stored order W₃, W₁, W₂, W₀ → [C_in, C_out, 4] with tap j at index j.
-        let tap = |pos: usize| mine.weight.val().narrow(0, pos * 3, 3).unsqueeze_dim::<3>(2); // [C_in, C_out, 1]
+        let tap = |pos: usize| {
+            mine.weight
+                .val()
+                .narrow(0, pos * 3, 3)
+                .unsqueeze_dim::<3>(2)
+        }; // [C_in, C_out, 1]
         reference.weight = Param::from_tensor(Tensor::cat(vec![tap(3), tap(1), tap(2), tap(0)], 2));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
+        close(
+            &tensor_to_vec(mine.forward(xl.clone())),
+            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
+        );
 
         let x6 = input(2, 6, 5, &device);
         let mine = GroupNormCl::new(3, 6, &device);
         let reference = GroupNormConfig::new(3, 6).init(&device);
-        close(&tensor_to_vec(mine.forward(x6.clone().swap_dims(1, 2))), &tensor_to_vec(reference.forward(x6).swap_dims(1, 2)));
+        close(
+            &tensor_to_vec(mine.forward(x6.clone().swap_dims(1, 2))),
+            &tensor_to_vec(reference.forward(x6).swap_dims(1, 2)),
+        );
     }
 }

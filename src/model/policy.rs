@@ -77,7 +77,9 @@ impl DiffusionPolicy {
     pub fn new(opts: &PolicyOptions, device: &Device) -> Self {
         Self {
             encoder: ObsEncoder::new(&opts.encoder, device),
-            adapter: opts.adapter_embed_dim.map(|e| ConditionAdapter::new(e, opts.encoder.feature_dim(), device)),
+            adapter: opts
+                .adapter_embed_dim
+                .map(|e| ConditionAdapter::new(e, opts.encoder.feature_dim(), device)),
             unet: ConditionalUnet1d::new(&opts.unet(), device),
         }
     }
@@ -89,7 +91,12 @@ impl DiffusionPolicy {
     }
 
     /// The global condition `[B, F]`: the observation feature plus the adapter's term.
-    pub fn global_condition(&self, obs: &ObsInput, conditions: Option<&[Condition]>, rng: Option<&mut Rng>) -> Tensor<2> {
+    pub fn global_condition(
+        &self,
+        obs: &ObsInput,
+        conditions: Option<&[Condition]>,
+        rng: Option<&mut Rng>,
+    ) -> Tensor<2> {
         let feature = self.encoder.forward(obs, rng);
         match (&self.adapter, conditions) {
             (Some(adapter), Some(c)) => adapter.forward(feature, c),
@@ -126,12 +133,17 @@ impl DiffusionPolicy {
     ) -> Tensor<3> {
         let b = obs.batch_size();
         let total = noise.dims()[0];
-        assert!(b > 0 && total % b == 0, "noise rows ({total}) must be a multiple of the observation rows ({b})");
+        assert!(
+            b > 0 && total % b == 0,
+            "noise rows ({total}) must be a multiple of the observation rows ({b})"
+        );
         let n = total / b;
         let conditions = condition.map(|c| vec![c; b]);
         let cond = self.global_condition(obs, conditions.as_deref(), None); // [B, F]
         let cond = if n == 1 { cond } else { repeat_rows(cond, n) }; // [B·N, F]
-        schedule.ddim_sample(noise, ddim_steps, true, |x, t| self.unet.forward(x, &vec![t as f32; total], cond.clone()))
+        schedule.ddim_sample(noise, ddim_steps, true, |x, t| {
+            self.unet.forward(x, &vec![t as f32; total], cond.clone())
+        })
     }
 
     /// Samples `n` chunks per observation row: `[B·N, H_p, D_a]`, row `b·N + i`.
@@ -152,14 +164,19 @@ impl DiffusionPolicy {
     }
 
     pub fn device(&self) -> Device {
-        self.devices().into_iter().next().expect("a policy has parameters")
+        self.devices()
+            .into_iter()
+            .next()
+            .expect("a policy has parameters")
     }
 }
 
 /// `[B, F]` → `[B·n, F]`, each row repeated `n` times consecutively.
 pub fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
     let [b, f] = x.dims();
-    x.unsqueeze_dim::<3>(1).expand([b, n, f]).reshape([b * n, f])
+    x.unsqueeze_dim::<3>(1)
+        .expand([b, n, f])
+        .reshape([b * n, f])
 }
 
 /// One training batch of the policy.
@@ -185,12 +202,21 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         // Chi et al.: AdamW lr 1e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6.
-        Self { lr: 1e-4, weight_decay: 1e-6, ema: EmaSchedule::default() }
+        Self {
+            lr: 1e-4,
+            weight_decay: 1e-6,
+            ema: EmaSchedule::default(),
+        }
     }
 }
 
 pub fn adamw(weight_decay: f32) -> ModuleOptimizer {
-    AdamWConfig::new().with_beta_1(0.95).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(weight_decay).init()
+    AdamWConfig::new()
+        .with_beta_1(0.95)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(weight_decay)
+        .init()
 }
 
 /// Owns the trained policy (on an autodiff device), its optimiser and its EMA copy.
@@ -218,7 +244,15 @@ impl PolicyTrainer {
         let ema = Ema::new(&model, train.ema.clone());
         let schedule = NoiseSchedule::squaredcos_cap_v2(opts.train_steps);
         let optim = adamw(train.weight_decay);
-        Self { opts, train, model, ema, optim, schedule, steps: 0 }
+        Self {
+            opts,
+            train,
+            model,
+            ema,
+            optim,
+            schedule,
+            steps: 0,
+        }
     }
 
     /// One optimiser step; returns the loss. `lr` overrides the configured rate (for schedules).
@@ -234,8 +268,24 @@ impl PolicyTrainer {
     }
 
     /// Draws `n` chunks per observation from the EMA policy (unnormalised by the caller).
-    pub fn sample_ema(&self, obs: &ObsInput, n: usize, ddim_steps: usize, condition: Option<Condition>, rng: &mut Rng) -> Tensor<3> {
-        self.ema.model.sample(obs, n, ddim_steps, &self.schedule, condition, self.opts.action_dim, self.opts.horizon, rng)
+    pub fn sample_ema(
+        &self,
+        obs: &ObsInput,
+        n: usize,
+        ddim_steps: usize,
+        condition: Option<Condition>,
+        rng: &mut Rng,
+    ) -> Tensor<3> {
+        self.ema.model.sample(
+            obs,
+            n,
+            ddim_steps,
+            &self.schedule,
+            condition,
+            self.opts.action_dim,
+            self.opts.horizon,
+            rng,
+        )
     }
 }
 
@@ -265,13 +315,23 @@ mod tests {
         let opts = tiny(None);
         let policy = DiffusionPolicy::new(&opts, &device);
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let obs = ObsInput::lowdim(tensor_from_vec(vec![0.1, -0.2, 0.3, 0.4], [2, 1, 2], &device));
+        let obs = ObsInput::lowdim(tensor_from_vec(
+            vec![0.1, -0.2, 0.3, 0.4],
+            [2, 1, 2],
+            &device,
+        ));
         let noise = normal_tensor(&mut Rng::new(5), [6, 4, 1], &device);
         let a = tensor_to_vec(policy.sample_from_noise(&obs, noise.clone(), 10, &schedule, None));
         let b = tensor_to_vec(policy.sample_from_noise(&obs, noise, 10, &schedule, None));
         assert_eq!(a, b);
         assert!(a.iter().all(|v| v.is_finite()));
-        let other = tensor_to_vec(policy.sample_from_noise(&obs, normal_tensor(&mut Rng::new(6), [6, 4, 1], &device), 10, &schedule, None));
+        let other = tensor_to_vec(policy.sample_from_noise(
+            &obs,
+            normal_tensor(&mut Rng::new(6), [6, 4, 1], &device),
+            10,
+            &schedule,
+            None,
+        ));
         assert_ne!(a, other);
     }
 
@@ -282,11 +342,22 @@ mod tests {
         let pretrained = DiffusionPolicy::new(&tiny(None), &device);
         let adapted = pretrained.clone().with_adapter(4, 8, &device);
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let obs = ObsInput::lowdim(tensor_from_vec(vec![0.1, -0.2, 0.3, 0.4, 0.9, -0.9], [3, 1, 2], &device));
+        let obs = ObsInput::lowdim(tensor_from_vec(
+            vec![0.1, -0.2, 0.3, 0.4, 0.9, -0.9],
+            [3, 1, 2],
+            &device,
+        ));
         let noise = normal_tensor(&mut Rng::new(2), [3, 4, 1], &device);
-        let base = tensor_to_vec(pretrained.sample_from_noise(&obs, noise.clone(), 5, &schedule, None));
+        let base =
+            tensor_to_vec(pretrained.sample_from_noise(&obs, noise.clone(), 5, &schedule, None));
         for c in [Condition::Good, Condition::Bad, Condition::Null] {
-            let out = tensor_to_vec(adapted.sample_from_noise(&obs, noise.clone(), 5, &schedule, Some(c)));
+            let out = tensor_to_vec(adapted.sample_from_noise(
+                &obs,
+                noise.clone(),
+                5,
+                &schedule,
+                Some(c),
+            ));
             assert_eq!(out, base, "condition {c:?}");
         }
     }
@@ -297,13 +368,31 @@ mod tests {
         let device = Device::flex();
         device.seed(3);
         let opts = tiny(Some(4));
-        let mut trainer = PolicyTrainer::new(opts.clone(), TrainOptions { lr: 3e-3, ..Default::default() }, &device);
+        let mut trainer = PolicyTrainer::new(
+            opts.clone(),
+            TrainOptions {
+                lr: 3e-3,
+                ..Default::default()
+            },
+            &device,
+        );
         let ad = device.clone().autodiff();
         let mut rng = Rng::new(9);
         let b = 32;
         for _ in 0..150 {
-            let conditions: Vec<Condition> = (0..b).map(|i| if i % 2 == 0 { Condition::Good } else { Condition::Bad }).collect();
-            let acts: Vec<f32> = conditions.iter().flat_map(|c| vec![if *c == Condition::Good { 0.8 } else { -0.8 }; 4]).collect();
+            let conditions: Vec<Condition> = (0..b)
+                .map(|i| {
+                    if i % 2 == 0 {
+                        Condition::Good
+                    } else {
+                        Condition::Bad
+                    }
+                })
+                .collect();
+            let acts: Vec<f32> = conditions
+                .iter()
+                .flat_map(|c| vec![if *c == Condition::Good { 0.8 } else { -0.8 }; 4])
+                .collect();
             let batch = PolicyBatch {
                 obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
                 actions: tensor_from_vec(acts, [b, 4, 1], &ad),
@@ -313,10 +402,33 @@ mod tests {
             trainer.step(&batch, None, &mut rng);
         }
         let obs = ObsInput::lowdim(Tensor::zeros([1, 1, 2], &device));
-        let good = tensor_to_vec(trainer.model.valid().sample(&obs, 8, 10, &trainer.schedule, Some(Condition::Good), 1, 4, &mut Rng::new(1)));
-        let bad = tensor_to_vec(trainer.model.valid().sample(&obs, 8, 10, &trainer.schedule, Some(Condition::Bad), 1, 4, &mut Rng::new(1)));
+        let good = tensor_to_vec(trainer.model.valid().sample(
+            &obs,
+            8,
+            10,
+            &trainer.schedule,
+            Some(Condition::Good),
+            1,
+            4,
+            &mut Rng::new(1),
+        ));
+        let bad = tensor_to_vec(trainer.model.valid().sample(
+            &obs,
+            8,
+            10,
+            &trainer.schedule,
+            Some(Condition::Bad),
+            1,
+            4,
+            &mut Rng::new(1),
+        ));
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-        assert!(mean(&good) > 0.4 && mean(&bad) < -0.4, "good {} bad {}", mean(&good), mean(&bad));
+        assert!(
+            mean(&good) > 0.4 && mean(&bad) < -0.4,
+            "good {} bad {}",
+            mean(&good),
+            mean(&bad)
+        );
     }
 
     #[test]
@@ -326,12 +438,21 @@ mod tests {
         let device = Device::flex();
         device.seed(7);
         let opts = tiny(None);
-        let mut trainer = PolicyTrainer::new(opts, TrainOptions { lr: 3e-3, ..Default::default() }, &device);
+        let mut trainer = PolicyTrainer::new(
+            opts,
+            TrainOptions {
+                lr: 3e-3,
+                ..Default::default()
+            },
+            &device,
+        );
         let ad = device.clone().autodiff();
         let mut rng = Rng::new(11);
         let b = 64;
         for _ in 0..300 {
-            let acts: Vec<f32> = (0..b).flat_map(|_| vec![if rng.uniform() < 0.5 { 0.7 } else { -0.7 }; 4]).collect();
+            let acts: Vec<f32> = (0..b)
+                .flat_map(|_| vec![if rng.uniform() < 0.5 { 0.7 } else { -0.7 }; 4])
+                .collect();
             let batch = PolicyBatch {
                 obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
                 actions: tensor_from_vec(acts, [b, 4, 1], &ad),
@@ -341,11 +462,31 @@ mod tests {
             trainer.step(&batch, None, &mut rng);
         }
         let obs = ObsInput::lowdim(Tensor::zeros([1, 1, 2], &device));
-        let samples = tensor_to_vec(trainer.model.valid().sample(&obs, 64, 10, &trainer.schedule, None, 1, 4, &mut Rng::new(4)));
-        let chunk_means: Vec<f32> = samples.chunks(4).map(|c| c.iter().sum::<f32>() / 4.0).collect();
-        let near = |m: f32| chunk_means.iter().filter(|v| (**v - m).abs() < 0.25).count();
+        let samples = tensor_to_vec(trainer.model.valid().sample(
+            &obs,
+            64,
+            10,
+            &trainer.schedule,
+            None,
+            1,
+            4,
+            &mut Rng::new(4),
+        ));
+        let chunk_means: Vec<f32> = samples
+            .chunks(4)
+            .map(|c| c.iter().sum::<f32>() / 4.0)
+            .collect();
+        let near = |m: f32| {
+            chunk_means
+                .iter()
+                .filter(|v| (**v - m).abs() < 0.25)
+                .count()
+        };
         let (pos, neg) = (near(0.7), near(-0.7));
-        assert!(pos >= 12 && neg >= 12, "modes: +{pos} −{neg} of 64: {chunk_means:?}");
+        assert!(
+            pos >= 12 && neg >= 12,
+            "modes: +{pos} −{neg} of 64: {chunk_means:?}"
+        );
         assert!(pos + neg >= 50, "most samples near a mode: +{pos} −{neg}");
     }
 }
