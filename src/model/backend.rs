@@ -1,5 +1,5 @@
-//! Backend choice at run time: burn-flex (pure Rust, the default), LibTorch through burn-tch
-//! (cargo feature `tch`) or CUDA through burn-cuda (cargo feature `cuda`).
+//! Backend choice at run time: burn-flex (pure Rust, the default) or LibTorch through burn-tch
+//! (cargo feature `tch`). `cuda` is reserved: it reports that it is not compiled in.
 
 use super::ModelError;
 use burn::tensor::Device;
@@ -52,11 +52,8 @@ impl BackendKind {
                 return Ok(Device::libtorch_cuda(0));
                 Err(ModelError::BackendUnavailable("tch".into()))
             }
-            BackendKind::Cuda => {
-                #[cfg(feature = "cuda")]
-                return Ok(Device::cuda(0));
-                Err(ModelError::BackendUnavailable("cuda".into()))
-            }
+            // burn-cuda is not wired in yet (no CUDA toolkit on the build machine to test it).
+            BackendKind::Cuda => Err(ModelError::BackendUnavailable("cuda".into())),
         }
     }
 }
