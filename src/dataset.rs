@@ -72,7 +72,7 @@ pub enum DataPart {
 }
 
 /// One step of one episode: the unit a training sample starts from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 pub struct StepRef {
     pub episode: u32,
     pub t: u32,

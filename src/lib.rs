@@ -14,3 +14,5 @@ pub mod episode_file;
 pub mod cli;
 pub mod config;
 pub mod runner;
+pub mod model;
+pub mod pipeline;

@@ -66,6 +66,8 @@ OUT/<name>/<run_id>/. An interrupted run resumes where it stopped.\n\nExamples:\
 pub enum BenchCommand {
     /// Simulation speed: control steps per second on one thread, beside bare MuJoCo stepping.
     Sim(crate::sim::cli::BenchSimArgs),
+    /// Time the fixed Diffusion Policy benchmark network (compare with benches/dp_bench.py).
+    Model(crate::model::bench::Args),
 }
 
 /// Overrides shared by the commands that load an experiment.
@@ -138,9 +140,28 @@ pub struct ReportArgs {
     /// The output root, an experiment's directory, or one run's directory.
     #[arg(value_name = "DIR")]
     pub dir: PathBuf,
-    /// Output format.
+    /// Output format: `table` shows every run's progress; the others list the evaluated runs
+    /// (task, method, critic, conditioning, N, composition, successes, rate, 95% interval), and
+    /// markdown / latex add the paper's layouts (methods × tasks, critic variants × N).
     #[arg(long, value_enum, default_value = "table")]
-    pub format: Format,
+    pub format: ReportFormatArg,
+    /// Where the figures go (PNG and SVG); default DIR/figures.
+    #[arg(long, value_name = "DIR")]
+    pub figures: Option<PathBuf>,
+    /// Do not write figures.
+    #[arg(long)]
+    pub no_figures: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ReportFormatArg {
+    /// Every stored run with its sweep values and finished stages.
+    Table,
+    Markdown,
+    Csv,
+    /// A list of row objects.
+    Json,
+    Latex,
 }
 
 /// Invalid user input (an experiment or an override): printed as is, exit status 2.
@@ -187,6 +208,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Demos(args) => crate::sim::cli::run_demos(&args),
         Command::Inspect(args) => crate::sim::cli::run_inspect(&args),
         Command::Bench(BenchCommand::Sim(args)) => crate::sim::cli::run_bench_sim(&args),
+        Command::Bench(BenchCommand::Model(args)) => crate::model::bench::run(&args),
     }
 }
 
@@ -270,8 +292,8 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         plan.pending(),
         plan.nodes.len() - plan.pending()
     );
-    tracing::warn!("no pipeline is plugged in yet: each stage only records its inputs (record.json)");
-    let summary = runner::execute(&plan, &store, &runner::RecordingExecutor, jobs)
+    let executor = crate::pipeline::PaclExecutor::new(jobs);
+    let summary = runner::execute(&plan, &store, &executor, jobs)
         .with_context(|| format!("running {}", args.file.display()))?;
     println!(
         "{}: {} stage executions ran, {} were cached; runs in {}",
@@ -284,13 +306,31 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
 }
 
 fn report(args: ReportArgs) -> anyhow::Result<()> {
-    let rows = runner::report::collect(&args.dir)?;
-    match args.format {
-        Format::Table => print!("{}", runner::report::render(&rows)),
-        Format::Json => {
-            for row in rows {
-                println!("{}", serde_json::to_string(&row)?);
-            }
+    use crate::report::{self as rep, ReportFormat};
+    let format = match args.format {
+        ReportFormatArg::Table => {
+            print!("{}", runner::report::render(&runner::report::collect(&args.dir)?));
+            None
+        }
+        ReportFormatArg::Markdown => Some(ReportFormat::Markdown),
+        ReportFormatArg::Csv => Some(ReportFormat::Csv),
+        ReportFormatArg::Json => Some(ReportFormat::Json),
+        ReportFormatArg::Latex => Some(ReportFormat::Latex),
+    };
+    let runs = rep::stored_runs(&args.dir)?;
+    let rows = rep::rows(&runs)?;
+    if let Some(format) = format {
+        print!("{}", rep::table::render_rows(&rows, format));
+        if matches!(format, ReportFormat::Markdown | ReportFormat::Latex) && !rows.is_empty() {
+            println!("\nMethods × tasks:\n\n{}", rep::table::methods_by_tasks(&rows, format));
+            println!("Critic variants × N:\n\n{}", rep::table::variants_by_candidates(&rows, format));
+        }
+    }
+    if !args.no_figures && !rows.is_empty() {
+        let dir = args.figures.clone().unwrap_or_else(|| args.dir.join("figures"));
+        match rep::write_figures(&runs, &rows, &dir) {
+            Ok(files) => tracing::info!("{} figure files in {}", files.len(), dir.display()),
+            Err(e) => tracing::warn!("figures not written: {e}"),
         }
     }
     Ok(())

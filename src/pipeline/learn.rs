@@ -4,8 +4,8 @@
 
 use std::collections::BTreeMap;
 
-use burn::module::AutodiffModule;
-use burn::optim::{GradientsParams, Optimizer};
+use burn::module::Module;
+use burn::optim::GradientsParams;
 
 use crate::dataset::{ChunkDataset, StepRef};
 use crate::model::adapter::Condition;
@@ -15,7 +15,7 @@ use crate::model::encoder::ObsInput;
 use crate::model::normalizer::MinMaxNormalizer;
 use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw};
 use crate::model::rng::Rng;
-use crate::model::{Device, Tensor, tensor_from_vec, tensor_to_vec};
+use crate::model::{Device, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
 
 /// Names of the normalisers stored with every checkpoint.

@@ -15,7 +15,7 @@
 pub mod learn;
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -530,7 +530,7 @@ impl PaclExecutor {
     }
 
     fn load_scorer(&self, dir: &Path) -> Result<CriticChunkScorer, StageError> {
-        use burn::module::AutodiffModule;
+        use burn::module::Module;
         let loaded = load_critic(&dir.join("critic"), &self.device, None).map_err(fail)?;
         Ok(CriticChunkScorer {
             critic: loaded.trainer.model.valid(),

@@ -83,7 +83,7 @@ pub fn collect(dir: &Path) -> Result<Vec<ReportRow>, ReportError> {
     Ok(rows)
 }
 
-fn find_run_files(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+pub(crate) fn find_run_files(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
     let candidate = dir.join("run.json");
     if candidate.is_file() {
         out.push(candidate);

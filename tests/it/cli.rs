@@ -103,7 +103,17 @@ fn run_then_rerun_then_report() {
     assert_eq!(report.lines().filter(|l| l.starts_with("quickstart ")).count(), 2, "{report}");
     assert!(report.contains("3/3") && report.contains("7/7"), "dp has 3 stages, pacl 7:\n{report}");
     let json = stdout_of(&["report", out_arg, "--format", "json"]);
-    assert_eq!(json.lines().count(), 2);
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&json).unwrap();
+    assert_eq!(rows.len(), 2, "{json}");
+    let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert!(methods.contains(&"dp") && methods.contains(&"pacl"), "{json}");
+    for row in &rows {
+        let (rate, low, high) = (row["success_rate"].as_f64().unwrap(), row["ci_low"].as_f64().unwrap(), row["ci_high"].as_f64().unwrap());
+        assert!(low <= rate && rate <= high, "the interval contains the rate: {row}");
+        assert_eq!(row["episodes"], 4);
+    }
+    // The report also drew the figures.
+    assert!(out.join("figures").join("success_rates.png").is_file());
 }
 
 #[test]
