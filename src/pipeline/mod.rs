@@ -335,6 +335,63 @@ pub struct EvalMetrics {
     pub seconds: f64,
 }
 
+
+/// The loss terms of one optimiser step: the total, and the critic's `L_Q`, `L_V`, `L_dyn`
+/// (`None` for the policy's denoising loss).
+type StepLosses = (f64, Option<[f64; 3]>);
+
+impl PaclExecutor {
+    /// Runs `epochs` passes over `refs` in shuffled batches of `batch`, calling `step` for each;
+    /// reports progress and appends one line of mean losses per epoch to `metrics`.
+    fn train_epochs(
+        &self,
+        what: &str,
+        epochs: u32,
+        refs: &[StepRef],
+        batch: usize,
+        rng: &mut Rng,
+        metrics: &Path,
+        mut step: impl FnMut(&[StepRef], &mut Rng) -> StepLosses,
+    ) -> Result<(), StageError> {
+        let bar = progress_bar(self.progress, epochs as u64, what);
+        let mut steps = 0u64;
+        for epoch in 0..epochs {
+            let started = Instant::now();
+            let (mut total, mut terms, mut n) = (0.0, None::<[f64; 3]>, 0usize);
+            for chunk in shuffled(refs, rng).chunks(batch) {
+                let (loss, parts) = step(chunk, rng);
+                total += loss;
+                if let Some(p) = parts {
+                    let t = terms.get_or_insert([0.0; 3]);
+                    for (a, b) in t.iter_mut().zip(p) {
+                        *a += b;
+                    }
+                }
+                n += 1;
+            }
+            steps += n as u64;
+            let mean = |v: f64| v / n.max(1) as f64;
+            let terms = terms.map(|t| t.map(mean));
+            match terms {
+                Some([q, v, d]) => bar.set_message(format!("L_Q {q:.4} L_V {v:.4} L_dyn {d:.4}")),
+                None => bar.set_message(format!("loss {:.4}", mean(total))),
+            }
+            bar.inc(1);
+            append_metrics(metrics, &EpochMetrics {
+                epoch,
+                steps,
+                loss: mean(total),
+                l_q: terms.map(|t| t[0]),
+                l_v: terms.map(|t| t[1]),
+                l_dyn: terms.map(|t| t[2]),
+                seconds: started.elapsed().as_secs_f64(),
+            })?;
+        }
+        bar.finish_and_clear();
+        Ok(())
+    }
+}
+
 impl PaclExecutor {
     fn demos(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
@@ -408,24 +465,12 @@ impl PaclExecutor {
         let batch = exp.pretrain.batch_size.get() as usize;
         let total = epochs as u64 * refs.len().div_ceil(batch) as u64;
         let mut rng = Rng::new(exp.seed ^ 0x5052_4554);
-        let bar = progress_bar(self.progress, epochs as u64, "pretrain");
         let ad = self.device.clone().autodiff();
-        let metrics = ctx.output_dir.join("metrics.jsonl");
-        for epoch in 0..epochs {
-            let started = Instant::now();
-            let (mut sum, mut n) = (0.0, 0);
-            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
-                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, None, &ad);
-                let lr = cosine_lr(trainer.train.lr, trainer.steps, total);
-                sum += trainer.step(&b, Some(lr), &mut rng) as f64;
-                n += 1;
-            }
-            let loss = sum / n.max(1) as f64;
-            bar.set_message(format!("loss {loss:.4}"));
-            bar.inc(1);
-            append_metrics(&metrics, &EpochMetrics { epoch, steps: trainer.steps, loss, l_q: None, l_v: None, l_dyn: None, seconds: started.elapsed().as_secs_f64() })?;
-        }
-        bar.finish_and_clear();
+        self.train_epochs("pretrain", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
+            let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, None, &ad);
+            let lr = cosine_lr(trainer.train.lr, trainer.steps, total);
+            (trainer.step(&b, Some(lr), rng) as f64, None)
+        })?;
         save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
     }
 
@@ -498,34 +543,12 @@ impl PaclExecutor {
         let batch = exp.critic.batch_size.get() as usize;
         let mut rng = Rng::new(exp.seed ^ 0xC217_1C);
         let ad = self.device.clone().autodiff();
-        let bar = progress_bar(self.progress, epochs as u64, "critic");
-        let metrics = ctx.output_dir.join("metrics.jsonl");
-        for epoch in 0..epochs {
-            let started = Instant::now();
-            let mut sums = [0.0f64; 4];
-            let mut n = 0;
-            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
-                let b = learn::critic_batch(&data, chunk, &trainer.opts, &norms, exp.critic.timeout_is_terminal, &mut rng, &ad);
-                let losses = trainer.step(&b, None, &mut rng);
-                for (s, v) in sums.iter_mut().zip([losses.total, losses.q, losses.v, losses.dynamics]) {
-                    *s += v as f64;
-                }
-                n += 1;
-            }
-            let mean = |i: usize| sums[i] / n.max(1) as f64;
-            bar.set_message(format!("L_Q {:.4} L_V {:.4} L_dyn {:.4}", mean(1), mean(2), mean(3)));
-            bar.inc(1);
-            append_metrics(&metrics, &EpochMetrics {
-                epoch,
-                steps: trainer.steps,
-                loss: mean(0),
-                l_q: Some(mean(1)),
-                l_v: Some(mean(2)),
-                l_dyn: Some(mean(3)),
-                seconds: started.elapsed().as_secs_f64(),
-            })?;
-        }
-        bar.finish_and_clear();
+        let timeout_is_terminal = exp.critic.timeout_is_terminal;
+        self.train_epochs("critic", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
+            let b = learn::critic_batch(&data, chunk, &trainer.opts, &norms, timeout_is_terminal, rng, &ad);
+            let l = trainer.step(&b, None, rng);
+            (l.total as f64, Some([l.q as f64, l.v as f64, l.dynamics as f64]))
+        })?;
         save_critic(&ctx.output_dir.join("critic"), &trainer, &norms).map_err(fail)
     }
 
@@ -671,26 +694,14 @@ impl PaclExecutor {
         let index: BTreeMap<StepRef, usize> = refs.iter().enumerate().map(|(i, r)| (*r, i)).collect();
         let mut rng = Rng::new(exp.seed ^ 0x9057_7241);
         let ad = self.device.clone().autodiff();
-        let bar = progress_bar(self.progress, epochs as u64, "posttrain");
-        let metrics = ctx.output_dir.join("metrics.jsonl");
-        for epoch in 0..epochs {
-            let started = Instant::now();
-            let (mut sum, mut n) = (0.0, 0);
-            for chunk in shuffled(&refs, &mut rng).chunks(batch) {
-                let c = conditions.as_ref().map(|all| chunk.iter().map(|r| all[index[r]]).collect());
-                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, c, &ad);
-                let step = trainer.steps;
-                let lr = cosine_lr(exp.actor.learning_rate, step, total);
-                let encoder_lr = cosine_lr(exp.actor.encoder_learning_rate, step, total);
-                sum += two_rate.step(&mut trainer, &b, lr, encoder_lr, &mut rng) as f64;
-                n += 1;
-            }
-            let loss = sum / n.max(1) as f64;
-            bar.set_message(format!("loss {loss:.4}"));
-            bar.inc(1);
-            append_metrics(&metrics, &EpochMetrics { epoch, steps: trainer.steps, loss, l_q: None, l_v: None, l_dyn: None, seconds: started.elapsed().as_secs_f64() })?;
-        }
-        bar.finish_and_clear();
+        self.train_epochs("posttrain", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
+            let c = conditions.as_ref().map(|all| chunk.iter().map(|r| all[index[r]]).collect());
+            let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, c, &ad);
+            let step = trainer.steps;
+            let lr = cosine_lr(exp.actor.learning_rate, step, total);
+            let encoder_lr = cosine_lr(exp.actor.encoder_learning_rate, step, total);
+            (two_rate.step(&mut trainer, &b, lr, encoder_lr, rng) as f64, None)
+        })?;
         save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
     }
 
