@@ -411,13 +411,13 @@ impl PaclExecutor {
             let mut kept = Vec::new();
             let mut next = 0u64;
             let mut attempts = 0usize;
+            let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+            let profile = profile(exp);
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(self.jobs).build().map_err(fail)?;
             while kept.len() < wanted {
                 let batch = (wanted - kept.len()).max(self.jobs);
-                let compiled = sim::compile(task_name(exp)).map_err(fail)?;
-                let profile = profile(exp);
                 let eps: Vec<Episode> = {
                     use rayon::prelude::*;
-                    let pool = rayon::ThreadPoolBuilder::new().num_threads(self.jobs).build().map_err(fail)?;
                     pool.install(|| {
                         (next..next + batch as u64)
                             .into_par_iter()
@@ -613,8 +613,9 @@ impl PaclExecutor {
             episodes: Vec::new(),
         };
         let uses_critic = ctx.input(StageKind::Critic).is_some();
-        for (e, span) in data.episodes.iter().enumerate() {
-            let rows: Vec<usize> = (0..refs.len()).filter(|&i| refs[i].episode as usize == e).collect();
+        // `refs` lists every step in dataset order, so an episode's rows are its span.
+        for span in &data.episodes {
+            let rows: Vec<usize> = (span.start..span.start + span.len).collect();
             out.episodes.push(EpisodeLabels {
                 source: span.source,
                 outcome: span.outcome,

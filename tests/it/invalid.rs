@@ -7,13 +7,7 @@ use std::path::PathBuf;
 use crate::{pacl, root};
 
 fn fixtures() -> Vec<PathBuf> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("tests/fixtures/invalid"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
-        .collect();
-    files.sort();
-    files
+    crate::toml_files("tests/fixtures/invalid")
 }
 
 fn directives(text: &str, name: &str) -> Vec<String> {

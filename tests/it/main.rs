@@ -40,7 +40,12 @@ pub fn scratch(name: &str) -> PathBuf {
 
 /// The shipped experiment files.
 pub fn experiment_files() -> Vec<PathBuf> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("experiments"))
+    toml_files("experiments")
+}
+
+/// The `.toml` files of a directory of the crate, sorted.
+pub fn toml_files(dir: &str) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join(dir))
         .unwrap()
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|e| e == "toml"))
