@@ -173,6 +173,9 @@ impl Environment for Limited {
     }
 }
 
+/// How many episodes a rollout stage runs at once (the batch of one policy call).
+const MAX_LIVE_ENVS: usize = 64;
+
 fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>, StageError> {
     if exp.backend != crate::config::Backend::Sim {
         return Err(fail("the robot backend has no environment in this version: run with backend = \"sim\""));
@@ -490,7 +493,9 @@ impl PaclExecutor {
         producer: String,
         what: &str,
     ) -> Result<(Vec<Episode>, Option<rollout::Decision>), StageError> {
-        let envs = environments(exp, self.jobs.min(seeds.len()).max(1))?;
+        // Many more environments than cores: their steps share the cores through rayon, and
+        // every policy call then samples the chunks of up to `MAX_LIVE_ENVS` episodes at once.
+        let envs = environments(exp, seeds.len().clamp(1, MAX_LIVE_ENVS))?;
         let spec = RolloutSpec {
             obs_keys: exp.policy.obs_keys.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,

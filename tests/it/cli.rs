@@ -137,3 +137,64 @@ fn every_command_has_help_with_examples() {
         assert!(help.contains("Examples:"), "pacl {command} --help has no examples");
     }
 }
+
+/// A run killed (SIGKILL, no chance to clean up) in the middle of its pretrain stage is finished
+/// by the next `pacl run`: the demonstrations are reused, the half-written pretrain output is
+/// discarded and redone, and every run ends evaluated.
+#[test]
+fn killed_mid_stage_then_rerun_completes() {
+    let out = scratch("cli-kill");
+    let out_arg = out.to_str().unwrap();
+    // Enough pretrain epochs that the stage is still running when it is killed.
+    let args = [
+        "run",
+        "experiments/quickstart.toml",
+        "--profile",
+        "smoke",
+        "--set",
+        "pretrain.epochs=40",
+        "--out",
+        out_arg,
+        "-q",
+    ];
+    let mut child = pacl().args(args).spawn().unwrap();
+    let pretrain = out.join("stages").join("pretrain");
+    // Wait until the pretrain stage has written at least one epoch into its temporary output.
+    let started = std::time::Instant::now();
+    let mid_stage = loop {
+        let temp = std::fs::read_dir(&pretrain).ok().and_then(|entries| {
+            entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .find(|p| p.file_name().unwrap().to_string_lossy().starts_with(".tmp-"))
+        });
+        if let Some(temp) = temp
+            && std::fs::read_to_string(temp.join("metrics.jsonl")).is_ok_and(|m| m.lines().count() >= 1)
+        {
+            break temp;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be killed");
+        assert!(started.elapsed().as_secs() < 120, "pretrain never started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(mid_stage.is_dir(), "the killed stage left its temporary output behind");
+    let finished = |dir: &std::path::Path| {
+        std::fs::read_dir(dir)
+            .map(|entries| {
+                entries.filter_map(|e| e.ok()).filter(|e| !e.file_name().to_string_lossy().starts_with('.')).count()
+            })
+            .unwrap_or(0)
+    };
+    assert_eq!(finished(&pretrain), 0, "no pretrain output was committed");
+    assert_eq!(finished(&out.join("stages").join("demos")), 1, "the demos finished before the kill");
+
+    let rerun = stdout_of(&args);
+    // Demos are reused; pretrain, deploy, critic, label, posttrain and two evaluations run.
+    assert!(rerun.contains("7 stage executions ran, 1 were cached"), "{rerun}");
+    assert!(!mid_stage.exists(), "the stale temporary output was removed");
+    assert_eq!(finished(&pretrain), 1);
+    let json = stdout_of(&["report", out_arg, "--format", "json", "--no-figures"]);
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&json).unwrap();
+    assert_eq!(rows.len(), 2, "both runs were evaluated after the rerun: {json}");
+}
