@@ -11,6 +11,11 @@
 //!
 //! Every binary and test binary gets an rpath to the library directory, so nothing needs
 //! `LD_LIBRARY_PATH`. See docs/sim.md.
+//!
+//! With the `tch` feature the binaries also get an rpath to libtorch's `lib/` (burn-tch's build
+//! links libtorch but leaves finding it at run time to the user): `$LIBTORCH/lib`, or with
+//! `LIBTORCH_USE_PYTORCH=1` the `torch/lib` of the Python that torch-sys uses
+//! (`PYTHON_SYS_EXECUTABLE`, else `python`, else `python3`).
 
 use std::env;
 use std::fs;
@@ -51,6 +56,38 @@ fn main() {
 
     println!("cargo::rustc-link-search=native={}", lib_dir.display());
     println!("cargo::rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
+
+    if env::var_os("CARGO_FEATURE_TCH").is_some() {
+        if let Some(dir) = libtorch_lib_dir() {
+            println!("cargo::rustc-link-arg=-Wl,-rpath,{}", dir.display());
+        } else {
+            println!(
+                "cargo::warning=feature tch: libtorch's lib/ not found (set LIBTORCH, or \
+                 LIBTORCH_USE_PYTORCH=1 with torch installed); binaries will need LD_LIBRARY_PATH"
+            );
+        }
+    }
+}
+
+/// libtorch's library directory, found the way torch-sys finds libtorch.
+fn libtorch_lib_dir() -> Option<PathBuf> {
+    println!("cargo::rerun-if-env-changed=LIBTORCH");
+    println!("cargo::rerun-if-env-changed=LIBTORCH_USE_PYTORCH");
+    println!("cargo::rerun-if-env-changed=PYTHON_SYS_EXECUTABLE");
+    if let Some(root) = env::var_os("LIBTORCH") {
+        let dir = PathBuf::from(root).join("lib");
+        return dir.is_dir().then_some(dir);
+    }
+    env::var_os("LIBTORCH_USE_PYTORCH")?;
+    let script = "import os, torch; print(os.path.join(os.path.dirname(torch.__file__), 'lib'))";
+    let pythons = env::var_os("PYTHON_SYS_EXECUTABLE")
+        .map(|p| vec![p])
+        .unwrap_or_else(|| vec!["python".into(), "python3".into()]);
+    pythons.into_iter().find_map(|python| {
+        let out = Command::new(python).args(["-c", script]).output().ok()?;
+        let dir = PathBuf::from(String::from_utf8(out.stdout).ok()?.trim());
+        (out.status.success() && dir.is_dir()).then_some(dir)
+    })
 }
 
 /// The directory of a user-provided MuJoCo that holds `libmujoco.so`.

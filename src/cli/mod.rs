@@ -133,6 +133,11 @@ pub struct RunArgs {
     /// Stage executions run in parallel (default: the number of CPUs).
     #[arg(long, short = 'j', value_name = "N")]
     pub jobs: Option<usize>,
+    /// The burn backend that trains and runs the models: flex (pure Rust, the default), or tch /
+    /// tch-cuda (libtorch, in a build with `--features tch`). An execution choice like --jobs:
+    /// it is not part of the stage keys.
+    #[arg(long, value_name = "BACKEND", default_value = "flex")]
+    pub model_backend: String,
 }
 
 #[derive(Debug, Args)]
@@ -292,7 +297,10 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         plan.pending(),
         plan.nodes.len() - plan.pending()
     );
-    let executor = crate::pipeline::PaclExecutor::new(jobs);
+    let device = crate::model::BackendKind::parse(&args.model_backend)
+        .and_then(|kind| kind.device())
+        .map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
+    let executor = crate::pipeline::PaclExecutor::new(jobs).with_device(device);
     let summary = runner::execute(&plan, &store, &executor, jobs)
         .with_context(|| format!("running {}", args.file.display()))?;
     println!(

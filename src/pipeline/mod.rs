@@ -66,6 +66,11 @@ impl PaclExecutor {
         let jobs = if jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { jobs };
         PaclExecutor { jobs, device: Device::flex(), progress: std::io::IsTerminal::is_terminal(&std::io::stderr()) }
     }
+
+    /// The same executor training and running its models on `device`.
+    pub fn with_device(self, device: Device) -> Self {
+        PaclExecutor { device, ..self }
+    }
 }
 
 impl StageExecutor for PaclExecutor {

@@ -146,7 +146,10 @@ pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Resu
     let mut seen = std::collections::BTreeSet::new();
     for run in runs {
         if let Some(label_dir) = run.stage("label") {
-            if !seen.insert(label_dir.to_path_buf()) {
+            // Runs sharing a label stage reach it through different relative paths: its key
+            // (the directory's name) identifies it.
+            let tag = label_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if !seen.insert(tag.clone()) {
                 continue;
             }
             let path = label_dir.join("labels.json");
@@ -160,7 +163,6 @@ pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Resu
             if success.is_empty() && failure.is_empty() {
                 continue;
             }
-            let tag = label_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             let (files, r_s, r_f) = figures::q_against_v(&dir.join(format!("q_vs_v_{tag}")), &success, &failure)?;
             tracing::info!(labels = tag, pearson_success = ?r_s, pearson_failure = ?r_f, "Q against V");
             written.extend(files);

@@ -95,7 +95,12 @@ pub enum Outcome {
 #[derive(Debug, Clone, Serialize)]
 pub struct NodeResult {
     pub outcome: Outcome,
+    /// Wall time spent on the stage by this invocation (0 for a cached one).
     pub seconds: f64,
+    /// Wall time it took to produce the output, whenever that was: this invocation's for a stage
+    /// that ran, the recorded one (`timing.json` in the stage directory) for a cached stage.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub compute_seconds: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -155,7 +160,14 @@ pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: u
     let results: Vec<Mutex<Option<NodeResult>>> = plan
         .nodes
         .iter()
-        .map(|n| Mutex::new(n.cached.then_some(NodeResult { outcome: Outcome::Cached, seconds: 0.0, error: None })))
+        .map(|n| {
+            Mutex::new(n.cached.then(|| NodeResult {
+                outcome: Outcome::Cached,
+                seconds: 0.0,
+                compute_seconds: recorded_seconds(store, n.instance.kind, &n.instance.key),
+                error: None,
+            }))
+        })
         .collect();
     let outcome_of = |kind: StageKind, key: &str| -> Option<Outcome> {
         let n = plan.nodes.iter().position(|n| n.instance.kind == kind && n.instance.key == key)?;
@@ -177,7 +189,7 @@ pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: u
                 .all(|(k, key)| matches!(outcome_of(*k, key), Some(Outcome::Ran | Outcome::Cached)))
         });
         for n in blocked {
-            *results[n].lock().expect("lock") = Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, error: None });
+            *results[n].lock().expect("lock") = Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, compute_seconds: None, error: None });
         }
         tracing::info!("{kind}: {} to run", ready.len());
         pool.install(|| {
@@ -227,6 +239,8 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
         let result = executor.run(instance.kind, &ctx).and_then(|()| {
             let meta = serde_json::to_string_pretty(instance).expect("JSON");
             std::fs::write(temp.join("stage.json"), meta + "\n")?;
+            let timing = serde_json::json!({ "seconds": start.elapsed().as_secs_f64() });
+            std::fs::write(temp.join(TIMING_FILE), timing.to_string() + "\n")?;
             store.commit_stage_dir(&temp, instance.kind, &instance.key)?;
             Ok(())
         });
@@ -240,13 +254,23 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
     match result {
         Ok(()) => {
             tracing::info!("{} [{}] finished in {seconds:.2} s", instance.kind, instance.key);
-            NodeResult { outcome: Outcome::Ran, seconds, error: None }
+            NodeResult { outcome: Outcome::Ran, seconds, compute_seconds: Some(seconds), error: None }
         }
         Err(err) => {
             tracing::error!("{} [{}] failed after {seconds:.2} s: {err}", instance.kind, instance.key);
-            NodeResult { outcome: Outcome::Failed, seconds, error: Some(err.to_string()) }
+            NodeResult { outcome: Outcome::Failed, seconds, compute_seconds: None, error: Some(err.to_string()) }
         }
     }
+}
+
+/// The file in a stage's output directory that records how long the stage took to run.
+pub const TIMING_FILE: &str = "timing.json";
+
+/// The recorded run time of a finished stage output (`None` for outputs written before the
+/// record existed, or by an executor outside this runner).
+fn recorded_seconds(store: &Store, kind: StageKind, key: &str) -> Option<f64> {
+    let text = std::fs::read_to_string(store.stage_dir(kind, key).join(TIMING_FILE)).ok()?;
+    serde_json::from_str::<serde_json::Value>(&text).ok()?["seconds"].as_f64()
 }
 
 fn write_run_files(plan: &Plan, store: &Store, run: &super::plan::PlannedRun) -> std::io::Result<()> {
@@ -271,16 +295,22 @@ fn write_run_files(plan: &Plan, store: &Store, run: &super::plan::PlannedRun) ->
 fn write_timings(plan: &Plan, store: &Store, run: &super::plan::PlannedRun, summary: &Summary) -> std::io::Result<()> {
     let dir = store.run_dir(&plan.name, &run.run.run_id);
     let mut stages = serde_json::Map::new();
-    let mut total = 0.0;
+    let (mut total, mut compute) = (0.0, 0.0);
     for (kind, n) in &run.stages {
         let r = &summary.results[*n];
         total += r.seconds;
+        compute += r.compute_seconds.unwrap_or(0.0);
         let mut entry = serde_json::to_value(r).expect("JSON");
         entry["key"] = plan.nodes[*n].instance.key.clone().into();
         entry["shared_by_runs"] = plan.nodes[*n].runs.len().into();
         stages.insert(kind.name().to_string(), entry);
     }
-    let record = serde_json::json!({ "run_id": run.run.run_id, "stages": stages, "total_seconds": total });
+    let record = serde_json::json!({
+        "run_id": run.run.run_id,
+        "stages": stages,
+        "total_seconds": total,
+        "compute_seconds": compute,
+    });
     let text = serde_json::to_string_pretty(&record).expect("JSON") + "\n";
     write_atomic(&dir.join("timings.json"), text.as_bytes())
 }

@@ -94,6 +94,15 @@ fn run_then_rerun_then_report() {
     }
     let second = stdout_of(&args);
     assert!(second.contains(": 0 stage executions ran"), "{second}");
+    // The rerun's timings say every stage was cached, and still tell what producing it took.
+    for run in &runs {
+        let timings: Value = serde_json::from_str(&std::fs::read_to_string(run.join("timings.json")).unwrap()).unwrap();
+        let pretrain = &timings["stages"]["pretrain"];
+        assert_eq!(pretrain["outcome"], "cached", "{timings}");
+        assert_eq!(pretrain["seconds"], 0.0, "{timings}");
+        assert!(pretrain["compute_seconds"].as_f64().unwrap() > 0.0, "{timings}");
+        assert!(timings["compute_seconds"].as_f64().unwrap() >= pretrain["compute_seconds"].as_f64().unwrap());
+    }
 
     let dry = stdout_of(&["run", "experiments/quickstart.toml", "--profile", "smoke", "--out", out_arg, "--dry-run"]);
     assert!(dry.contains("0 stage executions to run"), "{dry}");
