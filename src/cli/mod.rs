@@ -10,6 +10,8 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use crate::config::{self, Overrides};
 use crate::runner::{self, Plan, Store};
 
+mod logging;
+
 /// pacl: Predictive Action Chunk Learning, from declarative experiment files.
 #[derive(Debug, Parser)]
 #[command(name = "pacl", version, about, long_about = None, after_help = EXAMPLES)]
@@ -177,25 +179,8 @@ pub struct InvalidInput(pub String);
 /// Parses the process arguments and runs the command.
 pub fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    init_logging(cli.verbose, cli.quiet);
+    logging::init(cli.verbose, cli.quiet);
     run(cli.command)
-}
-
-fn init_logging(verbose: u8, quiet: bool) {
-    let level = match (quiet, verbose) {
-        (true, _) => "warn",
-        (false, 0) => "info",
-        (false, 1) => "debug",
-        (false, _) => "trace",
-    };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("pacl={level},warn")));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .without_time()
-        .try_init();
 }
 
 /// Runs one command.
@@ -290,6 +275,9 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let log = logging::log_to_file(&args.out.join(&plan.name))
+        .map_err(|e| anyhow::anyhow!("cannot open the log file in {}: {e}", args.out.join(&plan.name).display()))?;
+    tracing::debug!("logging to {}", log.display());
     tracing::info!(
         "{}: {} runs, {} stage executions to run, {} cached, {jobs} jobs",
         plan.name,

@@ -85,7 +85,8 @@ fn run_then_rerun_then_report() {
     let args = ["run", "experiments/quickstart.toml", "--profile", "smoke", "--out", out_arg, "-q"];
     let first = stdout_of(&args);
     assert!(first.contains("ran, 0 were cached"), "{first}");
-    let runs: Vec<_> = std::fs::read_dir(out.join("quickstart")).unwrap().map(|e| e.unwrap().path()).collect();
+    let runs: Vec<_> =
+        std::fs::read_dir(out.join("quickstart")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
     assert_eq!(runs.len(), 2);
     for run in &runs {
         for file in ["config.toml", "run.json", "timings.json"] {
@@ -94,6 +95,10 @@ fn run_then_rerun_then_report() {
     }
     let second = stdout_of(&args);
     assert!(second.contains(": 0 stage executions ran"), "{second}");
+    // Both invocations appended to the experiment's log file, at debug level despite `-q`.
+    let log = std::fs::read_to_string(out.join("quickstart").join("pacl.log")).unwrap();
+    assert_eq!(log.matches("\n=== ").count(), 2, "{log}");
+    assert!(log.contains("pretrain [") && log.contains("finished in"), "{log}");
     // The rerun's timings say every stage was cached, and still tell what producing it took.
     for run in &runs {
         let timings: Value = serde_json::from_str(&std::fs::read_to_string(run.join("timings.json")).unwrap()).unwrap();
