@@ -172,14 +172,43 @@ pub fn pivot(
     }
 }
 
-/// The paper's main-results layout: methods × tasks.
-pub fn methods_by_tasks(rows: &[ReportRow], format: ReportFormat) -> String {
-    pivot(rows, "method", |r| r.method.clone(), |r| r.task.clone(), format)
+/// The keys of `group` whose rows in one cell would differ in `detail`: those rows get the
+/// detail in their line's label instead of sharing one cell. (Rows equal in `detail`, such as
+/// seeds of one setting, still share a cell.)
+fn ambiguous<K: Ord + Clone>(
+    rows: &[ReportRow],
+    cell: impl Fn(&ReportRow) -> (K, String),
+    detail: impl Fn(&ReportRow) -> String,
+) -> BTreeSet<K> {
+    let mut seen: BTreeMap<(K, String), BTreeSet<String>> = BTreeMap::new();
+    for row in rows {
+        seen.entry(cell(row)).or_default().insert(detail(row));
+    }
+    seen.into_iter().filter(|(_, details)| details.len() > 1).map(|((k, _), _)| k).collect()
 }
 
-/// The paper's critic-design layout: critic variants × N candidates.
+/// "N=4, pacl critic" (or "N=1" for a policy without a critic).
+fn inference_detail(row: &ReportRow) -> String {
+    if row.candidates > 1 { format!("N={}, {} critic", row.candidates, row.critic) } else { format!("N={}", row.candidates) }
+}
+
+/// The paper's main-results layout: methods × tasks. A method evaluated in several ways on one
+/// task (N, critic) gets one line per way, labelled with it.
+pub fn methods_by_tasks(rows: &[ReportRow], format: ReportFormat) -> String {
+    let split = ambiguous(rows, |r| (r.method.clone(), r.task.clone()), inference_detail);
+    let label = |r: &ReportRow| {
+        if split.contains(&r.method) { format!("{} ({})", r.method, inference_detail(r)) } else { r.method.clone() }
+    };
+    pivot(rows, "method", label, |r| r.task.clone(), format)
+}
+
+/// The paper's critic-design layout: critic variants × N candidates. A variant used under
+/// several methods at one N gets one line per method.
 pub fn variants_by_candidates(rows: &[ReportRow], format: ReportFormat) -> String {
-    pivot(rows, "critic", |r| r.critic.clone(), |r| format!("N={}", r.candidates), format)
+    let split = ambiguous(rows, |r| (r.critic.clone(), r.candidates.to_string()), |r| r.method.clone());
+    let label =
+        |r: &ReportRow| if split.contains(&r.critic) { format!("{} ({})", r.critic, r.method) } else { r.critic.clone() };
+    pivot(rows, "critic", label, |r| format!("N={}", r.candidates), format)
 }
 
 #[cfg(test)]
@@ -244,5 +273,30 @@ mod tests {
         let variants = variants_by_candidates(&rows, ReportFormat::Csv);
         assert_eq!(variants.lines().next().unwrap(), "critic,N=1,N=12");
         assert!(variants.contains("\"90.0 ["), "cells with commas are quoted: {variants}");
+    }
+
+    #[test]
+    fn a_method_evaluated_two_ways_gets_two_labelled_lines() {
+        let rows = vec![
+            row("dp", "lift", "-", 1, 5, 10),
+            row("dp", "lift", "pacl", 4, 8, 10),
+            row("dp", "lift", "one-step", 4, 6, 10),
+            row("pacl", "lift", "pacl", 4, 7, 10),
+        ];
+        let md = methods_by_tasks(&rows, ReportFormat::Markdown);
+        let lines: Vec<&str> = md.lines().skip(2).collect();
+        assert_eq!(lines.len(), 4, "{md}");
+        assert!(lines[0].starts_with("| dp (N=1) | 50.0 ["), "{md}");
+        assert!(lines[1].starts_with("| dp (N=4, one-step critic) | 60.0 ["), "{md}");
+        assert!(lines[2].starts_with("| dp (N=4, pacl critic) | 80.0 ["), "{md}");
+        assert!(lines[3].starts_with("| pacl | 70.0 ["), "pacl has one way, no label: {md}");
+        // The pacl critic ranks at N = 4 under two methods: one line each.
+        let variants = variants_by_candidates(&rows, ReportFormat::Markdown);
+        assert!(variants.contains("| pacl (dp) |  | 80.0 [") && variants.contains("| pacl (pacl) |  | 70.0 ["), "{variants}");
+        assert!(variants.contains("| one-step |  | 60.0 ["), "{variants}");
+        // Seeds of one setting still share a cell.
+        let seeds = vec![row("dp", "lift", "-", 1, 5, 10), row("dp", "lift", "-", 1, 6, 10)];
+        let md = methods_by_tasks(&seeds, ReportFormat::Markdown);
+        assert!(md.contains("| dp | 50.0 [") && md.contains("; 60.0 ["), "{md}");
     }
 }
