@@ -126,18 +126,29 @@ fn latex(header: &[String], table: &[Vec<String>]) -> String {
 }
 
 /// A two-way layout: one line per `row_key`, one column per `column_key`, cells "rate [lo, hi]".
-/// Runs that share both keys (other axes differ) are listed in one cell separated by "; ".
+/// Where runs of one cell differ in `detail`, every line of that row key is split by detail and
+/// labelled "key (detail)"; runs equal in both keys and detail (seeds of one setting) share a
+/// cell, separated by "; ".
 pub fn pivot(
     rows: &[ReportRow],
     row_name: &str,
     row_key: impl Fn(&ReportRow) -> String,
     column_key: impl Fn(&ReportRow) -> String,
+    detail: impl Fn(&ReportRow) -> String,
     format: ReportFormat,
 ) -> String {
+    let mut details: BTreeMap<(String, String), BTreeSet<String>> = BTreeMap::new();
+    for row in rows {
+        details.entry((row_key(row), column_key(row))).or_default().insert(detail(row));
+    }
+    let split: BTreeSet<String> =
+        details.into_iter().filter(|(_, d)| d.len() > 1).map(|((r, _), _)| r).collect();
     let mut grid: BTreeMap<String, BTreeMap<String, Vec<String>>> = BTreeMap::new();
     let mut columns = BTreeSet::new();
     for row in rows {
-        let (r, c) = (row_key(row), column_key(row));
+        let key = row_key(row);
+        let r = if split.contains(&key) { format!("{key} ({})", detail(row)) } else { key };
+        let c = column_key(row);
         columns.insert(c.clone());
         grid.entry(r).or_default().entry(c).or_default().push(percent_with_interval(row));
     }
@@ -172,21 +183,6 @@ pub fn pivot(
     }
 }
 
-/// The keys of `group` whose rows in one cell would differ in `detail`: those rows get the
-/// detail in their line's label instead of sharing one cell. (Rows equal in `detail`, such as
-/// seeds of one setting, still share a cell.)
-fn ambiguous<K: Ord + Clone>(
-    rows: &[ReportRow],
-    cell: impl Fn(&ReportRow) -> (K, String),
-    detail: impl Fn(&ReportRow) -> String,
-) -> BTreeSet<K> {
-    let mut seen: BTreeMap<(K, String), BTreeSet<String>> = BTreeMap::new();
-    for row in rows {
-        seen.entry(cell(row)).or_default().insert(detail(row));
-    }
-    seen.into_iter().filter(|(_, details)| details.len() > 1).map(|((k, _), _)| k).collect()
-}
-
 /// "N=4, pacl critic" (or "N=1" for a policy without a critic).
 fn inference_detail(row: &ReportRow) -> String {
     if row.candidates > 1 { format!("N={}, {} critic", row.candidates, row.critic) } else { format!("N={}", row.candidates) }
@@ -195,20 +191,13 @@ fn inference_detail(row: &ReportRow) -> String {
 /// The paper's main-results layout: methods × tasks. A method evaluated in several ways on one
 /// task (N, critic) gets one line per way, labelled with it.
 pub fn methods_by_tasks(rows: &[ReportRow], format: ReportFormat) -> String {
-    let split = ambiguous(rows, |r| (r.method.clone(), r.task.clone()), inference_detail);
-    let label = |r: &ReportRow| {
-        if split.contains(&r.method) { format!("{} ({})", r.method, inference_detail(r)) } else { r.method.clone() }
-    };
-    pivot(rows, "method", label, |r| r.task.clone(), format)
+    pivot(rows, "method", |r| r.method.clone(), |r| r.task.clone(), inference_detail, format)
 }
 
 /// The paper's critic-design layout: critic variants × N candidates. A variant used under
 /// several methods at one N gets one line per method.
 pub fn variants_by_candidates(rows: &[ReportRow], format: ReportFormat) -> String {
-    let split = ambiguous(rows, |r| (r.critic.clone(), r.candidates.to_string()), |r| r.method.clone());
-    let label =
-        |r: &ReportRow| if split.contains(&r.critic) { format!("{} ({})", r.critic, r.method) } else { r.critic.clone() };
-    pivot(rows, "critic", label, |r| format!("N={}", r.candidates), format)
+    pivot(rows, "critic", |r| r.critic.clone(), |r| format!("N={}", r.candidates), |r| r.method.clone(), format)
 }
 
 #[cfg(test)]
