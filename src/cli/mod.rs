@@ -275,8 +275,13 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let log = logging::log_to_file(&args.out.join(&plan.name))
-        .map_err(|e| anyhow::anyhow!("cannot open the log file in {}: {e}", args.out.join(&plan.name).display()))?;
+    // A backend this build lacks is refused before anything is written.
+    let device = crate::model::BackendKind::parse(&args.model_backend)
+        .and_then(|kind| kind.device())
+        .map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
+    let experiment_dir = args.out.join(&plan.name);
+    let log = logging::log_to_file(&experiment_dir)
+        .map_err(|e| anyhow::anyhow!("cannot open the log file in {}: {e}", experiment_dir.display()))?;
     tracing::debug!("logging to {}", log.display());
     tracing::info!(
         "{}: {} runs, {} stage executions to run, {} cached, {jobs} jobs",
@@ -285,9 +290,6 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         plan.pending(),
         plan.nodes.len() - plan.pending()
     );
-    let device = crate::model::BackendKind::parse(&args.model_backend)
-        .and_then(|kind| kind.device())
-        .map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
     let executor = crate::pipeline::PaclExecutor::new(jobs).with_device(device);
     let summary = runner::execute(&plan, &store, &executor, jobs)
         .with_context(|| format!("running {}", args.file.display()))?;

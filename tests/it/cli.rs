@@ -142,6 +142,15 @@ fn invalid_input_exits_2_and_writes_nothing() {
     assert!(std::fs::read_dir(&out).unwrap().next().is_none());
     let status = pacl().args(["check", "no/such/file.toml"]).output().unwrap().status;
     assert_eq!(status.code(), Some(2));
+    // A model backend this build lacks is refused before the run store or log is touched.
+    let output = pacl()
+        .args(["run", "experiments/quickstart.toml", "--profile", "smoke", "--model-backend", "cuda", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("--model-backend"), "{output:?}");
+    assert!(std::fs::read_dir(&out).unwrap().next().is_none());
 }
 
 #[test]
