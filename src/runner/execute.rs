@@ -231,7 +231,8 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
         instance.key,
         if node.runs.len() > 1 { format!(" (shared by {} runs)", node.runs.len()) } else { String::new() }
     );
-    let attempt = || -> Result<(), StageError> {
+    // Returns the recorded compute time, so that this run and later cached runs report one value.
+    let attempt = || -> Result<f64, StageError> {
         let temp = store.temp_stage_dir(instance.kind, &instance.key)?;
         let inputs: BTreeMap<StageKind, PathBuf> =
             instance.inputs.iter().map(|(k, key)| (*k, store.stage_dir(*k, key))).collect();
@@ -239,10 +240,11 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
         let result = executor.run(instance.kind, &ctx).and_then(|()| {
             let meta = serde_json::to_string_pretty(instance).expect("JSON");
             std::fs::write(temp.join("stage.json"), meta + "\n")?;
-            let timing = serde_json::json!({ "seconds": start.elapsed().as_secs_f64() });
+            let computed = start.elapsed().as_secs_f64();
+            let timing = serde_json::json!({ "seconds": computed });
             std::fs::write(temp.join(TIMING_FILE), timing.to_string() + "\n")?;
             store.commit_stage_dir(&temp, instance.kind, &instance.key)?;
-            Ok(())
+            Ok(computed)
         });
         if result.is_err() {
             let _ = std::fs::remove_dir_all(&temp);
@@ -252,9 +254,9 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
     let result = attempt();
     let seconds = start.elapsed().as_secs_f64();
     match result {
-        Ok(()) => {
+        Ok(computed) => {
             tracing::info!("{} [{}] finished in {seconds:.2} s", instance.kind, instance.key);
-            NodeResult { outcome: Outcome::Ran, seconds, compute_seconds: Some(seconds), error: None }
+            NodeResult { outcome: Outcome::Ran, seconds, compute_seconds: Some(computed), error: None }
         }
         Err(err) => {
             tracing::error!("{} [{}] failed after {seconds:.2} s: {err}", instance.kind, instance.key);
