@@ -11,14 +11,13 @@
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 
 use super::backend::BackendKind;
 use super::critic::{Critic, CriticOptions, CriticVariant};
 use super::diffusion::{NoiseSchedule, normal_tensor};
 use super::encoder::{EncoderOptions, ObsInput};
-use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw};
+use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw, auto_shards};
 use super::rng::Rng;
 use super::{tensor_from_vec, tensor_to_vec};
 
@@ -42,6 +41,10 @@ pub struct Args {
     /// Untimed runs before timing.
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
+    /// Data-parallel shards of the training step's batch (0: one per worker thread; 1: the
+    /// whole batch in one pass).
+    #[arg(long, default_value_t = 0)]
+    pub shards: usize,
     /// Only these figures (comma separated names); all by default.
     #[arg(long)]
     pub only: Option<String>,
@@ -75,6 +78,9 @@ pub struct Figure {
     pub params: usize,
     pub backend: String,
     pub threads: usize,
+    /// Data-parallel shards of the training step (training figures only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shards: Option<usize>,
 }
 
 fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) -> f64 {
@@ -125,13 +131,14 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
     let schedule = NoiseSchedule::squaredcos_cap_v2(100);
     let mut rng = Rng::new(0);
     let mut figures = Vec::new();
-    let mut push = |name: &str, ms: f64, params: usize| {
+    let mut push = |name: &str, ms: f64, params: usize, shards: Option<usize>| {
         figures.push(Figure {
             name: name.into(),
             ms,
             params,
             backend: kind.name().into(),
             threads: args.threads,
+            shards,
         })
     };
 
@@ -152,13 +159,13 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
             conditions: None,
             action_mask: None,
         };
+        let shards = if args.shards == 0 { auto_shards() } else { args.shards };
         let mut optim = adamw(1e-6);
         let ms = median_ms(args.warmup, args.iters, &device, || {
-            let loss = model.loss(&batch, &schedule, &mut rng);
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);
             model = optim.step(1e-4, model.clone(), grads);
         });
-        push("train_step_b256", ms, params);
+        push("train_step_b256", ms, params, Some(shards));
     }
 
     let eval = model.valid();
@@ -171,7 +178,7 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
                 let out = eval.sample_from_noise(&obs1, noise, steps, &schedule, None);
                 let _ = tensor_to_vec(out);
             });
-            push(&name, ms, params);
+            push(&name, ms, params, None);
         }
     }
 
@@ -184,7 +191,7 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
         let ms = median_ms(args.warmup, args.iters, &device, || {
             let _ = tensor_to_vec(critic.score(&obs12, chunks.clone(), copts.action_slots()));
         });
-        push("critic_score_n12", ms, cparams);
+        push("critic_score_n12", ms, cparams, None);
     }
     Ok(figures)
 }

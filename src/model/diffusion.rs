@@ -128,6 +128,35 @@ pub fn denoising_loss(pred: Tensor<3>, noise: Tensor<3>, mask: Option<Tensor<2>>
     }
 }
 
+/// The denoising loss split for data-parallel shards: the (masked) sum of squared errors of a
+/// part of the batch, over the element count of the whole batch (`denoising_denominator`), so that
+/// the shards' terms add up to [`denoising_loss`].
+pub fn denoising_loss_part(
+    pred: Tensor<3>,
+    noise: Tensor<3>,
+    mask: Option<Tensor<2>>,
+    denominator: f64,
+) -> Tensor<1> {
+    let sq = (pred - noise).square(); // [B, T, D]
+    let total = match mask {
+        None => sq.sum(),
+        Some(mask) => (sq * mask.unsqueeze_dim::<3>(2)).sum(),
+    };
+    total.div_scalar(denominator)
+}
+
+/// The element count [`denoising_loss`] divides by, for a batch of `[B, T, D]` chunks.
+pub fn denoising_denominator(dims: [usize; 3], mask: Option<&Tensor<2>>) -> f64 {
+    let [b, t, d] = dims;
+    match mask {
+        None => (b * t * d) as f64,
+        Some(mask) => {
+            let real: f64 = super::tensor_to_vec(mask.clone().sum())[0] as f64;
+            (real * d as f64).max(1.0)
+        }
+    }
+}
+
 /// A device-side standard-normal tensor drawn from the seeded [`Rng`](super::rng::Rng).
 pub fn normal_tensor(rng: &mut super::rng::Rng, shape: [usize; 3], device: &Device) -> Tensor<3> {
     super::tensor_from_vec(rng.normals(shape.iter().product()), shape, device)

@@ -59,6 +59,27 @@ impl ObsInput {
         }
     }
 
+    /// Samples `start..start + len`.
+    pub fn rows(&self, start: usize, len: usize) -> Self {
+        Self {
+            lowdim: self.lowdim.as_ref().map(|t| t.clone().narrow(0, start, len)),
+            images: self
+                .images
+                .iter()
+                .map(|t| t.clone().narrow(0, start, len))
+                .collect(),
+        }
+    }
+
+    /// Observation steps per sample (`H_o`), 0 for an empty input.
+    pub fn obs_horizon(&self) -> usize {
+        self.lowdim
+            .as_ref()
+            .map(|t| t.dims()[1])
+            .or_else(|| self.images.first().map(|t| t.dims()[1]))
+            .unwrap_or(0)
+    }
+
     pub fn to_device(&self, device: &Device) -> Self {
         Self {
             lowdim: self.lowdim.as_ref().map(|t| t.clone().to_device(device)),
@@ -247,23 +268,46 @@ impl ImageEncoder {
         }
     }
 
+    /// Random crop offsets `(top, left)` for `n` images of `h × w`, or `None` when the image is no
+    /// larger than the crop (nothing is drawn then).
+    pub fn draw_crops(&self, n: usize, h: usize, w: usize, rng: &mut Rng) -> Option<Vec<(usize, usize)>> {
+        let [ch, cw] = self.crop;
+        if ch >= h && cw >= w {
+            return None;
+        }
+        Some(
+            (0..n)
+                .map(|_| (rng.below(h - ch + 1), rng.below(w - cw + 1)))
+                .collect(),
+        )
+    }
+
     /// Crops `[N, C, H, W]` to the crop size: at random offsets per image when `rng` is given
     /// (training), at the centre otherwise.
     pub fn crop(&self, x: Tensor<4>, rng: Option<&mut Rng>) -> Tensor<4> {
+        let [n, _, h, w] = x.dims();
+        let offsets = rng.and_then(|rng| self.draw_crops(n, h, w, rng));
+        self.crop_at(x, offsets.as_deref())
+    }
+
+    /// Crops at the given offsets (one per image), or at the centre for `None`.
+    fn crop_at(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<4> {
         let [n, _, h, w] = x.dims();
         let [ch, cw] = self.crop;
         if ch >= h && cw >= w {
             return x;
         }
-        match rng {
+        match offsets {
             None => {
                 let (top, left) = ((h - ch) / 2, (w - cw) / 2);
                 x.narrow(2, top, ch).narrow(3, left, cw)
             }
-            Some(rng) => {
-                let crops = (0..n)
-                    .map(|i| {
-                        let (top, left) = (rng.below(h - ch + 1), rng.below(w - cw + 1));
+            Some(offsets) => {
+                assert_eq!(offsets.len(), n, "one crop offset per image");
+                let crops = offsets
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &(top, left))| {
                         x.clone()
                             .narrow(0, i, 1)
                             .narrow(2, top, ch)
@@ -277,7 +321,14 @@ impl ImageEncoder {
 
     /// `[N, C, H, W]` → `[N, feature_dim]`.
     pub fn forward(&self, x: Tensor<4>, rng: Option<&mut Rng>) -> Tensor<2> {
-        let x = self.crop(x, rng);
+        let [n, _, h, w] = x.dims();
+        let offsets = rng.and_then(|rng| self.draw_crops(n, h, w, rng));
+        self.forward_at(x, offsets.as_deref())
+    }
+
+    /// [`forward`](Self::forward) with the crop offsets drawn beforehand (`None`: centre crop).
+    pub fn forward_at(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<2> {
+        let x = self.crop_at(x, offsets);
         let x = activation::relu(self.stem_norm.forward(self.stem.forward(x)));
         let mut x = self.pool.forward(x);
         for block in &self.blocks {
@@ -345,7 +396,29 @@ impl ObsEncoder {
     }
 
     /// Encodes a batch; `rng` enables the training-time random crop.
-    pub fn forward(&self, obs: &ObsInput, mut rng: Option<&mut Rng>) -> Tensor<2> {
+    pub fn forward(&self, obs: &ObsInput, rng: Option<&mut Rng>) -> Tensor<2> {
+        let crops = rng.map(|rng| self.draw_crops(obs, rng));
+        self.forward_with(obs, crops.as_ref())
+    }
+
+    /// The training-time random crops of a whole batch, drawn in the order
+    /// [`forward`](Self::forward) draws them (camera by camera, image by image).
+    pub fn draw_crops(&self, obs: &ObsInput, rng: &mut Rng) -> CropDraws {
+        CropDraws {
+            cameras: self
+                .cameras
+                .iter()
+                .zip(&obs.images)
+                .map(|(cam, images)| {
+                    let [b, h_o, _, hh, ww] = images.dims();
+                    cam.draw_crops(b * h_o, hh, ww, rng)
+                })
+                .collect(),
+        }
+    }
+
+    /// Encodes a batch with crop offsets drawn beforehand (`None`: centre crops, evaluation).
+    pub fn forward_with(&self, obs: &ObsInput, crops: Option<&CropDraws>) -> Tensor<2> {
         let mut features = Vec::new();
         if let Some(mlp) = &self.lowdim {
             let x = obs
@@ -359,16 +432,38 @@ impl ObsEncoder {
             self.cameras.len(),
             "one image tensor per camera"
         );
-        for (cam, images) in self.cameras.iter().zip(&obs.images) {
+        for (i, (cam, images)) in self.cameras.iter().zip(&obs.images).enumerate() {
             let [b, h, c, hh, ww] = images.dims();
-            let f = cam.forward(
-                images.clone().reshape([b * h, c, hh, ww]),
-                rng.as_deref_mut(),
-            ); // [B·H_o, F]
+            let offsets = crops.and_then(|c| c.cameras[i].as_deref());
+            let f = cam.forward_at(images.clone().reshape([b * h, c, hh, ww]), offsets); // [B·H_o, F]
             let fd = f.dims()[1];
             features.push(f.reshape([b, h * fd]));
         }
         Tensor::cat(features, 1)
+    }
+}
+
+/// Random crop offsets `(top, left)` for a batch: per camera, one per image in `[B·H_o]` order,
+/// or `None` for a camera whose images need no crop. Drawn once for a whole batch so that the
+/// batch can be split into shards without changing the random numbers.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CropDraws {
+    pub cameras: Vec<Option<Vec<(usize, usize)>>>,
+}
+
+impl CropDraws {
+    /// The draws of samples `start..start + len` (each sample has `obs_horizon` images).
+    pub fn rows(&self, start: usize, len: usize, obs_horizon: usize) -> Self {
+        Self {
+            cameras: self
+                .cameras
+                .iter()
+                .map(|c| {
+                    c.as_ref()
+                        .map(|v| v[start * obs_horizon..(start + len) * obs_horizon].to_vec())
+                })
+                .collect(),
+        }
     }
 }
 

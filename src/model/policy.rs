@@ -3,13 +3,13 @@
 //! trainer that owns the optimiser (AdamW) and the EMA copy used for evaluation.
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Gradients, Tensor};
 
 use super::adapter::{Condition, ConditionAdapter};
-use super::diffusion::{NoiseSchedule, denoising_loss, normal_tensor};
+use super::diffusion::{NoiseSchedule, denoising_denominator, denoising_loss_part, normal_tensor};
 use super::ema::{Ema, EmaSchedule};
-use super::encoder::{EncoderOptions, ObsEncoder, ObsInput};
+use super::encoder::{CropDraws, EncoderOptions, ObsEncoder, ObsInput};
 use super::rng::Rng;
 use super::unet::{ConditionalUnet1d, UnetOptions};
 
@@ -97,7 +97,12 @@ impl DiffusionPolicy {
         conditions: Option<&[Condition]>,
         rng: Option<&mut Rng>,
     ) -> Tensor<2> {
-        let feature = self.encoder.forward(obs, rng);
+        self.adapt(self.encoder.forward(obs, rng), conditions)
+    }
+
+    /// The adapter's term added to an observation feature `[B, F]` (`Null` when no conditions
+    /// are given); the feature itself for a policy without adapter.
+    fn adapt(&self, feature: Tensor<2>, conditions: Option<&[Condition]>) -> Tensor<2> {
         match (&self.adapter, conditions) {
             (Some(adapter), Some(c)) => adapter.forward(feature, c),
             (Some(adapter), None) => {
@@ -110,15 +115,105 @@ impl DiffusionPolicy {
 
     /// DDPM loss on one batch: random `t`, random `ε`, predict `ε` from `x_t`.
     pub fn loss(&self, batch: &PolicyBatch, schedule: &NoiseSchedule, rng: &mut Rng) -> Tensor<1> {
-        let device = batch.actions.device();
+        let draws = self.draw(batch, schedule, rng);
+        let denominator = denoising_denominator(batch.actions.dims(), batch.action_mask.as_ref());
+        self.loss_part(batch, schedule, &draws, denominator)
+    }
+
+    /// The random numbers of one denoising step over `batch`: the encoder's crops, then `t` and
+    /// `ε` per sample (the order [`loss`](Self::loss) has always drawn them in).
+    pub fn draw(&self, batch: &PolicyBatch, schedule: &NoiseSchedule, rng: &mut Rng) -> LossDraws {
+        let crops = self.encoder.draw_crops(&batch.obs, rng);
         let [b, h, d] = batch.actions.dims();
-        let cond = self.global_condition(&batch.obs, batch.conditions.as_deref(), Some(rng));
-        let timesteps: Vec<usize> = (0..b).map(|_| rng.below(schedule.train_steps())).collect();
-        let noise = normal_tensor(rng, [b, h, d], &device);
-        let noisy = schedule.add_noise(batch.actions.clone(), noise.clone(), &timesteps);
-        let t: Vec<f32> = timesteps.iter().map(|&t| t as f32).collect();
+        let timesteps = (0..b).map(|_| rng.below(schedule.train_steps())).collect();
+        let noise = normal_tensor(rng, [b, h, d], &batch.actions.device());
+        LossDraws {
+            crops,
+            timesteps,
+            noise,
+        }
+    }
+
+    /// The loss terms of `batch` (a whole batch or one shard of it) over `denominator`.
+    fn loss_part(
+        &self,
+        batch: &PolicyBatch,
+        schedule: &NoiseSchedule,
+        draws: &LossDraws,
+        denominator: f64,
+    ) -> Tensor<1> {
+        let feature = self.encoder.forward_with(&batch.obs, Some(&draws.crops));
+        let cond = self.adapt(feature, batch.conditions.as_deref());
+        let noisy = schedule.add_noise(batch.actions.clone(), draws.noise.clone(), &draws.timesteps);
+        let t: Vec<f32> = draws.timesteps.iter().map(|&t| t as f32).collect();
         let pred = self.unet.forward(noisy, &t, cond);
-        denoising_loss(pred, noise, batch.action_mask.clone())
+        denoising_loss_part(
+            pred,
+            draws.noise.clone(),
+            batch.action_mask.clone(),
+            denominator,
+        )
+    }
+
+    /// Forward and backward of the denoising loss, data-parallel: the batch is split into
+    /// `shards` contiguous row ranges that run at once on rayon's pool, each on a fork of this
+    /// model (its own autodiff graph over the same parameter ids). `collect` turns one shard's
+    /// gradients into what the caller sums (e.g. [`GradientsParams`]); it gets the shard's fork,
+    /// whose parameters carry those gradients.
+    ///
+    /// The random numbers are drawn for the whole batch first, and every shard divides by the
+    /// whole batch's element count, so the shards' losses and gradients add up to those of one
+    /// pass: the shard count changes only the order of float additions. Returns the batch loss
+    /// and one `collect` result per shard, in row order.
+    pub fn backward_sharded<T: Send>(
+        &self,
+        batch: &PolicyBatch,
+        schedule: &NoiseSchedule,
+        rng: &mut Rng,
+        shards: usize,
+        collect: impl Fn(&DiffusionPolicy, Gradients) -> T + Sync,
+    ) -> (f32, Vec<T>) {
+        use rayon::prelude::*;
+        let draws = self.draw(batch, schedule, rng);
+        let denominator = denoising_denominator(batch.actions.dims(), batch.action_mask.as_ref());
+        let b = batch.actions.dims()[0];
+        let ranges = shard_ranges(b, shards);
+        let run = |model: &DiffusionPolicy, part: &PolicyBatch, draws: &LossDraws| {
+            let loss = model.loss_part(part, schedule, draws, denominator);
+            let value = super::tensor_to_vec(loss.clone().detach())[0];
+            (value, collect(model, loss.backward()))
+        };
+        if ranges.len() == 1 {
+            let (value, out) = run(self, batch, &draws);
+            return (value, vec![out]);
+        }
+        let h_o = batch.obs.obs_horizon();
+        let device = self.device();
+        let parts: Vec<(f32, T)> = ranges
+            .par_iter()
+            .map(|&(start, len)| {
+                let fork = self.clone().fork(&device);
+                let part = batch.rows(start, len);
+                run(&fork, &part, &draws.rows(start, len, h_o))
+            })
+            .collect();
+        let loss = parts.iter().map(|(v, _)| v).sum();
+        (loss, parts.into_iter().map(|(_, t)| t).collect())
+    }
+
+    /// The loss and its gradients for every parameter, over `shards` data-parallel shards (see
+    /// [`backward_sharded`](Self::backward_sharded)).
+    pub fn grads(
+        &self,
+        batch: &PolicyBatch,
+        schedule: &NoiseSchedule,
+        rng: &mut Rng,
+        shards: usize,
+    ) -> (f32, GradientsParams) {
+        let (loss, parts) = self.backward_sharded(batch, schedule, rng, shards, |model, grads| {
+            GradientsParams::from_grads(grads, model)
+        });
+        (loss, sum_grads(self, parts))
     }
 
     /// Denoises `noise` `[B·N, H_p, D_a]` with DDIM; `obs` has `B` rows and each is used for `N`
@@ -179,6 +274,60 @@ pub fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
         .reshape([b * n, f])
 }
 
+/// The random numbers of one denoising step over a batch (see [`DiffusionPolicy::draw`]).
+#[derive(Debug, Clone)]
+pub struct LossDraws {
+    pub crops: CropDraws,
+    pub timesteps: Vec<usize>,
+    /// `ε`, `[B, H_p, D_a]`.
+    pub noise: Tensor<3>,
+}
+
+impl LossDraws {
+    /// The draws of samples `start..start + len`.
+    pub fn rows(&self, start: usize, len: usize, obs_horizon: usize) -> Self {
+        Self {
+            crops: self.crops.rows(start, len, obs_horizon),
+            timesteps: self.timesteps[start..start + len].to_vec(),
+            noise: self.noise.clone().narrow(0, start, len),
+        }
+    }
+}
+
+/// `shards` contiguous `(start, len)` row ranges over `rows` rows, as even as possible (at most
+/// `rows` ranges, never an empty one; 0 shards means one).
+pub fn shard_ranges(rows: usize, shards: usize) -> Vec<(usize, usize)> {
+    let n = shards.clamp(1, rows.max(1));
+    let (base, extra) = (rows / n, rows % n);
+    let mut start = 0;
+    (0..n)
+        .map(|i| {
+            let len = base + usize::from(i < extra);
+            let range = (start, len);
+            start += len;
+            range
+        })
+        .collect()
+}
+
+/// The data-parallel shard count to use when none is configured: one per worker thread of
+/// rayon's pool (the pool the CPU backend runs on).
+pub fn auto_shards() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// Sums per-shard gradients of `module`'s parameters.
+pub fn sum_grads<M: Module>(module: &M, parts: Vec<GradientsParams>) -> GradientsParams {
+    let mut parts = parts.into_iter();
+    let first = parts.next().unwrap_or_default();
+    let mut acc = GradientsAccumulator::<M>::new();
+    acc.accumulate(module, first);
+    for part in parts {
+        acc.accumulate(module, part);
+    }
+    acc.grads()
+}
+
 /// One training batch of the policy.
 #[derive(Debug, Clone)]
 pub struct PolicyBatch {
@@ -191,12 +340,41 @@ pub struct PolicyBatch {
     pub action_mask: Option<Tensor<2>>,
 }
 
+impl PolicyBatch {
+    /// Samples `start..start + len`.
+    pub fn rows(&self, start: usize, len: usize) -> Self {
+        Self {
+            obs: self.obs.rows(start, len),
+            actions: self.actions.clone().narrow(0, start, len),
+            conditions: self
+                .conditions
+                .as_ref()
+                .map(|c| c[start..start + len].to_vec()),
+            action_mask: self
+                .action_mask
+                .as_ref()
+                .map(|m| m.clone().narrow(0, start, len)),
+        }
+    }
+}
+
 /// Options of policy training.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainOptions {
     pub lr: f64,
     pub weight_decay: f32,
     pub ema: EmaSchedule,
+    /// Data-parallel shards of each training batch (see [`DiffusionPolicy::backward_sharded`]);
+    /// 0: one per worker thread ([`auto_shards`]).
+    #[serde(default)]
+    pub shards: usize,
+}
+
+impl TrainOptions {
+    /// The shard count in effect.
+    pub fn shard_count(&self) -> usize {
+        if self.shards == 0 { auto_shards() } else { self.shards }
+    }
 }
 
 impl Default for TrainOptions {
@@ -206,6 +384,7 @@ impl Default for TrainOptions {
             lr: 1e-4,
             weight_decay: 1e-6,
             ema: EmaSchedule::default(),
+            shards: 0,
         }
     }
 }
@@ -257,9 +436,9 @@ impl PolicyTrainer {
 
     /// One optimiser step; returns the loss. `lr` overrides the configured rate (for schedules).
     pub fn step(&mut self, batch: &PolicyBatch, lr: Option<f64>, rng: &mut Rng) -> f32 {
-        let loss = self.model.loss(batch, &self.schedule, rng);
-        let value = super::tensor_to_vec(loss.clone().detach())[0];
-        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let (value, grads) =
+            self.model
+                .grads(batch, &self.schedule, rng, self.train.shard_count());
         let model = self.model.clone();
         self.model = self.optim.step(lr.unwrap_or(self.train.lr), model, grads);
         self.ema.update(&self.model);
@@ -488,5 +667,93 @@ mod tests {
             "modes: +{pos} −{neg} of 64: {chunk_means:?}"
         );
         assert!(pos + neg >= 50, "most samples near a mode: +{pos} −{neg}");
+    }
+
+    /// Every parameter's gradient, flattened in visiting order.
+    fn flat_grads(model: &DiffusionPolicy, grads: &GradientsParams) -> Vec<f32> {
+        struct Collect<'a>(&'a GradientsParams, Vec<f32>);
+        impl burn::module::ModuleVisitor for Collect<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                let g = self.0.get::<D>(param.id).expect("every parameter has a gradient");
+                self.1.extend(tensor_to_vec(g));
+            }
+        }
+        let mut c = Collect(grads, Vec::new());
+        model.visit(&mut c);
+        c.1
+    }
+
+    #[test]
+    fn sharded_gradients_equal_one_pass() {
+        // Uneven shards (5 rows into 2 and 3), an action mask with padding, adapter conditions and
+        // a randomly cropped camera: the shards must see the rows' own crops, steps and noise, and
+        // divide by the whole batch's count, or the sums differ from the single pass.
+        let device = Device::flex();
+        device.seed(4);
+        let mut opts = tiny(Some(4));
+        opts.encoder.cameras = vec![crate::model::encoder::CameraOptions {
+            channels: 3,
+            // Large enough that the last ResNet stage keeps a 2 × 2 map (a 1 × 1 map makes the
+            // spatial softmax constant and the images irrelevant).
+            height: 40,
+            width: 40,
+            crop: [36, 36],
+            base_width: 4,
+            keypoints: 4,
+            feature_dim: 6,
+        }];
+        let ad = device.clone().autodiff();
+        let model = DiffusionPolicy::new(&opts, &ad);
+        let b = 5;
+        let mut data = Rng::new(9);
+        let batch = PolicyBatch {
+            obs: ObsInput {
+                lowdim: Some(tensor_from_vec(data.normals(b * 2), [b, 1, 2], &ad)),
+                images: vec![tensor_from_vec(
+                    data.normals(b * 3 * 1600).iter().map(|v| v.abs().min(1.0)).collect(),
+                    [b, 1, 3, 40, 40],
+                    &ad,
+                )],
+            },
+            actions: tensor_from_vec(data.normals(b * 4), [b, 4, 1], &ad),
+            conditions: Some(vec![
+                Condition::Good,
+                Condition::Bad,
+                Condition::Null,
+                Condition::Good,
+                Condition::Bad,
+            ]),
+            action_mask: Some(tensor_from_vec(
+                vec![1., 1., 1., 1., 1., 1., 0., 0., 1., 1., 1., 0., 1., 1., 1., 1., 1., 0., 0., 0.],
+                [b, 4],
+                &ad,
+            )),
+        };
+        let schedule = NoiseSchedule::squaredcos_cap_v2(100);
+        let (loss1, g1) = model.grads(&batch, &schedule, &mut Rng::new(3), 1);
+        let reference = tensor_to_vec(model.loss(&batch, &schedule, &mut Rng::new(3)))[0];
+        assert!((loss1 - reference).abs() < 1e-6, "{loss1} vs {reference}");
+        let g1 = flat_grads(&model, &g1);
+        assert!(g1.iter().any(|v| v.abs() > 1e-4));
+        for shards in [2, 3, 5] {
+            let (loss, g) = model.grads(&batch, &schedule, &mut Rng::new(3), shards);
+            assert!((loss - loss1).abs() < 1e-5, "{shards} shards: {loss} vs {loss1}");
+            let g = flat_grads(&model, &g);
+            assert_eq!(g.len(), g1.len());
+            for (a, c) in g.iter().zip(&g1) {
+                assert!((a - c).abs() <= 1e-4 * c.abs().max(1e-2), "{shards} shards: {a} vs {c}");
+            }
+        }
+        // Another seed draws other numbers: the comparison above is not between constants.
+        let (other, _) = model.grads(&batch, &schedule, &mut Rng::new(4), 2);
+        assert!((other - loss1).abs() > 1e-4);
+    }
+
+    #[test]
+    fn shard_ranges_cover_the_rows_evenly() {
+        assert_eq!(shard_ranges(5, 2), vec![(0, 3), (3, 2)]);
+        assert_eq!(shard_ranges(4, 0), vec![(0, 4)]);
+        assert_eq!(shard_ranges(2, 8), vec![(0, 1), (1, 1)]);
+        assert_eq!(shard_ranges(256, 3), vec![(0, 86), (86, 85), (171, 85)]);
     }
 }

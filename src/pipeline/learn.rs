@@ -13,7 +13,7 @@ use crate::model::critic::{Critic, CriticBatch, CriticOptions};
 use crate::model::diffusion::NoiseSchedule;
 use crate::model::encoder::ObsInput;
 use crate::model::normalizer::MinMaxNormalizer;
-use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw};
+use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw, sum_grads};
 use crate::model::rng::Rng;
 use crate::model::{Device, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
@@ -152,11 +152,14 @@ impl TwoRateStep {
     }
 
     pub fn step(&mut self, trainer: &mut PolicyTrainer, batch: &PolicyBatch, lr: f64, encoder_lr: f64, rng: &mut Rng) -> f32 {
-        let loss = trainer.model.loss(batch, &trainer.schedule, rng);
-        let value = tensor_to_vec(loss.clone().detach())[0];
-        let mut grads = loss.backward();
-        let encoder_grads = GradientsParams::from_module(&mut grads, &trainer.model.encoder);
-        let rest = GradientsParams::from_grads(grads, &trainer.model);
+        let shards = trainer.train.shard_count();
+        let (value, parts) = trainer.model.backward_sharded(batch, &trainer.schedule, rng, shards, |model, mut grads| {
+            let encoder = GradientsParams::from_module(&mut grads, &model.encoder);
+            (encoder, GradientsParams::from_grads(grads, model))
+        });
+        let (encoder_parts, rest_parts): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+        let encoder_grads = sum_grads(&trainer.model.encoder, encoder_parts);
+        let rest = sum_grads(&trainer.model, rest_parts);
         let model = trainer.optim.step(lr, trainer.model.clone(), rest);
         trainer.model = self.encoder_optim.step(encoder_lr, model, encoder_grads);
         trainer.ema.update(&trainer.model);
