@@ -44,7 +44,10 @@ impl BackendKind {
             BackendKind::Flex => Ok(Device::flex()),
             BackendKind::Tch => {
                 #[cfg(feature = "tch")]
-                return Ok(Device::libtorch());
+                {
+                    size_libtorch_threads();
+                    return Ok(Device::libtorch());
+                }
                 Err(ModelError::BackendUnavailable("tch".into()))
             }
             BackendKind::TchCuda => {
@@ -56,4 +59,28 @@ impl BackendKind {
             BackendKind::Cuda => Err(ModelError::BackendUnavailable("cuda".into())),
         }
     }
+}
+
+/// libtorch's intra-op pool for a data-parallel training step. The step's shards run on rayon's
+/// workers (one shard each, see `DiffusionPolicy::backward_sharded`); with libtorch's default
+/// every worker would also open an OpenMP team as wide as the machine, so two shards on two
+/// cores would run four threads. Each worker gets one intra-op thread instead, and the thread
+/// that makes the device keeps a pool of rayon's width for the work that is not sharded
+/// (sampling, the critic). OpenMP's thread count is per calling thread and libtorch sets it on
+/// a thread's first parallel call from its global value, so each thread is initialised (read)
+/// before it is set. Runs once per process.
+#[cfg(feature = "tch")]
+fn size_libtorch_threads() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let width = rayon::current_num_threads().max(1) as i32;
+        if width > 1 {
+            rayon::broadcast(|_| {
+                let _ = tch::get_num_threads();
+                tch::set_num_threads(1);
+            });
+        }
+        let _ = tch::get_num_threads();
+        tch::set_num_threads(width);
+    });
 }

@@ -1,4 +1,4 @@
-//! Channels-last 1-D layers for the U-Net, written as one large matrix product each so that the
+//! Channels-last 1-D layers for the U-Net, written as large matrix products so that the
 //! CPU backend runs them as a single GEMM over `batch × time` rows instead of one small
 //! convolution per sample (profiling burn-flex showed its conv1d spending most of the step in
 //! 1-row GEMM micro-kernels at these short horizons).
@@ -24,23 +24,41 @@ fn uniform_init<const D: usize>(
     .init_with(shape, Some(fan_in), Some(fan_out), device)
 }
 
-/// `[B, T, C]` → `[B, T + left + right, C]` with zero rows.
-fn pad_time(x: Tensor<3>, left: usize, right: usize) -> Tensor<3> {
-    let [b, _, c] = x.dims();
+/// A `[1, rows·taps, T]` 0/1 matrix that gathers time steps: row `r·taps + j` selects input step
+/// `source(r, j)`, or is zero where that is `None` (zero padding). Multiplied with `[B, T, C]` it
+/// gives `[B, rows·taps, C]`, which reads as `[B, rows, taps·C]` without a copy: the unfolding of
+/// a 1-D convolution as one matrix product, whose backward is one more product (slices joined
+/// by `cat` would instead write a zero-filled padded copy per tap in the backward and add them).
+fn gather_matrix(
+    t: usize,
+    rows: usize,
+    taps: usize,
+    source: impl Fn(usize, usize) -> Option<usize>,
+    device: &Device,
+) -> Tensor<3> {
+    let mut data = vec![0f32; rows * taps * t];
+    for r in 0..rows {
+        for j in 0..taps {
+            if let Some(src) = source(r, j).filter(|&s| s < t) {
+                data[(r * taps + j) * t + src] = 1.0;
+            }
+        }
+    }
+    super::tensor_from_vec(data, [1, rows * taps, t], device)
+}
+
+/// `[B, T, C]` → `[B, rows, taps·C]` through [`gather_matrix`].
+fn gather_time(
+    x: Tensor<3>,
+    rows: usize,
+    taps: usize,
+    source: impl Fn(usize, usize) -> Option<usize>,
+) -> Tensor<3> {
+    let [b, t, c] = x.dims();
     let device = x.device();
-    let mut parts = Vec::with_capacity(3);
-    if left > 0 {
-        parts.push(Tensor::zeros([b, left, c], &device));
-    }
-    parts.push(x);
-    if right > 0 {
-        parts.push(Tensor::zeros([b, right, c], &device));
-    }
-    if parts.len() == 1 {
-        parts.pop().unwrap()
-    } else {
-        Tensor::cat(parts, 1)
-    }
+    gather_matrix(t, rows, taps, source, &device)
+        .matmul(x)
+        .reshape([b, rows, taps * c])
 }
 
 /// `[B, T, F] @ [F, C_out] + bias` as one GEMM over `B·T` rows.
@@ -86,8 +104,8 @@ impl Conv1dCl {
         let unfolded = if k == 1 {
             x
         } else {
-            let padded = pad_time(x, k / 2, k / 2);
-            Tensor::cat((0..k).map(|j| padded.clone().narrow(1, j, t)).collect(), 2) // [B, T, k·C_in]
+            // Output step t reads input steps t − k/2 ..= t + k/2.
+            gather_time(x, t, k, |r, j| (r + j).checked_sub(k / 2)) // [B, T, k·C_in]
         };
         rows_matmul(unfolded, self.weight.val(), Some(self.bias.val()))
     }
@@ -110,21 +128,13 @@ impl Downsample1dCl {
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, t, c] = x.dims();
+        let [_, t, _] = x.dims();
         assert!(
             t % 2 == 0,
             "stride-2 downsampling needs an even horizon, got {t}"
         );
-        let half = t / 2;
-        // Padded rows 2m, 2m+1, 2m+2 feed output m: pair the rows, then take the next pair's first.
-        let pairs = pad_time(x, 1, 1).reshape([b, half + 1, 2 * c]);
-        let taps = Tensor::cat(
-            vec![
-                pairs.clone().narrow(1, 0, half),
-                pairs.narrow(1, 1, half).narrow(2, 0, c),
-            ],
-            2,
-        ); // [B, T/2, 3C]
+        // Output m reads input steps 2m − 1, 2m, 2m + 1.
+        let taps = gather_time(x, t / 2, 3, |m, j| (2 * m + j).checked_sub(1)); // [B, T/2, 3C]
         rows_matmul(taps, self.weight.val(), Some(self.bias.val()))
     }
 }
@@ -154,18 +164,15 @@ impl Upsample1dCl {
         let [b, t, c_in] = x.dims();
         let w = self.weight.val();
         let c_out = w.dims()[1];
-        let padded = pad_time(x, 1, 1); // row m + 1 is x[m]
-        let prev = padded.clone().narrow(1, 0, t);
-        let cur = padded.clone().narrow(1, 1, t);
-        let next = padded.narrow(1, 2, t);
         let bias = self.bias.val();
+        // Even outputs read x[m − 1], x[m]; odd outputs x[m], x[m + 1].
         let even = rows_matmul(
-            Tensor::cat(vec![prev, cur.clone()], 2),
+            gather_time(x.clone(), t, 2, |m, j| (m + j).checked_sub(1)),
             w.clone().narrow(0, 0, 2 * c_in),
             Some(bias.clone()),
         );
         let odd = rows_matmul(
-            Tensor::cat(vec![cur, next], 2),
+            gather_time(x, t, 2, |m, j| Some(m + j)),
             w.narrow(0, 2 * c_in, 2 * c_in),
             Some(bias),
         );
