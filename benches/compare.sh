@@ -6,6 +6,7 @@
 #
 #   benches/compare.sh                      # flex against PyTorch, 2 threads, 3 rounds
 #   PACL=target/debug/pacl BACKENDS="flex tch" benches/compare.sh
+#   ONLY=train_step_b256,sample_n12_ddim10 benches/compare.sh   # a subset of the figures
 #
 # PyTorch: $TORCH_PYTHON if set, else benches/.venv (created with `pip install torch==2.9.0` on
 # first use; the wheel comes from PyPI).
@@ -15,6 +16,7 @@ THREADS=${THREADS:-2}
 ROUNDS=${ROUNDS:-3}
 BACKENDS=${BACKENDS:-flex}
 PACL=${PACL:-}
+ONLY=${ONLY:+--only $ONLY}
 if [[ -z "$PACL" ]]; then
     cargo build --release --quiet
     PACL=target/release/pacl
@@ -32,9 +34,9 @@ out=$(mktemp)
 trap 'rm -f "$out"' EXIT
 for round in $(seq "$ROUNDS"); do
     for backend in $BACKENDS; do
-        "$PACL" bench model --json --threads "$THREADS" --backend "$backend" | sed "s/^/burn-$backend /" | tee -a "$out"
+        "$PACL" bench model --json --threads "$THREADS" --backend "$backend" $ONLY | sed "s/^/burn-$backend /" | tee -a "$out"
     done
-    "$TORCH_PYTHON" benches/dp_bench.py --json --threads "$THREADS" | sed "s/^/torch /" | tee -a "$out"
+    "$TORCH_PYTHON" benches/dp_bench.py --json --threads "$THREADS" $ONLY | sed "s/^/torch /" | tee -a "$out"
 done
 python3 - "$out" <<'EOF'
 import json, statistics, sys
