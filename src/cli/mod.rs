@@ -276,9 +276,8 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     // A backend this build lacks is refused before anything is written.
-    let device = crate::model::BackendKind::parse(&args.model_backend)
-        .and_then(|kind| kind.device())
-        .map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
+    let kind = crate::model::BackendKind::parse(&args.model_backend).map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
+    let device = kind.device().map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
     let experiment_dir = args.out.join(&plan.name);
     let log = logging::log_to_file(&experiment_dir)
         .map_err(|e| anyhow::anyhow!("cannot open the log file in {}: {e}", experiment_dir.display()))?;
@@ -290,7 +289,7 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         plan.pending(),
         plan.nodes.len() - plan.pending()
     );
-    let executor = crate::pipeline::PaclExecutor::new(jobs).with_device(device);
+    let executor = crate::pipeline::PaclExecutor::new(jobs).with_device(device).with_train_shards(kind.train_shards());
     let summary = runner::execute(&plan, &store, &executor, jobs)
         .with_context(|| format!("running {}", args.file.display()))?;
     println!(

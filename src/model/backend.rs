@@ -1,5 +1,6 @@
 //! Backend choice at run time: burn-flex (pure Rust, the default) or LibTorch through burn-tch
-//! (cargo feature `tch`). `cuda` is reserved: it reports that it is not compiled in.
+//! (cargo feature `tch`, CPU or CUDA). `cuda` (burn-cuda) is reserved: it reports that it is not
+//! compiled in.
 
 use super::ModelError;
 use burn::tensor::Device;
@@ -37,6 +38,16 @@ impl BackendKind {
         }
     }
 
+    /// Data-parallel shards of a training batch on this backend (`TrainOptions::shards`): one per
+    /// worker thread (0) on the CPU backends, where one pass leaves cores idle; the whole batch
+    /// on a GPU, which has no idle cores to fill.
+    pub fn train_shards(self) -> usize {
+        match self {
+            BackendKind::Flex | BackendKind::Tch => 0,
+            BackendKind::TchCuda | BackendKind::Cuda => 1,
+        }
+    }
+
     /// The inference device of this backend (no autodiff). Use `.autodiff()` for training.
     #[allow(deprecated, unreachable_code)]
     pub fn device(self) -> Result<Device, ModelError> {
@@ -55,7 +66,8 @@ impl BackendKind {
                 return Ok(Device::libtorch_cuda(0));
                 Err(ModelError::BackendUnavailable("tch".into()))
             }
-            // burn-cuda is not wired in yet (no CUDA toolkit on the build machine to test it).
+            // burn-cuda does not build here: its cubecl-cuda 0.11 pulls cubecl-llvm, whose build
+            // script downloads LLVM (docs/models.md).
             BackendKind::Cuda => Err(ModelError::BackendUnavailable("cuda".into())),
         }
     }
@@ -84,3 +96,4 @@ fn size_libtorch_threads() {
         tch::set_num_threads(width);
     });
 }
+

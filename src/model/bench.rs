@@ -41,8 +41,8 @@ pub struct Args {
     /// Untimed runs before timing.
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
-    /// Data-parallel shards of the training step's batch (0: one per worker thread; 1: the
-    /// whole batch in one pass).
+    /// Data-parallel shards of the training step's batch (0: the backend's default, one per
+    /// worker thread on a CPU and 1 on a GPU; 1: the whole batch in one pass).
     #[arg(long, default_value_t = 0)]
     pub shards: usize,
     /// Only these figures (comma separated names); all by default.
@@ -159,7 +159,11 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
             conditions: None,
             action_mask: None,
         };
-        let shards = if args.shards == 0 { auto_shards() } else { args.shards };
+        // 0: the backend's default, as `pacl run` uses it (one per worker thread on a CPU).
+        let shards = match (args.shards, kind.train_shards()) {
+            (0, 0) => auto_shards(),
+            (0, n) | (n, _) => n,
+        };
         let mut optim = adamw(1e-6);
         let ms = median_ms(args.warmup, args.iters, &device, || {
             let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);

@@ -59,17 +59,25 @@ pub struct PaclExecutor {
     pub device: Device,
     /// Show progress bars (off in tests and when stderr is not a terminal).
     pub progress: bool,
+    /// Data-parallel shards of each policy training batch (`TrainOptions::shards`; 0: one per
+    /// worker thread, the CPU backends' default).
+    pub train_shards: usize,
 }
 
 impl PaclExecutor {
     pub fn new(jobs: usize) -> Self {
         let jobs = if jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { jobs };
-        PaclExecutor { jobs, device: Device::flex(), progress: std::io::IsTerminal::is_terminal(&std::io::stderr()) }
+        PaclExecutor { jobs, device: Device::flex(), progress: std::io::IsTerminal::is_terminal(&std::io::stderr()), train_shards: 0 }
     }
 
     /// The same executor training and running its models on `device`.
     pub fn with_device(self, device: Device) -> Self {
         PaclExecutor { device, ..self }
+    }
+
+    /// The same executor splitting training batches into `shards` (see `TrainOptions::shards`).
+    pub fn with_train_shards(self, train_shards: usize) -> Self {
+        PaclExecutor { train_shards, ..self }
     }
 }
 
@@ -465,7 +473,7 @@ impl PaclExecutor {
         let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys).map_err(fail)?;
         let norms = fit_normalizers(&data);
         let opts = policy_options(exp, data.state_dim, data.action_dim);
-        let train = TrainOptions { lr: exp.pretrain.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, ..Default::default() };
+        let train = TrainOptions { lr: exp.pretrain.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, shards: self.train_shards, ..Default::default() };
         self.device.seed(exp.seed);
         let mut trainer = PolicyTrainer::new(opts, train, &self.device);
         let refs = data.step_refs(|_| true);
@@ -695,7 +703,7 @@ impl PaclExecutor {
         } else {
             model
         };
-        let train = TrainOptions { lr: exp.actor.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, ..Default::default() };
+        let train = TrainOptions { lr: exp.actor.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, shards: self.train_shards, ..Default::default() };
         self.device.seed(exp.seed ^ 0x9057);
         let mut trainer = PolicyTrainer::from_model(opts, train, model);
         let mut two_rate = TwoRateStep::new(exp.pretrain.weight_decay as f32);
