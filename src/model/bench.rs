@@ -17,7 +17,7 @@ use super::backend::BackendKind;
 use super::critic::{Critic, CriticOptions, CriticVariant};
 use super::diffusion::{NoiseSchedule, normal_tensor};
 use super::encoder::{EncoderOptions, ObsInput};
-use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw, auto_shards};
+use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw, shard_count};
 use super::rng::Rng;
 use super::{tensor_from_vec, tensor_to_vec};
 
@@ -160,10 +160,7 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
             action_mask: None,
         };
         // 0: the backend's default, as `pacl run` uses it (one per worker thread on a CPU).
-        let shards = match (args.shards, kind.train_shards()) {
-            (0, 0) => auto_shards(),
-            (0, n) | (n, _) => n,
-        };
+        let shards = shard_count(if args.shards == 0 { kind.train_shards() } else { args.shards });
         let mut optim = adamw(1e-6);
         let ms = median_ms(args.warmup, args.iters, &device, || {
             let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);

@@ -115,17 +115,8 @@ impl NoiseSchedule {
 
 /// Denoising loss `E‖ε − ε_θ(x_t, t)‖²`, optionally masked per action `[B, T]`.
 pub fn denoising_loss(pred: Tensor<3>, noise: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<1> {
-    let sq = (pred - noise).square(); // [B, T, D]
-    match mask {
-        None => sq.mean(),
-        Some(mask) => {
-            let [_, _, d] = sq.dims();
-            let m = mask.unsqueeze_dim::<3>(2); // [B, T, 1]
-            let total = (sq * m.clone()).sum();
-            let count = m.sum().mul_scalar(d as f64).clamp_min(1.0);
-            total / count
-        }
-    }
+    let denominator = denoising_denominator(pred.dims(), mask.as_ref());
+    denoising_loss_part(pred, noise, mask, denominator)
 }
 
 /// The denoising loss split for data-parallel shards: the (masked) sum of squared errors of a

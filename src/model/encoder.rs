@@ -30,10 +30,20 @@ impl ObsInput {
     }
 
     pub fn batch_size(&self) -> usize {
+        self.leading_dim(0)
+    }
+
+    /// Observation steps per sample (`H_o`), 0 for an empty input.
+    pub fn obs_horizon(&self) -> usize {
+        self.leading_dim(1)
+    }
+
+    /// Size of axis 0 (samples) or 1 (steps), which all keys share; 0 for an empty input.
+    fn leading_dim(&self, axis: usize) -> usize {
         self.lowdim
             .as_ref()
-            .map(|t| t.dims()[0])
-            .or_else(|| self.images.first().map(|t| t.dims()[0]))
+            .map(|t| t.dims()[axis])
+            .or_else(|| self.images.first().map(|t| t.dims()[axis]))
             .unwrap_or(0)
     }
 
@@ -69,15 +79,6 @@ impl ObsInput {
                 .map(|t| t.clone().narrow(0, start, len))
                 .collect(),
         }
-    }
-
-    /// Observation steps per sample (`H_o`), 0 for an empty input.
-    pub fn obs_horizon(&self) -> usize {
-        self.lowdim
-            .as_ref()
-            .map(|t| t.dims()[1])
-            .or_else(|| self.images.first().map(|t| t.dims()[1]))
-            .unwrap_or(0)
     }
 
     pub fn to_device(&self, device: &Device) -> Self {
@@ -282,16 +283,9 @@ impl ImageEncoder {
         )
     }
 
-    /// Crops `[N, C, H, W]` to the crop size: at random offsets per image when `rng` is given
-    /// (training), at the centre otherwise.
-    pub fn crop(&self, x: Tensor<4>, rng: Option<&mut Rng>) -> Tensor<4> {
-        let [n, _, h, w] = x.dims();
-        let offsets = rng.and_then(|rng| self.draw_crops(n, h, w, rng));
-        self.crop_at(x, offsets.as_deref())
-    }
-
-    /// Crops at the given offsets (one per image), or at the centre for `None`.
-    fn crop_at(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<4> {
+    /// Crops `[N, C, H, W]` to the crop size: at the given offsets (one per image, drawn by
+    /// [`draw_crops`](Self::draw_crops) in training), or at the centre for `None` (evaluation).
+    fn crop(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<4> {
         let [n, _, h, w] = x.dims();
         let [ch, cw] = self.crop;
         if ch >= h && cw >= w {
@@ -319,16 +313,9 @@ impl ImageEncoder {
         }
     }
 
-    /// `[N, C, H, W]` → `[N, feature_dim]`.
-    pub fn forward(&self, x: Tensor<4>, rng: Option<&mut Rng>) -> Tensor<2> {
-        let [n, _, h, w] = x.dims();
-        let offsets = rng.and_then(|rng| self.draw_crops(n, h, w, rng));
-        self.forward_at(x, offsets.as_deref())
-    }
-
-    /// [`forward`](Self::forward) with the crop offsets drawn beforehand (`None`: centre crop).
-    pub fn forward_at(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<2> {
-        let x = self.crop_at(x, offsets);
+    /// `[N, C, H, W]` → `[N, feature_dim]`, cropped at `offsets` (`None`: centre crop).
+    pub fn forward(&self, x: Tensor<4>, offsets: Option<&[(usize, usize)]>) -> Tensor<2> {
+        let x = self.crop(x, offsets);
         let x = activation::relu(self.stem_norm.forward(self.stem.forward(x)));
         let mut x = self.pool.forward(x);
         for block in &self.blocks {
@@ -435,7 +422,7 @@ impl ObsEncoder {
         for (i, (cam, images)) in self.cameras.iter().zip(&obs.images).enumerate() {
             let [b, h, c, hh, ww] = images.dims();
             let offsets = crops.and_then(|c| c.cameras[i].as_deref());
-            let f = cam.forward_at(images.clone().reshape([b * h, c, hh, ww]), offsets); // [B·H_o, F]
+            let f = cam.forward(images.clone().reshape([b * h, c, hh, ww]), offsets); // [B·H_o, F]
             let fd = f.dims()[1];
             features.push(f.reshape([b, h * fd]));
         }

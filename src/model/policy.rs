@@ -310,18 +310,15 @@ pub fn shard_ranges(rows: usize, shards: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
-/// The data-parallel shard count to use when none is configured: one per worker thread of
-/// rayon's pool (the pool the CPU backend runs on).
-pub fn auto_shards() -> usize {
-    rayon::current_num_threads().max(1)
+/// The data-parallel shard count in effect for a configured one: `shards`, or for 0 one per
+/// worker thread of rayon's pool (the pool the CPU backend runs on).
+pub fn shard_count(shards: usize) -> usize {
+    if shards == 0 { rayon::current_num_threads().max(1) } else { shards }
 }
 
 /// Sums per-shard gradients of `module`'s parameters.
 pub fn sum_grads<M: Module>(module: &M, parts: Vec<GradientsParams>) -> GradientsParams {
-    let mut parts = parts.into_iter();
-    let first = parts.next().unwrap_or_default();
     let mut acc = GradientsAccumulator::<M>::new();
-    acc.accumulate(module, first);
     for part in parts {
         acc.accumulate(module, part);
     }
@@ -365,16 +362,9 @@ pub struct TrainOptions {
     pub weight_decay: f32,
     pub ema: EmaSchedule,
     /// Data-parallel shards of each training batch (see [`DiffusionPolicy::backward_sharded`]);
-    /// 0: one per worker thread ([`auto_shards`]).
+    /// 0: one per worker thread ([`shard_count`]).
     #[serde(default)]
     pub shards: usize,
-}
-
-impl TrainOptions {
-    /// The shard count in effect.
-    pub fn shard_count(&self) -> usize {
-        if self.shards == 0 { auto_shards() } else { self.shards }
-    }
 }
 
 impl Default for TrainOptions {
@@ -438,7 +428,7 @@ impl PolicyTrainer {
     pub fn step(&mut self, batch: &PolicyBatch, lr: Option<f64>, rng: &mut Rng) -> f32 {
         let (value, grads) =
             self.model
-                .grads(batch, &self.schedule, rng, self.train.shard_count());
+                .grads(batch, &self.schedule, rng, shard_count(self.train.shards));
         let model = self.model.clone();
         self.model = self.optim.step(lr.unwrap_or(self.train.lr), model, grads);
         self.ema.update(&self.model);

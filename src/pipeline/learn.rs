@@ -13,7 +13,7 @@ use crate::model::critic::{Critic, CriticBatch, CriticOptions};
 use crate::model::diffusion::NoiseSchedule;
 use crate::model::encoder::ObsInput;
 use crate::model::normalizer::MinMaxNormalizer;
-use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw, sum_grads};
+use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw, shard_count, sum_grads};
 use crate::model::rng::Rng;
 use crate::model::{Device, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
@@ -152,7 +152,7 @@ impl TwoRateStep {
     }
 
     pub fn step(&mut self, trainer: &mut PolicyTrainer, batch: &PolicyBatch, lr: f64, encoder_lr: f64, rng: &mut Rng) -> f32 {
-        let shards = trainer.train.shard_count();
+        let shards = shard_count(trainer.train.shards);
         let (value, parts) = trainer.model.backward_sharded(batch, &trainer.schedule, rng, shards, |model, mut grads| {
             let encoder = GradientsParams::from_module(&mut grads, &model.encoder);
             (encoder, GradientsParams::from_grads(grads, model))
