@@ -47,10 +47,7 @@ fn main() {
                  MuJoCo {MUJOCO_VERSION} installation (a directory holding lib/libmujoco.so)."
             );
         }
-        println!(
-            "cargo::rerun-if-changed={}",
-            lib_dir.join(format!("libmujoco.so.{MUJOCO_VERSION}")).display()
-        );
+        println!("cargo::rerun-if-changed={}", lib_dir.join(format!("libmujoco.so.{MUJOCO_VERSION}")).display());
         lib_dir
     };
 
@@ -97,10 +94,7 @@ fn user_mujoco(root: &Path) -> PathBuf {
             return dir;
         }
     }
-    panic!(
-        "MUJOCO_DIR={} holds neither lib/libmujoco.so nor libmujoco.so",
-        root.display()
-    );
+    panic!("MUJOCO_DIR={} holds neither lib/libmujoco.so nor libmujoco.so", root.display());
 }
 
 /// Puts `libmujoco.so.<version>` and `libmujoco.so` into `lib_dir`, fetching the wheel if needed.

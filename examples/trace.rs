@@ -15,12 +15,8 @@ fn main() {
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).expect(usage);
     let profile = args.get(2).and_then(|s| Profile::parse(s)).unwrap_or(Profile::Okay);
     let all = args.iter().any(|a| a == "--all");
-    let base_seed: u64 = args
-        .iter()
-        .position(|a| a == "--seed")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let base_seed: u64 =
+        args.iter().position(|a| a == "--seed").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(1);
     let mut env = sim::make_env(&task).expect("known task");
     let (mut successes, mut total_len) = (0, 0);
     for i in 0..n {
@@ -47,7 +43,10 @@ fn main() {
         total_len += len;
         if all || !success {
             let object = &obs.low_dim["object"][..3];
-            println!("episode {i} {} in {len} steps:{timeline}; object at {object:?}", if success { "ok" } else { "FAILED" });
+            println!(
+                "episode {i} {} in {len} steps:{timeline}; object at {object:?}",
+                if success { "ok" } else { "FAILED" }
+            );
         }
     }
     println!("{task} {profile}: {successes}/{n} successful, mean length {:.1}", total_len as f64 / n as f64);

@@ -247,32 +247,15 @@ impl ChunkDataset {
 
     /// The chunk TD target's ingredients for a chunk of `horizon` actions starting at `step`
     /// (`horizon = H_a` for the chunk critics, 1 for the one-step critics).
-    pub fn chunk_target(
-        &self,
-        step: StepRef,
-        horizon: usize,
-        gamma: f32,
-        timeout_is_terminal: bool,
-    ) -> ChunkTarget {
+    pub fn chunk_target(&self, step: StepRef, horizon: usize, gamma: f32, timeout_is_terminal: bool) -> ChunkTarget {
         let span = &self.episodes[step.episode as usize];
         let t = step.t as usize;
         let steps = horizon.min(span.len - t);
         let ends_episode = t + steps == span.len;
         // The only non-zero reward is at the last step T − 1, reached after T − 1 − t steps.
-        let reward = if ends_episode {
-            gamma.powi((span.len - 1 - t) as i32) * span.terminal_reward
-        } else {
-            0.0
-        };
-        let terminal = span.outcome == Outcome::Success
-            || span.source == Source::Human
-            || timeout_is_terminal;
-        ChunkTarget {
-            steps,
-            reward,
-            done: ends_episode && terminal,
-            next_t: (t + steps).min(span.len - 1),
-        }
+        let reward = if ends_episode { gamma.powi((span.len - 1 - t) as i32) * span.terminal_reward } else { 0.0 };
+        let terminal = span.outcome == Outcome::Success || span.source == Source::Human || timeout_is_terminal;
+        ChunkTarget { steps, reward, done: ends_episode && terminal, next_t: (t + steps).min(span.len - 1) }
     }
 
     /// The step `h` steps after `step`, clamped to the episode's last stored step: where the
@@ -436,10 +419,7 @@ mod tests {
         let mut wide = episode(1, 3, Source::Human, Outcome::Success);
         wide.obs_dims.insert("a".into(), 2);
         let both = [episode(0, 3, Source::Human, Outcome::Success), wide];
-        assert!(matches!(
-            ChunkDataset::from_episodes(&both, &keys()),
-            Err(DatasetError::Dimension { .. })
-        ));
+        assert!(matches!(ChunkDataset::from_episodes(&both, &keys()), Err(DatasetError::Dimension { .. })));
     }
 
     #[test]

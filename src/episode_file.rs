@@ -177,10 +177,8 @@ fn write_contents<W: std::io::Write + std::io::Seek>(
         Outcome::Success => "success",
         Outcome::Failure => "failure",
     };
-    let outcome = BTreeMap::from([
-        ("label".to_string(), label.to_string()),
-        ("length".to_string(), episode.len().to_string()),
-    ]);
+    let outcome =
+        BTreeMap::from([("label".to_string(), label.to_string()), ("length".to_string(), episode.len().to_string())]);
     writer.write_metadata(&mcap::records::Metadata { name: "outcome".into(), metadata: outcome })?;
     Ok(())
 }
@@ -191,7 +189,12 @@ pub fn read_episode(path: &Path) -> Result<Episode, EpisodeFileError> {
     parse_episode(path, &bytes)
 }
 
-fn get<'a>(path: &Path, map: &'a BTreeMap<String, String>, record: &str, key: &str) -> Result<&'a str, EpisodeFileError> {
+fn get<'a>(
+    path: &Path,
+    map: &'a BTreeMap<String, String>,
+    record: &str,
+    key: &str,
+) -> Result<&'a str, EpisodeFileError> {
     map.get(key).map(String::as_str).ok_or_else(|| format_err(path, format!("metadata `{record}` lacks `{key}`")))
 }
 
@@ -232,8 +235,8 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
         schema_version,
         producer: e("producer")?.to_string(),
     };
-    let obs_dims: BTreeMap<String, usize> = serde_json::from_str(e("obs_dims")?)
-        .map_err(|err| format_err(path, format!("metadata `obs_dims`: {err}")))?;
+    let obs_dims: BTreeMap<String, usize> =
+        serde_json::from_str(e("obs_dims")?).map_err(|err| format_err(path, format!("metadata `obs_dims`: {err}")))?;
     let action_dim: usize = parse_num(path, e("action_dim")?, "action_dim")?;
     let outcome = match get(path, outcome_meta, "outcome", "label")? {
         "success" => Outcome::Success,
@@ -256,8 +259,8 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
         let message = message.map_err(|e| mcap_err(path, e))?;
         let topic = message.channel.topic.as_str();
         if let Some(camera) = topic.strip_prefix("/obs/").and_then(|t| t.strip_suffix("/image")) {
-            let msg: RawImageMsg = serde_json::from_slice(&message.data)
-                .map_err(|err| format_err(path, format!("{topic}: {err}")))?;
+            let msg: RawImageMsg =
+                serde_json::from_slice(&message.data).map_err(|err| format_err(path, format!("{topic}: {err}")))?;
             let rgb = base64_decode(&msg.data).ok_or_else(|| format_err(path, format!("{topic}: bad base64")))?;
             if rgb.len() != (msg.width * msg.height * 3) as usize {
                 return Err(format_err(path, format!("{topic}: image size does not match its data")));

@@ -4,15 +4,15 @@
 //! a critic variant, a conditioning strategy and N; the runner expands its sweep into runs and
 //! executes each run's stages, sharing what runs have in common. See `docs/ARCHITECTURE.md`.
 
-pub mod episode;
-pub mod dataset;
-pub mod stats;
-pub mod report;
-pub mod rollout;
-pub mod sim;
-pub mod episode_file;
 pub mod cli;
 pub mod config;
-pub mod runner;
+pub mod dataset;
+pub mod episode;
+pub mod episode_file;
 pub mod model;
 pub mod pipeline;
+pub mod report;
+pub mod rollout;
+pub mod runner;
+pub mod sim;
+pub mod stats;

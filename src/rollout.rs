@@ -223,10 +223,7 @@ fn decide(
     let mut decisions = Vec::with_capacity(batch);
     for (b, &i) in needy.iter().enumerate() {
         let own = &scores[b * candidates..(b + 1) * candidates];
-        let chosen = own
-            .iter()
-            .enumerate()
-            .fold(0, |best, (k, &s)| if s > own[best] { k } else { best });
+        let chosen = own.iter().enumerate().fold(0, |best, (k, &s)| if s > own[best] { k } else { best });
         let run = slots[i].current.as_mut().unwrap();
         let start = (b * candidates + chosen) * chunk_len;
         for action in executed[start..start + chunk_len].chunks_exact(action_dim) {
@@ -338,8 +335,7 @@ mod tests {
     fn critic_selection_picks_the_best_candidate() {
         let seeds: Vec<u64> = (0..8).collect();
         let (random, _) = run_episodes(envs(3), &seeds, &SignPolicy, None, &spec(1), &|_| {});
-        let (picked, decision) =
-            run_episodes(envs(3), &seeds, &SignPolicy, Some(&RightScorer), &spec(8), &|_| {});
+        let (picked, decision) = run_episodes(envs(3), &seeds, &SignPolicy, Some(&RightScorer), &spec(8), &|_| {});
         let rate = |eps: &[Episode]| eps.iter().filter(|e| e.outcome == Outcome::Success).count();
         // With 8 candidates at least one pushes right almost surely: every episode succeeds.
         assert_eq!(rate(&picked), 8);

@@ -37,7 +37,9 @@ Examples:
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Validate experiment files; exits with status 2 and located errors if one is invalid.
-    #[command(after_help = "Examples:\n  pacl check experiments/*.toml\n  pacl check experiments/quickstart.toml --profile smoke --set critic.variant=chunk")]
+    #[command(
+        after_help = "Examples:\n  pacl check experiments/*.toml\n  pacl check experiments/quickstart.toml --profile smoke --set critic.variant=chunk"
+    )]
     Check(CheckArgs),
     /// Print the runs an experiment's sweep expands to.
     #[command(after_help = "Output: one JSON object per line with run_id, axes (sweep values and seed) and config \
@@ -253,7 +255,9 @@ fn expand(args: ExpandArgs) -> anyhow::Result<()> {
             let mut rows = vec![std::iter::once("run_id".to_string()).chain(expanded.axes.iter().cloned()).collect()];
             for run in &expanded.runs {
                 let mut row = vec![run.run_id.clone()];
-                row.extend(expanded.axes.iter().map(|a| run.axes.get(a).map(runner::plan::show_value).unwrap_or_default()));
+                row.extend(
+                    expanded.axes.iter().map(|a| run.axes.get(a).map(runner::plan::show_value).unwrap_or_default()),
+                );
                 rows.push(row);
             }
             if let Some(description) = &expanded.file.description {
@@ -276,7 +280,8 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     // A backend this build lacks is refused before anything is written.
-    let kind = crate::model::BackendKind::parse(&args.model_backend).map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
+    let kind =
+        crate::model::BackendKind::parse(&args.model_backend).map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
     let device = kind.device().map_err(|e| anyhow::anyhow!("--model-backend: {e}"))?;
     let experiment_dir = args.out.join(&plan.name);
     let log = logging::log_to_file(&experiment_dir)
@@ -290,8 +295,8 @@ fn run_experiment(args: RunArgs) -> anyhow::Result<()> {
         plan.nodes.len() - plan.pending()
     );
     let executor = crate::pipeline::PaclExecutor::new(jobs).with_device(device).with_train_shards(kind.train_shards());
-    let summary = runner::execute(&plan, &store, &executor, jobs)
-        .with_context(|| format!("running {}", args.file.display()))?;
+    let summary =
+        runner::execute(&plan, &store, &executor, jobs).with_context(|| format!("running {}", args.file.display()))?;
     println!(
         "{}: {} stage executions ran, {} were cached; runs in {}",
         plan.name,

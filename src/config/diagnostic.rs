@@ -45,8 +45,7 @@ impl std::fmt::Display for KeyPath {
                     if i > 0 {
                         f.write_str(".")?;
                     }
-                    let bare = !k.is_empty()
-                        && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+                    let bare = !k.is_empty() && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
                     if bare { f.write_str(k)? } else { write!(f, "\"{k}\"")? }
                 }
                 Seg::Index(n) => write!(f, "[{n}]")?,

@@ -8,9 +8,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::raw::ExperimentFile;
-use super::sections::{
-    Backend, Conditioning, Critic, Data, Eval, Inference, Method, Policy, Pretrain, Robot, Task,
-};
+use super::sections::{Backend, Conditioning, Critic, Data, Eval, Inference, Method, Policy, Pretrain, Robot, Task};
 
 /// One run's resolved configuration (written to `runs/<name>/<run_id>/config.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]

@@ -29,8 +29,7 @@ pub struct Overrides {
 impl Overrides {
     /// The `PACL_*` variables of this process's environment.
     pub fn env_from_process() -> Vec<(String, String)> {
-        let mut env: Vec<(String, String)> =
-            std::env::vars().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect();
+        let mut env: Vec<(String, String)> = std::env::vars().filter(|(k, _)| k.starts_with(ENV_PREFIX)).collect();
         env.sort();
         env
     }
@@ -176,17 +175,12 @@ impl<'a> Loader<'a> {
                 } else {
                     format!("profiles defined in the file: {}", names.join(", "))
                 };
-                let d = Diagnostic::new(message, Location::Override(format!("--profile {name}")))
-                    .note(note);
+                let d = Diagnostic::new(message, Location::Override(format!("--profile {name}"))).note(note);
                 return Err(vec![d]);
             };
             let raw: toml::Table = toml::from_str(&source.text).expect("parsed above");
-            let tree = raw
-                .get("profiles")
-                .and_then(|p| p.get(name))
-                .and_then(|p| p.as_table())
-                .cloned()
-                .unwrap_or_default();
+            let tree =
+                raw.get("profiles").and_then(|p| p.get(name)).and_then(|p| p.as_table()).cloned().unwrap_or_default();
             layers.push(Layer { kind: LayerKind::Profile(name.clone()), tree });
         }
 
@@ -316,7 +310,11 @@ impl<'a> Loader<'a> {
                             format!("runs {} and {} resolve to the same configuration", other + 1, runs.len() + 1),
                             self.locate(&KeyPath::dotted("sweep")),
                         )
-                        .note(format!("run {}: {}", runs.len() + 1, Value::from(serde_json::Map::from_iter(axes_of_run.clone())))),
+                        .note(format!(
+                            "run {}: {}",
+                            runs.len() + 1,
+                            Value::from(serde_json::Map::from_iter(axes_of_run.clone()))
+                        )),
                     );
                 }
                 ids.insert(run_id.clone(), runs.len());
@@ -442,7 +440,10 @@ impl<'a> Loader<'a> {
                     } else {
                         format!("`{path}` identifies the experiment")
                     };
-                    errors.push(Diagnostic::new(format!("`{path}` cannot be a sweep axis: {why}"), self.locate_key(&key)).with_key(&key));
+                    errors.push(
+                        Diagnostic::new(format!("`{path}` cannot be a sweep axis: {why}"), self.locate_key(&key))
+                            .with_key(&key),
+                    );
                     continue;
                 }
                 if values.is_empty() {
@@ -455,14 +456,19 @@ impl<'a> Loader<'a> {
                 }
                 if kind == AxisKind::Zip && file.sweep.grid.contains_key(path) {
                     errors.push(
-                        Diagnostic::new(format!("`{path}` is both a grid and a zip axis"), self.locate_key(&key)).with_key(&key),
+                        Diagnostic::new(format!("`{path}` is both a grid and a zip axis"), self.locate_key(&key))
+                            .with_key(&key),
                     );
                     continue;
                 }
                 if kind == AxisKind::Zip && Some(values.len()) != zip_len {
                     errors.push(
                         Diagnostic::new(
-                            format!("zip axis `{path}` has {} values but the longest zip axis has {}", values.len(), zip_len.unwrap_or(0)),
+                            format!(
+                                "zip axis `{path}` has {} values but the longest zip axis has {}",
+                                values.len(),
+                                zip_len.unwrap_or(0)
+                            ),
                             self.locate(&key),
                         )
                         .with_key(&key)
@@ -474,17 +480,26 @@ impl<'a> Loader<'a> {
                 for (i, v) in values.iter().enumerate().filter(|_| kind == AxisKind::Grid) {
                     if values[..i].contains(v) {
                         errors.push(
-                            Diagnostic::new(format!("sweep axis `{path}` lists {v} twice"), self.locate(&key.clone().index(i)))
-                                .with_key(&key),
+                            Diagnostic::new(
+                                format!("sweep axis `{path}` lists {v} twice"),
+                                self.locate(&key.clone().index(i)),
+                            )
+                            .with_key(&key),
                         );
                     }
                 }
                 for (k, origin) in override_keys {
                     if k == path || path.starts_with(&format!("{k}.")) {
                         errors.push(
-                            Diagnostic::new(format!("`{k}` is swept by [sweep]; an override cannot fix it"), Location::Override(origin.clone()))
-                                .with_key(k)
-                                .note(format!("override the axis instead, e.g. --set 'sweep.{}={{\"{path}\" = [...]}}'", kind.name())),
+                            Diagnostic::new(
+                                format!("`{k}` is swept by [sweep]; an override cannot fix it"),
+                                Location::Override(origin.clone()),
+                            )
+                            .with_key(k)
+                            .note(format!(
+                                "override the axis instead, e.g. --set 'sweep.{}={{\"{path}\" = [...]}}'",
+                                kind.name()
+                            )),
                         );
                     }
                 }

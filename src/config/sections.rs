@@ -113,11 +113,7 @@ impl<'de> Deserialize<'de> for Count {
                 self.visit_u64(v as u64)
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Count, E> {
-                if v == "all" {
-                    Ok(Count::All)
-                } else {
-                    Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
-                }
+                if v == "all" { Ok(Count::All) } else { Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)) }
             }
         }
         deserializer.deserialize_any(Visitor)
@@ -216,9 +212,7 @@ impl Default for Policy {
             kernel_size: nz(5),
             n_groups: nz(8),
             diffusion_step_embed_dim: nz(128),
-            obs_keys: ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
-                .map(String::from)
-                .to_vec(),
+            obs_keys: ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"].map(String::from).to_vec(),
             cameras: Vec::new(),
             image_size: nz(84),
         }

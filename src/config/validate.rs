@@ -28,7 +28,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         && !exp.name.starts_with('.')
         && exp.name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'));
     if !name_ok {
-        push(problem("name", format!("`name = {:?}` must be a non-empty file name of letters, digits, `_`, `-` and `.`", exp.name)));
+        push(problem(
+            "name",
+            format!("`name = {:?}` must be a non-empty file name of letters, digits, `_`, `-` and `.`", exp.name),
+        ));
     } else if exp.name == crate::runner::STAGES_DIR {
         push(problem("name", format!("`name = \"{}\"` is reserved for the stage cache", exp.name)));
     }
@@ -50,12 +53,19 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             match (robot.workspace_min, robot.workspace_max) {
                 (Some(lo), Some(hi)) => {
                     if lo.iter().chain(&hi).any(|v| !v.is_finite()) || lo.iter().zip(&hi).any(|(l, h)| l >= h) {
-                        push(problem("robot.workspace_max", format!("the workspace box is empty: min {lo:?} must be below max {hi:?} on every axis")));
+                        push(problem(
+                            "robot.workspace_max",
+                            format!("the workspace box is empty: min {lo:?} must be below max {hi:?} on every axis"),
+                        ));
                     }
                 }
                 (None, None) => {}
-                (Some(_), None) => push(problem("robot.workspace_min", "`workspace_min` is given without `workspace_max`")),
-                (None, Some(_)) => push(problem("robot.workspace_max", "`workspace_max` is given without `workspace_min`")),
+                (Some(_), None) => {
+                    push(problem("robot.workspace_min", "`workspace_min` is given without `workspace_max`"))
+                }
+                (None, Some(_)) => {
+                    push(problem("robot.workspace_max", "`workspace_max` is given without `workspace_min`"))
+                }
             }
         }
         (Backend::Sim, _) => {}
@@ -67,7 +77,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         if n > data.human.get() {
             push(Problem {
                 path: "data.use_human",
-                message: format!("`use_human = {n}` exceeds the {} demonstrations collected (`data.human`)", data.human),
+                message: format!(
+                    "`use_human = {n}` exceeds the {} demonstrations collected (`data.human`)",
+                    data.human
+                ),
                 note: Some("use at most `data.human`, or \"all\"".into()),
             });
         }
@@ -77,7 +90,11 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             if n > data.rollouts.get() {
                 push(Problem {
                     path,
-                    message: format!("`{} = {n}` exceeds the {} rollouts collected (`data.rollouts`)", &path[5..], data.rollouts),
+                    message: format!(
+                        "`{} = {n}` exceeds the {} rollouts collected (`data.rollouts`)",
+                        &path[5..],
+                        data.rollouts
+                    ),
                     note: Some("use at most `data.rollouts`, or \"all\"".into()),
                 });
             }
@@ -85,11 +102,17 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
     }
     if let (Count::Exactly(s), Count::Exactly(f)) = (data.use_success, data.use_failure) {
         if s <= data.rollouts.get() && f <= data.rollouts.get() && s + f > data.rollouts.get() {
-            push(problem("data.use_failure", format!("`use_success + use_failure = {}` exceeds the {} rollouts collected", s + f, data.rollouts)));
+            push(problem(
+                "data.use_failure",
+                format!("`use_success + use_failure = {}` exceeds the {} rollouts collected", s + f, data.rollouts),
+            ));
         }
         let none_human = data.use_human == Count::Exactly(0);
         if exp.posttrain_uses_rollouts() && none_human && s == 0 && f == 0 {
-            push(problem("data.use_human", "post-training would see no data: `use_human`, `use_success` and `use_failure` are all 0"));
+            push(problem(
+                "data.use_human",
+                "post-training would see no data: `use_human`, `use_success` and `use_failure` are all 0",
+            ));
         }
     }
     if data.source.as_deref().is_some_and(|s| s.trim().is_empty()) {
@@ -113,7 +136,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         push(problem("policy.down_dims", "`down_dims` is empty: the U-Net needs at least one level"));
     }
     if let Some(d) = policy.down_dims.iter().find(|d| d.get() % policy.n_groups.get() != 0) {
-        push(problem("policy.n_groups", format!("`n_groups = {}` does not divide the U-Net width {d} (GroupNorm)", policy.n_groups)));
+        push(problem(
+            "policy.n_groups",
+            format!("`n_groups = {}` does not divide the U-Net width {d} (GroupNorm)", policy.n_groups),
+        ));
     }
     if policy.obs_keys.is_empty() {
         push(problem("policy.obs_keys", "`obs_keys` is empty: the policy would observe nothing"));
@@ -144,7 +170,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
     // Critic.
     let critic = &exp.critic;
     if !(critic.expectile > 0.0 && critic.expectile < 1.0) {
-        push(problem("critic.expectile", format!("`expectile = {}` must lie strictly between 0 and 1", critic.expectile)));
+        push(problem(
+            "critic.expectile",
+            format!("`expectile = {}` must lie strictly between 0 and 1", critic.expectile),
+        ));
     }
     if !(critic.gamma > 0.0 && critic.gamma <= 1.0) {
         push(problem("critic.gamma", format!("`gamma = {}` must lie in (0, 1]", critic.gamma)));
@@ -174,7 +203,9 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 enum_name(&method),
                 enum_name(&conditioning)
             ),
-            note: Some("quality conditioning is PACL's actor: use `method = \"pacl\"`, or remove `conditioning`".into()),
+            note: Some(
+                "quality conditioning is PACL's actor: use `method = \"pacl\"`, or remove `conditioning`".into(),
+            ),
         });
     }
     if method == Method::Pacl && conditioning == Conditioning::None {

@@ -35,9 +35,7 @@ impl ConditionAdapter {
     pub fn new(embed_dim: usize, feature_dim: usize, device: &Device) -> Self {
         Self {
             embedding: EmbeddingConfig::new(3, embed_dim).init(device),
-            projection: LinearConfig::new(embed_dim, feature_dim)
-                .with_initializer(Initializer::Zeros)
-                .init(device),
+            projection: LinearConfig::new(embed_dim, feature_dim).with_initializer(Initializer::Zeros).init(device),
         }
     }
 

@@ -32,9 +32,9 @@ impl BackendKind {
             "tch" => Ok(BackendKind::Tch),
             "tch-cuda" => Ok(BackendKind::TchCuda),
             "cuda" => Ok(BackendKind::Cuda),
-            other => Err(ModelError::Option(format!(
-                "unknown backend `{other}`, expected one of flex, tch, tch-cuda, cuda"
-            ))),
+            other => {
+                Err(ModelError::Option(format!("unknown backend `{other}`, expected one of flex, tch, tch-cuda, cuda")))
+            }
         }
     }
 
@@ -96,4 +96,3 @@ fn size_libtorch_threads() {
         tch::set_num_threads(width);
     });
 }
-

@@ -59,12 +59,7 @@ pub fn bench_policy_options() -> PolicyOptions {
 
 /// The benchmark critic: the same state MLP, latent 64, hidden 256, Q over 8 × 7 actions.
 pub fn bench_critic_options() -> CriticOptions {
-    let mut o = CriticOptions::new(
-        CriticVariant::Pacl,
-        EncoderOptions::lowdim(1, 40, 256, 64),
-        7,
-        8,
-    );
+    let mut o = CriticOptions::new(CriticVariant::Pacl, EncoderOptions::lowdim(1, 40, 256, 64), 7, 8);
     o.latent_dim = 64;
     o.hidden_dim = 256;
     o
@@ -97,37 +92,24 @@ fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) 
         .collect();
     times.sort_by(|a, b| a.total_cmp(b));
     let n = times.len();
-    if n % 2 == 1 {
-        times[n / 2]
-    } else {
-        (times[n / 2 - 1] + times[n / 2]) / 2.0
-    }
+    if n % 2 == 1 { times[n / 2] } else { (times[n / 2 - 1] + times[n / 2]) / 2.0 }
 }
 
 /// Runs the benchmark and returns the figures.
 pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
     if args.threads > 0 {
         // The flex backend runs on rayon's global pool; it may already exist (tests).
-        let _ = rayon::ThreadPoolBuilder::new()
-            .num_threads(args.threads)
-            .build_global();
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
     }
     let kind = BackendKind::parse(&args.backend)?;
     let device = kind.device()?;
-    let wanted = |name: &str| {
-        args.only
-            .as_ref()
-            .is_none_or(|o| o.split(',').any(|x| x.trim() == name))
-    };
+    let wanted = |name: &str| args.only.as_ref().is_none_or(|o| o.split(',').any(|x| x.trim() == name));
     device.seed(0);
     let opts = bench_policy_options();
     let ad = device.clone().autodiff();
     let mut model = DiffusionPolicy::new(&opts, &ad);
     let params = model.num_params();
-    anyhow::ensure!(
-        params == BENCH_PARAMS,
-        "benchmark network has {params} parameters, expected {BENCH_PARAMS}"
-    );
+    anyhow::ensure!(params == BENCH_PARAMS, "benchmark network has {params} parameters, expected {BENCH_PARAMS}");
     let schedule = NoiseSchedule::squaredcos_cap_v2(100);
     let mut rng = Rng::new(0);
     let mut figures = Vec::new();
@@ -145,20 +127,9 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
     if wanted("train_step_b256") {
         let b = 256;
         let obs = tensor_from_vec(rng.normals(b * 40), [b, 1, 40], &ad);
-        let actions = tensor_from_vec(
-            rng.normals(b * 16 * 7)
-                .iter()
-                .map(|v| v.clamp(-1.0, 1.0))
-                .collect(),
-            [b, 16, 7],
-            &ad,
-        );
-        let batch = PolicyBatch {
-            obs: ObsInput::lowdim(obs),
-            actions,
-            conditions: None,
-            action_mask: None,
-        };
+        let actions =
+            tensor_from_vec(rng.normals(b * 16 * 7).iter().map(|v| v.clamp(-1.0, 1.0)).collect(), [b, 16, 7], &ad);
+        let batch = PolicyBatch { obs: ObsInput::lowdim(obs), actions, conditions: None, action_mask: None };
         // 0: the backend's default, as `pacl run` uses it (one per worker thread on a CPU).
         let shards = shard_count(if args.shards == 0 { kind.train_shards() } else { args.shards });
         let mut optim = adamw(1e-6);

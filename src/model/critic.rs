@@ -74,12 +74,7 @@ pub struct CriticOptions {
 }
 
 impl CriticOptions {
-    pub fn new(
-        variant: CriticVariant,
-        encoder: EncoderOptions,
-        action_dim: usize,
-        chunk: usize,
-    ) -> Self {
+    pub fn new(variant: CriticVariant, encoder: EncoderOptions, action_dim: usize, chunk: usize) -> Self {
         Self {
             variant,
             encoder,
@@ -100,11 +95,7 @@ impl CriticOptions {
 
     /// Actions Q (and the dynamics predictor) see: `H_a` for the chunked variants, else 1.
     pub fn action_slots(&self) -> usize {
-        if self.variant.is_chunked() {
-            self.chunk
-        } else {
-            1
-        }
+        if self.variant.is_chunked() { self.chunk } else { 1 }
     }
 
     /// Steps one TD backup spans at most (`H_a` or 1): the `horizon` for [`chunk_transition`].
@@ -147,9 +138,7 @@ pub fn chunk_transition(
     let len = rewards.len();
     assert!(t < len, "step {t} outside an episode of {len} steps");
     let k = horizon.min(len - t);
-    let reward = (0..k)
-        .map(|i| gamma.powi(i as i32) * rewards[t + i] as f64)
-        .sum::<f64>() as f32;
+    let reward = (0..k).map(|i| gamma.powi(i as i32) * rewards[t + i] as f64).sum::<f64>() as f32;
     let ends = t + k == len;
     ChunkTransition {
         reward,
@@ -167,12 +156,7 @@ pub fn expectile_loss(u: Tensor<1>, tau: f64) -> Tensor<1> {
 }
 
 /// `Y = R + (1 − d) γ^K V(z_{t+K})`, all `[B]`.
-pub fn td_target(
-    reward: Tensor<1>,
-    done: Tensor<1>,
-    discount: Tensor<1>,
-    next_value: Tensor<1>,
-) -> Tensor<1> {
+pub fn td_target(reward: Tensor<1>, done: Tensor<1>, discount: Tensor<1>, next_value: Tensor<1>) -> Tensor<1> {
     reward + (done.neg().add_scalar(1.0)) * discount * next_value
 }
 
@@ -184,12 +168,7 @@ pub struct Mlp {
 
 impl Mlp {
     pub fn new(dims: &[usize], device: &Device) -> Self {
-        Self {
-            layers: dims
-                .windows(2)
-                .map(|w| LinearConfig::new(w[0], w[1]).init(device))
-                .collect(),
-        }
+        Self { layers: dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect() }
     }
 
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
@@ -262,10 +241,7 @@ impl Dynamics {
     /// `[B, slots, D_a]` → `[B, slots, D_a + 1]`.
     pub fn mask_actions(actions: Tensor<3>, h: &[usize]) -> Tensor<3> {
         let [b, s, _] = actions.dims();
-        let mask: Vec<f32> = h
-            .iter()
-            .flat_map(|&hb| (0..s).map(move |j| if j < hb { 1.0 } else { 0.0 }))
-            .collect();
+        let mask: Vec<f32> = h.iter().flat_map(|&hb| (0..s).map(move |j| if j < hb { 1.0 } else { 0.0 })).collect();
         let mask = tensor_from_vec(mask, [b, s, 1], &actions.device());
         Tensor::cat(vec![actions * mask.clone(), mask], 2)
     }
@@ -278,10 +254,7 @@ impl Dynamics {
         let ids = super::int_tensor(h.iter().map(|&v| v as i64).collect(), &device).reshape([b, 1]);
         let emb = self.horizon_embedding.forward(ids); // [B, 1, E]
         let e = emb.dims()[2];
-        self.mlp.forward(Tensor::cat(
-            vec![z, masked.reshape([b, s * d]), emb.reshape([b, e])],
-            1,
-        ))
+        self.mlp.forward(Tensor::cat(vec![z, masked.reshape([b, s * d]), emb.reshape([b, e])], 1))
     }
 }
 
@@ -308,40 +281,22 @@ impl Critic {
         Self {
             encoder: CriticEncoder::new(opts, device),
             value: Mlp::new(&[z, hd, hd, 1], device),
-            q: TwinQ {
-                q1: Mlp::new(&[q_in, hd, hd, 1], device),
-                q2: Mlp::new(&[q_in, hd, hd, 1], device),
-            },
+            q: TwinQ { q1: Mlp::new(&[q_in, hd, hd, 1], device), q2: Mlp::new(&[q_in, hd, hd, 1], device) },
             dynamics: opts.variant.has_dynamics().then(|| Dynamics {
                 horizon_embedding: EmbeddingConfig::new(s + 1, opts.horizon_embed_dim).init(device),
-                mlp: Mlp::new(
-                    &[
-                        z + s * (opts.action_dim + 1) + opts.horizon_embed_dim,
-                        hd,
-                        hd,
-                        z,
-                    ],
-                    device,
-                ),
+                mlp: Mlp::new(&[z + s * (opts.action_dim + 1) + opts.horizon_embed_dim, hd, hd, z], device),
                 slots: s,
             }),
         }
     }
 
     pub fn target(&self) -> CriticTarget {
-        CriticTarget {
-            encoder: self.encoder.clone(),
-            q: self.q.clone(),
-        }
+        CriticTarget { encoder: self.encoder.clone(), q: self.q.clone() }
     }
 
     /// Keeps the actions Q sees: the whole chunk, or only its first action.
     pub fn q_actions(actions: Tensor<3>, slots: usize) -> Tensor<3> {
-        if actions.dims()[1] == slots {
-            actions
-        } else {
-            actions.narrow(1, 0, slots)
-        }
+        if actions.dims()[1] == slots { actions } else { actions.narrow(1, 0, slots) }
     }
 
     /// `min_j Q_j(z, A)` for chunks `[M, ≥slots, D_a]` of `obs` rows `[M]` (a one-step critic
@@ -416,11 +371,7 @@ pub fn critic_losses(
     // Y = R + (1 − d) γ^K V(sg(z_{t+K})), L_Q = Σ_j E[(Q_j − sg(Y))²]
     let z_next = critic.encoder.forward(&batch.next_obs, None).detach();
     let v_next = critic.value.forward(z_next).reshape([b]).detach();
-    let discount: Vec<f32> = batch
-        .k
-        .iter()
-        .map(|&k| opts.gamma.powi(k as i32) as f32)
-        .collect();
+    let discount: Vec<f32> = batch.k.iter().map(|&k| opts.gamma.powi(k as i32) as f32).collect();
     let y = td_target(
         tensor_from_vec(batch.reward.clone(), [b], &device),
         tensor_from_vec(batch.done.clone(), [b], &device),
@@ -433,19 +384,12 @@ pub fn critic_losses(
 
     // L_dyn = E‖F_η(z, Ã^{(h)}, h) − sg(f_ξ̄(o_{t+h}) − f_ξ̄(o_t))‖²
     let dynamics = critic.dynamics.as_ref().map(|dynamics| {
-        let dyn_obs = batch
-            .dyn_obs
-            .as_ref()
-            .expect("a critic with dynamics needs the observations at t + h");
+        let dyn_obs = batch.dyn_obs.as_ref().expect("a critic with dynamics needs the observations at t + h");
         let delta_bar = (target.encoder.forward(dyn_obs, None) - z_bar.clone()).detach();
         let delta_hat = dynamics.forward(z.clone(), actions.clone(), &batch.h);
         (delta_hat - delta_bar).square().sum_dim(1).mean()
     });
-    LossTerms {
-        q: loss_q,
-        v: loss_v,
-        dynamics,
-    }
+    LossTerms { q: loss_q, v: loss_v, dynamics }
 }
 
 /// Owns the online critic (autodiff), its EMA target, and the optimiser.
@@ -464,22 +408,11 @@ impl CriticTrainer {
     }
 
     pub fn from_model(opts: CriticOptions, model: Critic) -> Self {
-        let device = model
-            .devices()
-            .into_iter()
-            .next()
-            .expect("a critic has parameters")
-            .autodiff();
+        let device = model.devices().into_iter().next().expect("a critic has parameters").autodiff();
         let model = model.fork(&device).train();
         let target = model.target().no_grad();
         let optim = super::policy::adamw(opts.weight_decay);
-        Self {
-            opts,
-            model,
-            target,
-            optim,
-            steps: 0,
-        }
+        Self { opts, model, target, optim, steps: 0 }
     }
 
     /// One optimiser step on `L_Q + λ_V L_V + λ_dyn L_dyn`, then the Polyak target update.
@@ -525,10 +458,7 @@ mod tests {
         assert!((v(expectile_loss(pos, 0.9))[0] - 0.9).abs() < 1e-6);
         assert!((v(expectile_loss(neg, 0.9))[0] - 0.1).abs() < 1e-6);
         assert!(
-            (v(expectile_loss(
-                tensor_from_vec(vec![0.5, -3.0], [2], &device),
-                0.5
-            ))[0]
+            (v(expectile_loss(tensor_from_vec(vec![0.5, -3.0], [2], &device), 0.5))[0]
                 - (0.5 * 0.25 + 0.5 * 9.0) / 2.0)
                 .abs()
                 < 1e-6
@@ -544,11 +474,7 @@ mod tests {
         assert_eq!(mid.reward, 0.0);
         let near = chunk_transition(&rewards, 3, 4, g, true); // K = min(4, 6 − 3) = 3
         assert_eq!((near.k, near.done, near.next_index), (3, 1.0, 5));
-        assert!(
-            (near.reward - 0.81).abs() < 1e-6,
-            "γ² · 1 = {}",
-            near.reward
-        );
+        assert!((near.reward - 0.81).abs() < 1e-6, "γ² · 1 = {}", near.reward);
         let last = chunk_transition(&rewards, 5, 4, g, true);
         assert_eq!((last.k, last.done, last.reward), (1, 1.0, 1.0));
         let timeout = chunk_transition(&[0.0; 6], 4, 4, g, false);
@@ -592,33 +518,14 @@ mod tests {
         changed_late[4..].iter_mut().for_each(|a| *a = -5.0); // actions 2 and 3
         let mut changed_early = base.clone();
         changed_early[2] = -5.0; // action 1
-        let run = |a: Vec<f32>| {
-            v(dynamics
-                .forward(z.clone(), tensor_from_vec(a, [1, 4, 2], &device), &[2])
-                .reshape([6]))
-        };
-        assert_eq!(
-            run(base.clone()),
-            run(changed_late),
-            "actions after h must not matter"
-        );
-        assert_ne!(
-            run(base.clone()),
-            run(changed_early),
-            "actions before h must matter"
-        );
+        let run =
+            |a: Vec<f32>| v(dynamics.forward(z.clone(), tensor_from_vec(a, [1, 4, 2], &device), &[2]).reshape([6]));
+        assert_eq!(run(base.clone()), run(changed_late), "actions after h must not matter");
+        assert_ne!(run(base.clone()), run(changed_early), "actions before h must matter");
         // A masked action is distinguishable from a zero action through the mask channel.
         let zeros = vec![0.0; 8];
-        let h2 = v(dynamics
-            .forward(
-                z.clone(),
-                tensor_from_vec(zeros.clone(), [1, 4, 2], &device),
-                &[2],
-            )
-            .reshape([6]));
-        let h3 = v(dynamics
-            .forward(z, tensor_from_vec(zeros, [1, 4, 2], &device), &[3])
-            .reshape([6]));
+        let h2 = v(dynamics.forward(z.clone(), tensor_from_vec(zeros.clone(), [1, 4, 2], &device), &[2]).reshape([6]));
+        let h3 = v(dynamics.forward(z, tensor_from_vec(zeros, [1, 4, 2], &device), &[3]).reshape([6]));
         assert_ne!(h2, h3);
     }
 
@@ -645,35 +552,16 @@ mod tests {
         };
         let terms = critic_losses(&trainer.model, &trainer.target, &opts, &batch, None);
         let grads = terms.dynamics.expect("pacl has a dynamics loss").backward();
-        let online = trainer
-            .model
-            .encoder
-            .project
-            .weight
-            .val()
-            .grad(&grads)
-            .expect("online encoder gets a gradient from L_dyn");
+        let online =
+            trainer.model.encoder.project.weight.val().grad(&grads).expect("online encoder gets a gradient from L_dyn");
         let norm = v(online.abs().sum())[0];
         assert!(norm > 0.0, "gradient is zero");
         assert!(
-            trainer
-                .target
-                .encoder
-                .project
-                .weight
-                .val()
-                .grad(&grads)
-                .is_none(),
+            trainer.target.encoder.project.weight.val().grad(&grads).is_none(),
             "target encoder must get no gradient"
         );
         // L_dyn leaves V and Q alone.
-        assert!(
-            trainer.model.value.layers[0]
-                .weight
-                .val()
-                .grad(&grads)
-                .is_none()
-        );
+        assert!(trainer.model.value.layers[0].weight.val().grad(&grads).is_none());
     }
 
     #[test]
@@ -689,19 +577,12 @@ mod tests {
             assert_eq!(opts.action_slots(), slots);
             let critic = Critic::new(&opts, &device);
             assert_eq!(critic.dynamics.is_some(), dynamics);
-            let scores = critic.score(
-                &obs(vec![0.1, 0.2, 0.3], &device),
-                Tensor::zeros([1, 4, 2], &device),
-                slots,
-            );
+            let scores = critic.score(&obs(vec![0.1, 0.2, 0.3], &device), Tensor::zeros([1, 4, 2], &device), slots);
             assert_eq!(scores.dims(), [1]);
             let mut rng = Rng::new(0);
             assert!((1..=opts.chunk).contains(&opts.sample_h(3, &mut rng)));
         }
-        assert_eq!(
-            tiny_opts(CriticVariant::PredictiveOneStep).sample_h(4, &mut Rng::new(1)),
-            1
-        );
+        assert_eq!(tiny_opts(CriticVariant::PredictiveOneStep).sample_h(4, &mut Rng::new(1)), 1);
     }
 
     /// A chain of `T` states with one-hot observations and a reward of 1 at its last step:
@@ -721,23 +602,14 @@ mod tests {
         let mut trainer = CriticTrainer::new(opts.clone(), &device);
         let mut rewards = vec![0.0; T];
         rewards[T - 1] = 1.0;
-        let one_hot = |i: usize| {
-            (0..T)
-                .map(|j| if i == j { 1.0 } else { 0.0 })
-                .collect::<Vec<f32>>()
-        };
+        let one_hot = |i: usize| (0..T).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
         let mut rng = Rng::new(3);
         for step in 0..steps {
-            let tr: Vec<ChunkTransition> = (0..T)
-                .map(|t| chunk_transition(&rewards, t, opts.td_horizon(), opts.gamma, true))
-                .collect();
+            let tr: Vec<ChunkTransition> =
+                (0..T).map(|t| chunk_transition(&rewards, t, opts.td_horizon(), opts.gamma, true)).collect();
             let h: Vec<usize> = tr.iter().map(|x| opts.sample_h(x.k, &mut rng)).collect();
             let rows = |idx: Vec<usize>| {
-                ObsInput::lowdim(tensor_from_vec(
-                    idx.into_iter().flat_map(one_hot).collect(),
-                    [T, 1, T],
-                    &ad,
-                ))
+                ObsInput::lowdim(tensor_from_vec(idx.into_iter().flat_map(one_hot).collect(), [T, 1, T], &ad))
             };
             let batch = CriticBatch {
                 obs: rows((0..T).collect()),
@@ -750,19 +622,11 @@ mod tests {
                 h,
             };
             // A lower rate at the end: Adam's jitter would otherwise bias the τ = 0.9 expectile up.
-            let lr = if step < steps * 7 / 10 {
-                opts.lr
-            } else {
-                opts.lr / 10.0
-            };
+            let lr = if step < steps * 7 / 10 { opts.lr } else { opts.lr / 10.0 };
             trainer.step(&batch, Some(lr), &mut rng);
         }
         let critic = trainer.model.valid();
-        let all = ObsInput::lowdim(tensor_from_vec(
-            (0..T).flat_map(one_hot).collect(),
-            [T, 1, T],
-            &device,
-        ));
+        let all = ObsInput::lowdim(tensor_from_vec((0..T).flat_map(one_hot).collect(), [T, 1, T], &device));
         let values = v(critic.state_value(&all));
         let truth = (0..T).map(|t| 0.9f32.powi((T - 1 - t) as i32)).collect();
         (values, truth)
@@ -773,10 +637,7 @@ mod tests {
         for (variant, steps) in [(CriticVariant::Pacl, 400), (CriticVariant::OneStep, 1000)] {
             let (values, truth) = train_chain(variant, steps);
             for (t, (v, want)) in values.iter().zip(&truth).enumerate() {
-                assert!(
-                    (v - want).abs() < 0.08,
-                    "{variant:?} V(s_{t}) = {v}, want {want}: {values:?}"
-                );
+                assert!((v - want).abs() < 0.08, "{variant:?} V(s_{t}) = {v}, want {want}: {values:?}");
             }
         }
     }

@@ -16,17 +16,10 @@ impl NoiseSchedule {
     /// `squaredcos_cap_v2` (Nichol & Dhariwal): `ᾱ(t) = cos²((t + 0.008)/1.008 · π/2)`,
     /// `β_i = min(1 − ᾱ((i+1)/T)/ᾱ(i/T), 0.999)`.
     pub fn squaredcos_cap_v2(train_steps: usize) -> Self {
-        let alpha_bar = |t: f64| {
-            ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
-                .cos()
-                .powi(2)
-        };
+        let alpha_bar = |t: f64| ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
         let betas: Vec<f64> = (0..train_steps)
             .map(|i| {
-                let (t1, t2) = (
-                    i as f64 / train_steps as f64,
-                    (i + 1) as f64 / train_steps as f64,
-                );
+                let (t1, t2) = (i as f64 / train_steps as f64, (i + 1) as f64 / train_steps as f64);
                 (1.0 - alpha_bar(t2) / alpha_bar(t1)).min(0.999)
             })
             .collect();
@@ -38,10 +31,7 @@ impl NoiseSchedule {
                 acc
             })
             .collect();
-        Self {
-            betas,
-            alphas_cumprod,
-        }
+        Self { betas, alphas_cumprod }
     }
 
     pub fn train_steps(&self) -> usize {
@@ -122,12 +112,7 @@ pub fn denoising_loss(pred: Tensor<3>, noise: Tensor<3>, mask: Option<Tensor<2>>
 /// The denoising loss split for data-parallel shards: the (masked) sum of squared errors of a
 /// part of the batch, over the element count of the whole batch (`denoising_denominator`), so that
 /// the shards' terms add up to [`denoising_loss`].
-pub fn denoising_loss_part(
-    pred: Tensor<3>,
-    noise: Tensor<3>,
-    mask: Option<Tensor<2>>,
-    denominator: f64,
-) -> Tensor<1> {
+pub fn denoising_loss_part(pred: Tensor<3>, noise: Tensor<3>, mask: Option<Tensor<2>>, denominator: f64) -> Tensor<1> {
     let sq = (pred - noise).square(); // [B, T, D]
     let total = match mask {
         None => sq.sum(),
@@ -170,10 +155,7 @@ mod tests {
     #[test]
     fn ddim_timesteps_leading() {
         let s = NoiseSchedule::squaredcos_cap_v2(100);
-        assert_eq!(
-            s.ddim_timesteps(10),
-            vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
-        );
+        assert_eq!(s.ddim_timesteps(10), vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
         assert_eq!(s.ddim_timesteps(100).len(), 100);
     }
 

@@ -25,20 +25,13 @@ struct Blend {
 
 impl ModuleMapper for Blend {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let online = self
-            .online
-            .next()
-            .expect("the EMA copy and the online module have the same parameters");
+        let online = self.online.next().expect("the EMA copy and the online module have the same parameters");
         let decay = self.decay;
         param.map(|avg| {
             let dims = avg.dims();
             let device = avg.device();
             let online = online.reshape(dims).to_device(&device);
-            if decay == 0.0 {
-                online
-            } else {
-                avg.detach().mul_scalar(decay) + online.mul_scalar(1.0 - decay)
-            }
+            if decay == 0.0 { online } else { avg.detach().mul_scalar(decay) + online.mul_scalar(1.0 - decay) }
         })
     }
 }
@@ -49,10 +42,7 @@ impl ModuleMapper for Blend {
 pub fn blend_into<M: Module>(average: M, online: &M, decay: f64) -> M {
     let mut collect = Collect { params: Vec::new() };
     online.visit(&mut collect);
-    let mut blend = Blend {
-        online: collect.params.into_iter(),
-        decay,
-    };
+    let mut blend = Blend { online: collect.params.into_iter(), decay };
     average.map(&mut blend)
 }
 
@@ -68,13 +58,7 @@ pub struct EmaSchedule {
 
 impl Default for EmaSchedule {
     fn default() -> Self {
-        Self {
-            power: 0.75,
-            inv_gamma: 1.0,
-            min_value: 0.0,
-            max_value: 0.9999,
-            update_after_step: 0,
-        }
+        Self { power: 0.75, inv_gamma: 1.0, min_value: 0.0, max_value: 0.9999, update_after_step: 0 }
     }
 }
 
@@ -101,11 +85,7 @@ pub struct Ema<M: Module> {
 impl<M: Module> Ema<M> {
     /// Starts the average at the online module's values (detached).
     pub fn new(online: &M, schedule: EmaSchedule) -> Self {
-        Self {
-            model: online.valid(),
-            schedule,
-            optimization_step: 0,
-        }
+        Self { model: online.valid(), schedule, optimization_step: 0 }
     }
 
     /// Blends in the online module after an optimiser step; returns the decay used.

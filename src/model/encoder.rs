@@ -23,10 +23,7 @@ pub struct ObsInput {
 
 impl ObsInput {
     pub fn lowdim(x: Tensor<3>) -> Self {
-        Self {
-            lowdim: Some(x),
-            images: Vec::new(),
-        }
+        Self { lowdim: Some(x), images: Vec::new() }
     }
 
     pub fn batch_size(&self) -> usize {
@@ -73,22 +70,14 @@ impl ObsInput {
     pub fn rows(&self, start: usize, len: usize) -> Self {
         Self {
             lowdim: self.lowdim.as_ref().map(|t| t.clone().narrow(0, start, len)),
-            images: self
-                .images
-                .iter()
-                .map(|t| t.clone().narrow(0, start, len))
-                .collect(),
+            images: self.images.iter().map(|t| t.clone().narrow(0, start, len)).collect(),
         }
     }
 
     pub fn to_device(&self, device: &Device) -> Self {
         Self {
             lowdim: self.lowdim.as_ref().map(|t| t.clone().to_device(device)),
-            images: self
-                .images
-                .iter()
-                .map(|t| t.clone().to_device(device))
-                .collect(),
+            images: self.images.iter().map(|t| t.clone().to_device(device)).collect(),
         }
     }
 }
@@ -120,27 +109,13 @@ pub struct EncoderOptions {
 
 impl EncoderOptions {
     pub fn lowdim(obs_horizon: usize, lowdim_dim: usize, hidden: usize, feature: usize) -> Self {
-        Self {
-            obs_horizon,
-            lowdim_dim,
-            lowdim_hidden: hidden,
-            lowdim_feature: feature,
-            cameras: Vec::new(),
-        }
+        Self { obs_horizon, lowdim_dim, lowdim_hidden: hidden, lowdim_feature: feature, cameras: Vec::new() }
     }
 
     /// Width of the encoder's output.
     pub fn feature_dim(&self) -> usize {
-        let low = if self.lowdim_dim > 0 {
-            self.lowdim_feature
-        } else {
-            0
-        };
-        low + self
-            .cameras
-            .iter()
-            .map(|c| c.feature_dim * self.obs_horizon)
-            .sum::<usize>()
+        let low = if self.lowdim_dim > 0 { self.lowdim_feature } else { 0 };
+        low + self.cameras.iter().map(|c| c.feature_dim * self.obs_horizon).sum::<usize>()
     }
 }
 
@@ -153,17 +128,13 @@ pub struct MlpEncoder {
 
 impl MlpEncoder {
     pub fn new(d_in: usize, hidden: usize, d_out: usize, device: &Device) -> Self {
-        Self {
-            fc0: LinearConfig::new(d_in, hidden).init(device),
-            fc1: LinearConfig::new(hidden, d_out).init(device),
-        }
+        Self { fc0: LinearConfig::new(d_in, hidden).init(device), fc1: LinearConfig::new(hidden, d_out).init(device) }
     }
 
     // [B, H_o, D] -> [B, feature]
     pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
         let [b, h, d] = x.dims();
-        self.fc1
-            .forward(mish(self.fc0.forward(x.reshape([b, h * d]))))
+        self.fc1.forward(mish(self.fc0.forward(x.reshape([b, h * d]))))
     }
 }
 
@@ -171,14 +142,7 @@ fn gn(channels: usize, device: &Device) -> GroupNorm {
     GroupNormConfig::new((channels / 16).max(1), channels).init(device)
 }
 
-fn conv2d(
-    c_in: usize,
-    c_out: usize,
-    k: usize,
-    stride: usize,
-    pad: usize,
-    device: &Device,
-) -> Conv2d {
+fn conv2d(c_in: usize, c_out: usize, k: usize, stride: usize, pad: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [k, k])
         .with_stride([stride, stride])
         .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
@@ -208,10 +172,8 @@ impl BasicBlock {
             norm0: gn(c_out, device),
             conv1: conv2d(c_out, c_out, 3, 1, 1, device),
             norm1: gn(c_out, device),
-            down: (stride != 1 || c_in != c_out).then(|| Projection2d {
-                conv: conv2d(c_in, c_out, 1, stride, 0, device),
-                norm: gn(c_out, device),
-            }),
+            down: (stride != 1 || c_in != c_out)
+                .then(|| Projection2d { conv: conv2d(c_in, c_out, 1, stride, 0, device), norm: gn(c_out, device) }),
         }
     }
 
@@ -246,12 +208,7 @@ impl ImageEncoder {
         let mut c_in = w;
         for (stage, mult) in [1usize, 2, 4, 8].into_iter().enumerate() {
             let c_out = w * mult;
-            blocks.push(BasicBlock::new(
-                c_in,
-                c_out,
-                if stage == 0 { 1 } else { 2 },
-                device,
-            ));
+            blocks.push(BasicBlock::new(c_in, c_out, if stage == 0 { 1 } else { 2 }, device));
             blocks.push(BasicBlock::new(c_out, c_out, 1, device));
             c_in = c_out;
         }
@@ -276,11 +233,7 @@ impl ImageEncoder {
         if ch >= h && cw >= w {
             return None;
         }
-        Some(
-            (0..n)
-                .map(|_| (rng.below(h - ch + 1), rng.below(w - cw + 1)))
-                .collect(),
-        )
+        Some((0..n).map(|_| (rng.below(h - ch + 1), rng.below(w - cw + 1))).collect())
     }
 
     /// Crops `[N, C, H, W]` to the crop size: at the given offsets (one per image, drawn by
@@ -301,12 +254,7 @@ impl ImageEncoder {
                 let crops = offsets
                     .iter()
                     .enumerate()
-                    .map(|(i, &(top, left))| {
-                        x.clone()
-                            .narrow(0, i, 1)
-                            .narrow(2, top, ch)
-                            .narrow(3, left, cw)
-                    })
+                    .map(|(i, &(top, left))| x.clone().narrow(0, i, 1).narrow(2, top, ch).narrow(3, left, cw))
                     .collect();
                 Tensor::cat(crops, 0)
             }
@@ -333,15 +281,7 @@ pub fn spatial_softmax(features: Tensor<4>) -> Tensor<2> {
     let device = features.device();
     let attention = activation::softmax(features.reshape([n, k, h * w]), 2); // [N, K, HW]
     let lin = |m: usize| {
-        (0..m)
-            .map(|i| {
-                if m == 1 {
-                    0.0
-                } else {
-                    -1.0 + 2.0 * i as f32 / (m - 1) as f32
-                }
-            })
-            .collect::<Vec<_>>()
+        (0..m).map(|i| if m == 1 { 0.0 } else { -1.0 + 2.0 * i as f32 / (m - 1) as f32 }).collect::<Vec<_>>()
     };
     let (xs, ys) = (lin(w), lin(h));
     let mut pos = Vec::with_capacity(h * w * 2);
@@ -367,18 +307,9 @@ impl ObsEncoder {
     pub fn new(opts: &EncoderOptions, device: &Device) -> Self {
         Self {
             lowdim: (opts.lowdim_dim > 0).then(|| {
-                MlpEncoder::new(
-                    opts.obs_horizon * opts.lowdim_dim,
-                    opts.lowdim_hidden,
-                    opts.lowdim_feature,
-                    device,
-                )
+                MlpEncoder::new(opts.obs_horizon * opts.lowdim_dim, opts.lowdim_hidden, opts.lowdim_feature, device)
             }),
-            cameras: opts
-                .cameras
-                .iter()
-                .map(|c| ImageEncoder::new(c, device))
-                .collect(),
+            cameras: opts.cameras.iter().map(|c| ImageEncoder::new(c, device)).collect(),
         }
     }
 
@@ -408,17 +339,10 @@ impl ObsEncoder {
     pub fn forward_with(&self, obs: &ObsInput, crops: Option<&CropDraws>) -> Tensor<2> {
         let mut features = Vec::new();
         if let Some(mlp) = &self.lowdim {
-            let x = obs
-                .lowdim
-                .clone()
-                .expect("the encoder has a low-dim MLP, so the batch needs low-dim observations");
+            let x = obs.lowdim.clone().expect("the encoder has a low-dim MLP, so the batch needs low-dim observations");
             features.push(mlp.forward(x));
         }
-        assert_eq!(
-            obs.images.len(),
-            self.cameras.len(),
-            "one image tensor per camera"
-        );
+        assert_eq!(obs.images.len(), self.cameras.len(), "one image tensor per camera");
         for (i, (cam, images)) in self.cameras.iter().zip(&obs.images).enumerate() {
             let [b, h, c, hh, ww] = images.dims();
             let offsets = crops.and_then(|c| c.cameras[i].as_deref());
@@ -445,10 +369,7 @@ impl CropDraws {
             cameras: self
                 .cameras
                 .iter()
-                .map(|c| {
-                    c.as_ref()
-                        .map(|v| v[start * obs_horizon..(start + len) * obs_horizon].to_vec())
-                })
+                .map(|c| c.as_ref().map(|v| v[start * obs_horizon..(start + len) * obs_horizon].to_vec()))
                 .collect(),
         }
     }
@@ -470,21 +391,12 @@ mod tests {
             keypoints: 4,
             feature_dim: 6,
         };
-        let opts = EncoderOptions {
-            obs_horizon: 2,
-            lowdim_dim: 3,
-            lowdim_hidden: 8,
-            lowdim_feature: 5,
-            cameras: vec![cam],
-        };
+        let opts =
+            EncoderOptions { obs_horizon: 2, lowdim_dim: 3, lowdim_hidden: 8, lowdim_feature: 5, cameras: vec![cam] };
         let enc = ObsEncoder::new(&opts, &device);
         let obs = ObsInput {
             lowdim: Some(Tensor::ones([2, 2, 3], &device)),
-            images: vec![Tensor::random(
-                [2, 2, 3, 20, 20],
-                burn::tensor::Distribution::Default,
-                &device,
-            )],
+            images: vec![Tensor::random([2, 2, 3, 20, 20], burn::tensor::Distribution::Default, &device)],
         };
         let mut rng = Rng::new(0);
         let f = enc.forward(&obs, Some(&mut rng));
@@ -499,10 +411,7 @@ mod tests {
         data[0 * 5 + 4] = 50.0; // top-right corner: x = 1, y = -1
         let f = super::super::tensor_from_vec(data, [1, 1, 5, 5], &device);
         let kp = super::super::tensor_to_vec(spatial_softmax(f));
-        assert!(
-            (kp[0] - 1.0).abs() < 1e-4 && (kp[1] + 1.0).abs() < 1e-4,
-            "{kp:?}"
-        );
+        assert!((kp[0] - 1.0).abs() < 1e-4 && (kp[1] + 1.0).abs() < 1e-4, "{kp:?}");
     }
 
     #[test]
@@ -510,9 +419,6 @@ mod tests {
         let device = Device::flex();
         let x = super::super::tensor_from_vec(vec![1.0, 2.0], [2, 1, 1], &device);
         let r = ObsInput::lowdim(x).repeat_interleave(3);
-        assert_eq!(
-            super::super::tensor_to_vec(r.lowdim.unwrap()),
-            vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
-        );
+        assert_eq!(super::super::tensor_to_vec(r.lowdim.unwrap()), vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0]);
     }
 }

@@ -103,39 +103,16 @@ pub fn quality_conditions(
     let deploy = |c: &ChunkScore| c.source != Human;
     match strategy {
         Conditioning::None => None,
-        Conditioning::Source => Some((
-            chunks
-                .iter()
-                .map(|c| {
-                    if deploy(c) {
-                        Condition::Bad
-                    } else {
-                        Condition::Good
-                    }
-                })
-                .collect(),
-            None,
-        )),
+        Conditioning::Source => {
+            Some((chunks.iter().map(|c| if deploy(c) { Condition::Bad } else { Condition::Good }).collect(), None))
+        }
         Conditioning::Outcome => Some((
-            chunks
-                .iter()
-                .map(|c| {
-                    if c.source == DeployFailure {
-                        Condition::Bad
-                    } else {
-                        Condition::Good
-                    }
-                })
-                .collect(),
+            chunks.iter().map(|c| if c.source == DeployFailure { Condition::Bad } else { Condition::Good }).collect(),
             None,
         )),
         Conditioning::Q | Conditioning::QMinusV => {
             let score = |c: &ChunkScore| {
-                if strategy == Conditioning::Q {
-                    c.q
-                } else {
-                    c.q - c.v
-                }
+                if strategy == Conditioning::Q { c.q } else { c.q - c.v }
             };
             let deployed: Vec<f32> = chunks.iter().filter(|c| deploy(c)).map(score).collect();
             let thresholds = percentile(&deployed, percentiles.0)
@@ -176,19 +153,8 @@ mod tests {
     #[test]
     fn q_labels_use_deployment_percentiles_only() {
         // Deployment q: 0..=9 → δ_l = 3.6, δ_u = 5.4; the human chunk's huge q must not move them.
-        let mut chunks: Vec<ChunkScore> = (0..10)
-            .map(|i| {
-                chunk(
-                    if i % 2 == 0 {
-                        DeploySuccess
-                    } else {
-                        DeployFailure
-                    },
-                    i as f32,
-                    0.0,
-                )
-            })
-            .collect();
+        let mut chunks: Vec<ChunkScore> =
+            (0..10).map(|i| chunk(if i % 2 == 0 { DeploySuccess } else { DeployFailure }, i as f32, 0.0)).collect();
         chunks.push(chunk(Human, -100.0, 0.0));
         let (labels, t) = quality_conditions(Conditioning::Q, &chunks, (40.0, 60.0)).unwrap();
         let t = t.unwrap();
@@ -210,17 +176,11 @@ mod tests {
 
     #[test]
     fn q_minus_v_uses_the_advantage() {
-        let chunks = vec![
-            chunk(DeployFailure, 5.0, 5.0),
-            chunk(DeployFailure, 1.0, 0.0),
-            chunk(DeploySuccess, 3.0, 4.0),
-        ];
+        let chunks =
+            vec![chunk(DeployFailure, 5.0, 5.0), chunk(DeployFailure, 1.0, 0.0), chunk(DeploySuccess, 3.0, 4.0)];
         // advantages 0, 1, −1 → δ_l = −0.2, δ_u = 0.2
         let (labels, _) = quality_conditions(Conditioning::QMinusV, &chunks, (40.0, 60.0)).unwrap();
-        assert_eq!(
-            labels,
-            vec![Condition::Null, Condition::Good, Condition::Bad]
-        );
+        assert_eq!(labels, vec![Condition::Null, Condition::Good, Condition::Bad]);
     }
 
     #[test]
@@ -229,10 +189,8 @@ mod tests {
         let (labels, _) = quality_conditions(Conditioning::Q, &all_equal, (40.0, 60.0)).unwrap();
         assert!(labels.iter().all(|c| *c == Condition::Null), "{labels:?}");
         // Heavy ties at the threshold: values above are good, below bad, at it null.
-        let tied: Vec<ChunkScore> = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0]
-            .iter()
-            .map(|&q| chunk(DeployFailure, q, 0.0))
-            .collect();
+        let tied: Vec<ChunkScore> =
+            [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0].iter().map(|&q| chunk(DeployFailure, q, 0.0)).collect();
         let (labels, t) = quality_conditions(Conditioning::Q, &tied, (40.0, 60.0)).unwrap();
         assert_eq!((t.unwrap().lower, t.unwrap().upper), (1.0, 1.0));
         assert_eq!(labels[0], Condition::Bad);
@@ -242,18 +200,13 @@ mod tests {
         assert_eq!(threshold_condition(2.0, 1.0, 2.0), Condition::Good);
         assert_eq!(threshold_condition(1.0, 1.0, 2.0), Condition::Bad);
         // No deployment chunks: human chunks good, nothing else to label.
-        let (labels, t) =
-            quality_conditions(Conditioning::Q, &[chunk(Human, 1.0, 0.0)], (40.0, 60.0)).unwrap();
+        let (labels, t) = quality_conditions(Conditioning::Q, &[chunk(Human, 1.0, 0.0)], (40.0, 60.0)).unwrap();
         assert_eq!((labels, t), (vec![Condition::Good], None));
     }
 
     #[test]
     fn source_and_outcome_strategies() {
-        let chunks = vec![
-            chunk(Human, 0.0, 0.0),
-            chunk(DeploySuccess, 0.0, 0.0),
-            chunk(DeployFailure, 0.0, 0.0),
-        ];
+        let chunks = vec![chunk(Human, 0.0, 0.0), chunk(DeploySuccess, 0.0, 0.0), chunk(DeployFailure, 0.0, 0.0)];
         let (s, _) = quality_conditions(Conditioning::Source, &chunks, (40.0, 60.0)).unwrap();
         assert_eq!(s, vec![Condition::Good, Condition::Bad, Condition::Bad]);
         let (o, _) = quality_conditions(Conditioning::Outcome, &chunks, (40.0, 60.0)).unwrap();

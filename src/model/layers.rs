@@ -11,17 +11,13 @@ use burn::module::{Module, Param};
 use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
-fn uniform_init<const D: usize>(
-    shape: [usize; D],
-    fan_in: usize,
-    fan_out: usize,
-    device: &Device,
-) -> Param<Tensor<D>> {
-    Initializer::KaimingUniform {
-        gain: 1.0 / 3f64.sqrt(),
-        fan_out_only: false,
-    }
-    .init_with(shape, Some(fan_in), Some(fan_out), device)
+fn uniform_init<const D: usize>(shape: [usize; D], fan_in: usize, fan_out: usize, device: &Device) -> Param<Tensor<D>> {
+    Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false }.init_with(
+        shape,
+        Some(fan_in),
+        Some(fan_out),
+        device,
+    )
 }
 
 /// A `[1, rows·taps, T]` 0/1 matrix that gathers time steps: row `r·taps + j` selects input step
@@ -48,17 +44,10 @@ fn gather_matrix(
 }
 
 /// `[B, T, C]` → `[B, rows, taps·C]` through [`gather_matrix`].
-fn gather_time(
-    x: Tensor<3>,
-    rows: usize,
-    taps: usize,
-    source: impl Fn(usize, usize) -> Option<usize>,
-) -> Tensor<3> {
+fn gather_time(x: Tensor<3>, rows: usize, taps: usize, source: impl Fn(usize, usize) -> Option<usize>) -> Tensor<3> {
     let [b, t, c] = x.dims();
     let device = x.device();
-    gather_matrix(t, rows, taps, source, &device)
-        .matmul(x)
-        .reshape([b, rows, taps * c])
+    gather_matrix(t, rows, taps, source, &device).matmul(x).reshape([b, rows, taps * c])
 }
 
 /// `[B, T, F] @ [F, C_out] + bias` as one GEMM over `B·T` rows.
@@ -86,12 +75,7 @@ pub struct Conv1dCl {
 impl Conv1dCl {
     pub fn new(c_in: usize, c_out: usize, kernel: usize, device: &Device) -> Self {
         Self {
-            weight: uniform_init(
-                [kernel * c_in, c_out],
-                c_in * kernel,
-                c_out * kernel,
-                device,
-            ),
+            weight: uniform_init([kernel * c_in, c_out], c_in * kernel, c_out * kernel, device),
             bias: uniform_init([c_out], c_in * kernel, c_out * kernel, device),
             kernel,
         }
@@ -129,10 +113,7 @@ impl Downsample1dCl {
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [_, t, _] = x.dims();
-        assert!(
-            t % 2 == 0,
-            "stride-2 downsampling needs an even horizon, got {t}"
-        );
+        assert!(t % 2 == 0, "stride-2 downsampling needs an even horizon, got {t}");
         // Output m reads input steps 2m − 1, 2m, 2m + 1.
         let taps = gather_time(x, t / 2, 3, |m, j| (2 * m + j).checked_sub(1)); // [B, T/2, 3C]
         rows_matmul(taps, self.weight.val(), Some(self.bias.val()))
@@ -171,17 +152,9 @@ impl Upsample1dCl {
             w.clone().narrow(0, 0, 2 * c_in),
             Some(bias.clone()),
         );
-        let odd = rows_matmul(
-            gather_time(x, t, 2, |m, j| Some(m + j)),
-            w.narrow(0, 2 * c_in, 2 * c_in),
-            Some(bias),
-        );
+        let odd = rows_matmul(gather_time(x, t, 2, |m, j| Some(m + j)), w.narrow(0, 2 * c_in, 2 * c_in), Some(bias));
         // [B, T, 2, C_out] → [B, 2T, C_out]: row 2m even, 2m+1 odd.
-        Tensor::cat(
-            vec![even.unsqueeze_dim::<4>(2), odd.unsqueeze_dim::<4>(2)],
-            2,
-        )
-        .reshape([b, 2 * t, c_out])
+        Tensor::cat(vec![even.unsqueeze_dim::<4>(2), odd.unsqueeze_dim::<4>(2)], 2).reshape([b, 2 * t, c_out])
     }
 }
 
@@ -196,10 +169,7 @@ pub struct GroupNormCl {
 
 impl GroupNormCl {
     pub fn new(groups: usize, channels: usize, device: &Device) -> Self {
-        assert!(
-            channels % groups == 0,
-            "{channels} channels do not split into {groups} groups"
-        );
+        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
         Self {
             gamma: Initializer::Ones.init_with([channels], None, None, device),
             beta: Initializer::Zeros.init_with([channels], None, None, device),
@@ -236,13 +206,7 @@ mod tests {
 
     fn input(b: usize, c: usize, t: usize, device: &Device) -> Tensor<3> {
         // [B, C, T]
-        tensor_from_vec(
-            (0..b * c * t)
-                .map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0)
-                .collect(),
-            [b, c, t],
-            device,
-        )
+        tensor_from_vec((0..b * c * t).map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0).collect(), [b, c, t], device)
     }
 
     #[test]
@@ -253,49 +217,27 @@ mod tests {
         let xl = x.clone().swap_dims(1, 2); // [B, T, C]
 
         // [k·C_in, C_out] → PyTorch's [C_out, C_in, k]
-        let torch_layout =
-            |w: Tensor<2>, k: usize, c_in: usize| w.reshape([k, c_in, 4]).permute([2, 1, 0]);
+        let torch_layout = |w: Tensor<2>, k: usize, c_in: usize| w.reshape([k, c_in, 4]).permute([2, 1, 0]);
         let mine = Conv1dCl::new(3, 4, 5, &device);
-        let mut reference = Conv1dConfig::new(3, 4, 5)
-            .with_padding(PaddingConfig1d::Explicit(2, 2))
-            .init(&device);
+        let mut reference = Conv1dConfig::new(3, 4, 5).with_padding(PaddingConfig1d::Explicit(2, 2)).init(&device);
         reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 5, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(
-            &tensor_to_vec(mine.forward(xl.clone())),
-            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
-        );
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 
         let mine = Downsample1dCl::new(3, 4, &device);
-        let mut reference = Conv1dConfig::new(3, 4, 3)
-            .with_stride(2)
-            .with_padding(PaddingConfig1d::Explicit(1, 1))
-            .init(&device);
+        let mut reference =
+            Conv1dConfig::new(3, 4, 3).with_stride(2).with_padding(PaddingConfig1d::Explicit(1, 1)).init(&device);
         reference.weight = Param::from_tensor(torch_layout(mine.weight.val(), 3, 3));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(
-            &tensor_to_vec(mine.forward(xl.clone())),
-            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
-        );
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 
         let mine = Upsample1dCl::new(3, 4, &device);
-        let mut reference = ConvTranspose1dConfig::new([3, 4], 4)
-            .with_stride(2)
-            .with_padding(1)
-            .init(&device);
+        let mut reference = ConvTranspose1dConfig::new([3, 4], 4).with_stride(2).with_padding(1).init(&device);
         // Stored order W₃, W₁, W₂, W₀ → [C_in, C_out, 4] with tap j at index j.
-        let tap = |pos: usize| {
-            mine.weight
-                .val()
-                .narrow(0, pos * 3, 3)
-                .unsqueeze_dim::<3>(2)
-        }; // [C_in, C_out, 1]
+        let tap = |pos: usize| mine.weight.val().narrow(0, pos * 3, 3).unsqueeze_dim::<3>(2); // [C_in, C_out, 1]
         reference.weight = Param::from_tensor(Tensor::cat(vec![tap(3), tap(1), tap(2), tap(0)], 2));
         reference.bias = Some(Param::from_tensor(mine.bias.val()));
-        close(
-            &tensor_to_vec(mine.forward(xl.clone())),
-            &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)),
-        );
+        close(&tensor_to_vec(mine.forward(xl.clone())), &tensor_to_vec(reference.forward(x.clone()).swap_dims(1, 2)));
 
         let x6 = input(2, 6, 5, &device);
         let mine = GroupNormCl::new(3, 6, &device);

@@ -36,28 +36,15 @@ pub enum ModelError {
     Option(String),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: String, message: String },
-    #[error(
-        "backend `{0}` is not compiled into this binary (enable the cargo feature of that name)"
-    )]
+    #[error("backend `{0}` is not compiled into this binary (enable the cargo feature of that name)")]
     BackendUnavailable(String),
     #[error("io error at {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    Io { path: String, source: std::io::Error },
 }
 
 /// Builds a float tensor from a flat row-major vector and its shape.
-pub fn tensor_from_vec<const D: usize>(
-    data: Vec<f32>,
-    shape: [usize; D],
-    device: &Device,
-) -> Tensor<D> {
-    assert_eq!(
-        data.len(),
-        shape.iter().product::<usize>(),
-        "data length does not match shape {shape:?}"
-    );
+pub fn tensor_from_vec<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    assert_eq!(data.len(), shape.iter().product::<usize>(), "data length does not match shape {shape:?}");
     Tensor::from_data(TensorData::new(data, shape), device)
 }
 
@@ -69,9 +56,5 @@ pub fn int_tensor(data: Vec<i64>, device: &Device) -> Tensor<1, Int> {
 
 /// Reads a float tensor back as a flat row-major vector.
 pub fn tensor_to_vec<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
-    tensor
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .expect("float tensor data")
+    tensor.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor data")
 }

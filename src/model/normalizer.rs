@@ -16,10 +16,7 @@ pub struct MinMaxNormalizer {
 impl MinMaxNormalizer {
     /// Fits on rows of width `dim` (`data.len()` a multiple of `dim`).
     pub fn fit(data: &[f32], dim: usize) -> Self {
-        assert!(
-            dim > 0 && data.len() % dim == 0 && !data.is_empty(),
-            "normaliser fit needs whole, non-empty rows"
-        );
+        assert!(dim > 0 && data.len() % dim == 0 && !data.is_empty(), "normaliser fit needs whole, non-empty rows");
         let mut lo = vec![f32::INFINITY; dim];
         let mut hi = vec![f32::NEG_INFINITY; dim];
         for row in data.chunks_exact(dim) {
@@ -44,10 +41,7 @@ impl MinMaxNormalizer {
 
     /// The identity map of width `dim`.
     pub fn identity(dim: usize) -> Self {
-        Self {
-            scale: vec![1.0; dim],
-            offset: vec![0.0; dim],
-        }
+        Self { scale: vec![1.0; dim], offset: vec![0.0; dim] }
     }
 
     pub fn dim(&self) -> usize {
@@ -56,18 +50,12 @@ impl MinMaxNormalizer {
 
     pub fn normalize(&self, data: &[f32]) -> Vec<f32> {
         let d = self.dim();
-        data.iter()
-            .enumerate()
-            .map(|(i, &v)| v * self.scale[i % d] + self.offset[i % d])
-            .collect()
+        data.iter().enumerate().map(|(i, &v)| v * self.scale[i % d] + self.offset[i % d]).collect()
     }
 
     pub fn unnormalize(&self, data: &[f32]) -> Vec<f32> {
         let d = self.dim();
-        data.iter()
-            .enumerate()
-            .map(|(i, &v)| (v - self.offset[i % d]) / self.scale[i % d])
-            .collect()
+        data.iter().enumerate().map(|(i, &v)| (v - self.offset[i % d]) / self.scale[i % d]).collect()
     }
 
     fn coefficients<const D: usize>(&self, device: &Device) -> (Tensor<D>, Tensor<D>) {

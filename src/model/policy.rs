@@ -77,9 +77,7 @@ impl DiffusionPolicy {
     pub fn new(opts: &PolicyOptions, device: &Device) -> Self {
         Self {
             encoder: ObsEncoder::new(&opts.encoder, device),
-            adapter: opts
-                .adapter_embed_dim
-                .map(|e| ConditionAdapter::new(e, opts.encoder.feature_dim(), device)),
+            adapter: opts.adapter_embed_dim.map(|e| ConditionAdapter::new(e, opts.encoder.feature_dim(), device)),
             unet: ConditionalUnet1d::new(&opts.unet(), device),
         }
     }
@@ -127,11 +125,7 @@ impl DiffusionPolicy {
         let [b, h, d] = batch.actions.dims();
         let timesteps = (0..b).map(|_| rng.below(schedule.train_steps())).collect();
         let noise = normal_tensor(rng, [b, h, d], &batch.actions.device());
-        LossDraws {
-            crops,
-            timesteps,
-            noise,
-        }
+        LossDraws { crops, timesteps, noise }
     }
 
     /// The loss terms of `batch` (a whole batch or one shard of it) over `denominator`.
@@ -147,12 +141,7 @@ impl DiffusionPolicy {
         let noisy = schedule.add_noise(batch.actions.clone(), draws.noise.clone(), &draws.timesteps);
         let t: Vec<f32> = draws.timesteps.iter().map(|&t| t as f32).collect();
         let pred = self.unet.forward(noisy, &t, cond);
-        denoising_loss_part(
-            pred,
-            draws.noise.clone(),
-            batch.action_mask.clone(),
-            denominator,
-        )
+        denoising_loss_part(pred, draws.noise.clone(), batch.action_mask.clone(), denominator)
     }
 
     /// Forward and backward of the denoising loss, data-parallel: the batch is split into
@@ -210,9 +199,8 @@ impl DiffusionPolicy {
         rng: &mut Rng,
         shards: usize,
     ) -> (f32, GradientsParams) {
-        let (loss, parts) = self.backward_sharded(batch, schedule, rng, shards, |model, grads| {
-            GradientsParams::from_grads(grads, model)
-        });
+        let (loss, parts) = self
+            .backward_sharded(batch, schedule, rng, shards, |model, grads| GradientsParams::from_grads(grads, model));
         (loss, sum_grads(self, parts))
     }
 
@@ -228,17 +216,12 @@ impl DiffusionPolicy {
     ) -> Tensor<3> {
         let b = obs.batch_size();
         let total = noise.dims()[0];
-        assert!(
-            b > 0 && total % b == 0,
-            "noise rows ({total}) must be a multiple of the observation rows ({b})"
-        );
+        assert!(b > 0 && total % b == 0, "noise rows ({total}) must be a multiple of the observation rows ({b})");
         let n = total / b;
         let conditions = condition.map(|c| vec![c; b]);
         let cond = self.global_condition(obs, conditions.as_deref(), None); // [B, F]
         let cond = if n == 1 { cond } else { repeat_rows(cond, n) }; // [B·N, F]
-        schedule.ddim_sample(noise, ddim_steps, true, |x, t| {
-            self.unet.forward(x, &vec![t as f32; total], cond.clone())
-        })
+        schedule.ddim_sample(noise, ddim_steps, true, |x, t| self.unet.forward(x, &vec![t as f32; total], cond.clone()))
     }
 
     /// Samples `n` chunks per observation row: `[B·N, H_p, D_a]`, row `b·N + i`.
@@ -259,19 +242,14 @@ impl DiffusionPolicy {
     }
 
     pub fn device(&self) -> Device {
-        self.devices()
-            .into_iter()
-            .next()
-            .expect("a policy has parameters")
+        self.devices().into_iter().next().expect("a policy has parameters")
     }
 }
 
 /// `[B, F]` → `[B·n, F]`, each row repeated `n` times consecutively.
 pub fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
     let [b, f] = x.dims();
-    x.unsqueeze_dim::<3>(1)
-        .expand([b, n, f])
-        .reshape([b * n, f])
+    x.unsqueeze_dim::<3>(1).expand([b, n, f]).reshape([b * n, f])
 }
 
 /// The random numbers of one denoising step over a batch (see [`DiffusionPolicy::draw`]).
@@ -343,14 +321,8 @@ impl PolicyBatch {
         Self {
             obs: self.obs.rows(start, len),
             actions: self.actions.clone().narrow(0, start, len),
-            conditions: self
-                .conditions
-                .as_ref()
-                .map(|c| c[start..start + len].to_vec()),
-            action_mask: self
-                .action_mask
-                .as_ref()
-                .map(|m| m.clone().narrow(0, start, len)),
+            conditions: self.conditions.as_ref().map(|c| c[start..start + len].to_vec()),
+            action_mask: self.action_mask.as_ref().map(|m| m.clone().narrow(0, start, len)),
         }
     }
 }
@@ -370,22 +342,12 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         // Chi et al.: AdamW lr 1e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6.
-        Self {
-            lr: 1e-4,
-            weight_decay: 1e-6,
-            ema: EmaSchedule::default(),
-            shards: 0,
-        }
+        Self { lr: 1e-4, weight_decay: 1e-6, ema: EmaSchedule::default(), shards: 0 }
     }
 }
 
 pub fn adamw(weight_decay: f32) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(0.95)
-        .with_beta_2(0.999)
-        .with_epsilon(1e-8)
-        .with_weight_decay(weight_decay)
-        .init()
+    AdamWConfig::new().with_beta_1(0.95).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(weight_decay).init()
 }
 
 /// Owns the trained policy (on an autodiff device), its optimiser and its EMA copy.
@@ -413,22 +375,12 @@ impl PolicyTrainer {
         let ema = Ema::new(&model, train.ema.clone());
         let schedule = NoiseSchedule::squaredcos_cap_v2(opts.train_steps);
         let optim = adamw(train.weight_decay);
-        Self {
-            opts,
-            train,
-            model,
-            ema,
-            optim,
-            schedule,
-            steps: 0,
-        }
+        Self { opts, train, model, ema, optim, schedule, steps: 0 }
     }
 
     /// One optimiser step; returns the loss. `lr` overrides the configured rate (for schedules).
     pub fn step(&mut self, batch: &PolicyBatch, lr: Option<f64>, rng: &mut Rng) -> f32 {
-        let (value, grads) =
-            self.model
-                .grads(batch, &self.schedule, rng, shard_count(self.train.shards));
+        let (value, grads) = self.model.grads(batch, &self.schedule, rng, shard_count(self.train.shards));
         let model = self.model.clone();
         self.model = self.optim.step(lr.unwrap_or(self.train.lr), model, grads);
         self.ema.update(&self.model);
@@ -484,11 +436,7 @@ mod tests {
         let opts = tiny(None);
         let policy = DiffusionPolicy::new(&opts, &device);
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let obs = ObsInput::lowdim(tensor_from_vec(
-            vec![0.1, -0.2, 0.3, 0.4],
-            [2, 1, 2],
-            &device,
-        ));
+        let obs = ObsInput::lowdim(tensor_from_vec(vec![0.1, -0.2, 0.3, 0.4], [2, 1, 2], &device));
         let noise = normal_tensor(&mut Rng::new(5), [6, 4, 1], &device);
         let a = tensor_to_vec(policy.sample_from_noise(&obs, noise.clone(), 10, &schedule, None));
         let b = tensor_to_vec(policy.sample_from_noise(&obs, noise, 10, &schedule, None));
@@ -511,22 +459,11 @@ mod tests {
         let pretrained = DiffusionPolicy::new(&tiny(None), &device);
         let adapted = pretrained.clone().with_adapter(4, 8, &device);
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let obs = ObsInput::lowdim(tensor_from_vec(
-            vec![0.1, -0.2, 0.3, 0.4, 0.9, -0.9],
-            [3, 1, 2],
-            &device,
-        ));
+        let obs = ObsInput::lowdim(tensor_from_vec(vec![0.1, -0.2, 0.3, 0.4, 0.9, -0.9], [3, 1, 2], &device));
         let noise = normal_tensor(&mut Rng::new(2), [3, 4, 1], &device);
-        let base =
-            tensor_to_vec(pretrained.sample_from_noise(&obs, noise.clone(), 5, &schedule, None));
+        let base = tensor_to_vec(pretrained.sample_from_noise(&obs, noise.clone(), 5, &schedule, None));
         for c in [Condition::Good, Condition::Bad, Condition::Null] {
-            let out = tensor_to_vec(adapted.sample_from_noise(
-                &obs,
-                noise.clone(),
-                5,
-                &schedule,
-                Some(c),
-            ));
+            let out = tensor_to_vec(adapted.sample_from_noise(&obs, noise.clone(), 5, &schedule, Some(c)));
             assert_eq!(out, base, "condition {c:?}");
         }
     }
@@ -537,31 +474,15 @@ mod tests {
         let device = Device::flex();
         device.seed(3);
         let opts = tiny(Some(4));
-        let mut trainer = PolicyTrainer::new(
-            opts.clone(),
-            TrainOptions {
-                lr: 3e-3,
-                ..Default::default()
-            },
-            &device,
-        );
+        let mut trainer = PolicyTrainer::new(opts.clone(), TrainOptions { lr: 3e-3, ..Default::default() }, &device);
         let ad = device.clone().autodiff();
         let mut rng = Rng::new(9);
         let b = 32;
         for _ in 0..150 {
-            let conditions: Vec<Condition> = (0..b)
-                .map(|i| {
-                    if i % 2 == 0 {
-                        Condition::Good
-                    } else {
-                        Condition::Bad
-                    }
-                })
-                .collect();
-            let acts: Vec<f32> = conditions
-                .iter()
-                .flat_map(|c| vec![if *c == Condition::Good { 0.8 } else { -0.8 }; 4])
-                .collect();
+            let conditions: Vec<Condition> =
+                (0..b).map(|i| if i % 2 == 0 { Condition::Good } else { Condition::Bad }).collect();
+            let acts: Vec<f32> =
+                conditions.iter().flat_map(|c| vec![if *c == Condition::Good { 0.8 } else { -0.8 }; 4]).collect();
             let batch = PolicyBatch {
                 obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
                 actions: tensor_from_vec(acts, [b, 4, 1], &ad),
@@ -592,12 +513,7 @@ mod tests {
             &mut Rng::new(1),
         ));
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-        assert!(
-            mean(&good) > 0.4 && mean(&bad) < -0.4,
-            "good {} bad {}",
-            mean(&good),
-            mean(&bad)
-        );
+        assert!(mean(&good) > 0.4 && mean(&bad) < -0.4, "good {} bad {}", mean(&good), mean(&bad));
     }
 
     #[test]
@@ -607,21 +523,12 @@ mod tests {
         let device = Device::flex();
         device.seed(7);
         let opts = tiny(None);
-        let mut trainer = PolicyTrainer::new(
-            opts,
-            TrainOptions {
-                lr: 3e-3,
-                ..Default::default()
-            },
-            &device,
-        );
+        let mut trainer = PolicyTrainer::new(opts, TrainOptions { lr: 3e-3, ..Default::default() }, &device);
         let ad = device.clone().autodiff();
         let mut rng = Rng::new(11);
         let b = 64;
         for _ in 0..300 {
-            let acts: Vec<f32> = (0..b)
-                .flat_map(|_| vec![if rng.uniform() < 0.5 { 0.7 } else { -0.7 }; 4])
-                .collect();
+            let acts: Vec<f32> = (0..b).flat_map(|_| vec![if rng.uniform() < 0.5 { 0.7 } else { -0.7 }; 4]).collect();
             let batch = PolicyBatch {
                 obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
                 actions: tensor_from_vec(acts, [b, 4, 1], &ad),
@@ -631,31 +538,12 @@ mod tests {
             trainer.step(&batch, None, &mut rng);
         }
         let obs = ObsInput::lowdim(Tensor::zeros([1, 1, 2], &device));
-        let samples = tensor_to_vec(trainer.model.valid().sample(
-            &obs,
-            64,
-            10,
-            &trainer.schedule,
-            None,
-            1,
-            4,
-            &mut Rng::new(4),
-        ));
-        let chunk_means: Vec<f32> = samples
-            .chunks(4)
-            .map(|c| c.iter().sum::<f32>() / 4.0)
-            .collect();
-        let near = |m: f32| {
-            chunk_means
-                .iter()
-                .filter(|v| (**v - m).abs() < 0.25)
-                .count()
-        };
+        let samples =
+            tensor_to_vec(trainer.model.valid().sample(&obs, 64, 10, &trainer.schedule, None, 1, 4, &mut Rng::new(4)));
+        let chunk_means: Vec<f32> = samples.chunks(4).map(|c| c.iter().sum::<f32>() / 4.0).collect();
+        let near = |m: f32| chunk_means.iter().filter(|v| (**v - m).abs() < 0.25).count();
         let (pos, neg) = (near(0.7), near(-0.7));
-        assert!(
-            pos >= 12 && neg >= 12,
-            "modes: +{pos} −{neg} of 64: {chunk_means:?}"
-        );
+        assert!(pos >= 12 && neg >= 12, "modes: +{pos} −{neg} of 64: {chunk_means:?}");
         assert!(pos + neg >= 50, "most samples near a mode: +{pos} −{neg}");
     }
 
@@ -706,13 +594,7 @@ mod tests {
                 )],
             },
             actions: tensor_from_vec(data.normals(b * 4), [b, 4, 1], &ad),
-            conditions: Some(vec![
-                Condition::Good,
-                Condition::Bad,
-                Condition::Null,
-                Condition::Good,
-                Condition::Bad,
-            ]),
+            conditions: Some(vec![Condition::Good, Condition::Bad, Condition::Null, Condition::Good, Condition::Bad]),
             action_mask: Some(tensor_from_vec(
                 vec![1., 1., 1., 1., 1., 1., 0., 0., 1., 1., 1., 0., 1., 1., 1., 1., 1., 0., 0., 0.],
                 [b, 4],

@@ -11,10 +11,7 @@ pub struct Rng {
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self {
-            state: seed ^ 0x9E37_79B9_7F4A_7C15,
-            spare_normal: None,
-        }
+        Self { state: seed ^ 0x9E37_79B9_7F4A_7C15, spare_normal: None }
     }
 
     pub fn next_u64(&mut self) -> u64 {

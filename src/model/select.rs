@@ -44,11 +44,7 @@ pub struct SelectOptions {
 pub fn argmax_rows(scores: &[f32], n: usize) -> Vec<usize> {
     scores
         .chunks(n)
-        .map(|row| {
-            row.iter()
-                .enumerate()
-                .fold(0, |best, (i, &s)| if s > row[best] { i } else { best })
-        })
+        .map(|row| row.iter().enumerate().fold(0, |best, (i, &s)| if s > row[best] { i } else { best }))
         .collect()
 }
 
@@ -66,42 +62,22 @@ pub fn select_chunks(
 ) -> Selection {
     let b = policy_obs.batch_size();
     let n = opts.candidates.max(1);
-    let chunks = policy.sample(
-        policy_obs,
-        n,
-        opts.ddim_steps,
-        schedule,
-        opts.condition,
-        opts.action_dim,
-        opts.horizon,
-        rng,
-    );
+    let chunks =
+        policy.sample(policy_obs, n, opts.ddim_steps, schedule, opts.condition, opts.action_dim, opts.horizon, rng);
     let executed = chunks.narrow(1, opts.action_start, opts.action_steps); // [B·N, H_a, D_a]
     let critic = critic.filter(|_| n > 1);
     let (best_index, scores) = match critic {
         None => (vec![0; b], Vec::new()),
         Some(critic) => {
-            let scores = tensor_to_vec(critic.score(
-                &critic_obs.repeat_interleave(n),
-                executed.clone(),
-                opts.critic_slots,
-            ));
+            let scores =
+                tensor_to_vec(critic.score(&critic_obs.repeat_interleave(n), executed.clone(), opts.critic_slots));
             (argmax_rows(&scores, n), scores)
         }
     };
     let device = executed.device();
-    let rows: Vec<i64> = best_index
-        .iter()
-        .enumerate()
-        .map(|(env, &i)| (env * n + i) as i64)
-        .collect();
+    let rows: Vec<i64> = best_index.iter().enumerate().map(|(env, &i)| (env * n + i) as i64).collect();
     let best = executed.clone().select(0, super::int_tensor(rows, &device));
-    Selection {
-        best,
-        best_index,
-        scores,
-        candidates: executed,
-    }
+    Selection { best, best_index, scores, candidates: executed }
 }
 
 #[cfg(test)]
@@ -130,19 +106,10 @@ mod tests {
         popts.step_embed_dim = 8;
         popts.action_steps = 4;
         let policy = DiffusionPolicy::new(&popts, &device);
-        let mut copts = CriticOptions::new(
-            CriticVariant::Pacl,
-            EncoderOptions::lowdim(2, 3, 16, 8),
-            2,
-            4,
-        );
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, EncoderOptions::lowdim(2, 3, 16, 8), 2, 4);
         copts.hidden_dim = 16;
         let critic = Critic::new(&copts, &device);
-        let obs = ObsInput::lowdim(tensor_from_vec(
-            (0..18).map(|i| i as f32 * 0.05).collect(),
-            [3, 2, 3],
-            &device,
-        ));
+        let obs = ObsInput::lowdim(tensor_from_vec((0..18).map(|i| i as f32 * 0.05).collect(), [3, 2, 3], &device));
         let opts = SelectOptions {
             candidates: 5,
             ddim_steps: 4,
@@ -154,15 +121,7 @@ mod tests {
             condition: None,
         };
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let sel = select_chunks(
-            &policy,
-            Some(&critic),
-            &obs,
-            &obs,
-            &schedule,
-            &opts,
-            &mut Rng::new(1),
-        );
+        let sel = select_chunks(&policy, Some(&critic), &obs, &obs, &schedule, &opts, &mut Rng::new(1));
         assert_eq!(sel.scores.len(), 15);
         assert_eq!(sel.best.dims(), [3, 4, 2]);
         assert_eq!(sel.candidates.dims(), [15, 4, 2]);
@@ -172,16 +131,11 @@ mod tests {
             let row = &sel.scores[env * 5..env * 5 + 5];
             let i = sel.best_index[env];
             assert!(row.iter().all(|s| *s <= row[i]));
-            assert_eq!(
-                &best[env * 8..env * 8 + 8],
-                &all[(env * 5 + i) * 8..(env * 5 + i) * 8 + 8]
-            );
+            assert_eq!(&best[env * 8..env * 8 + 8], &all[(env * 5 + i) * 8..(env * 5 + i) * 8 + 8]);
         }
         // Scores computed one environment at a time agree with the batched ones.
-        let single_obs =
-            ObsInput::lowdim(obs.lowdim.clone().unwrap().narrow(0, 1, 1).repeat_dim(0, 5));
-        let single =
-            tensor_to_vec(critic.score(&single_obs, sel.candidates.clone().narrow(0, 5, 5), 4));
+        let single_obs = ObsInput::lowdim(obs.lowdim.clone().unwrap().narrow(0, 1, 1).repeat_dim(0, 5));
+        let single = tensor_to_vec(critic.score(&single_obs, sel.candidates.clone().narrow(0, 5, 5), 4));
         for (a, b) in single.iter().zip(&sel.scores[5..10]) {
             assert!((a - b).abs() < 1e-5);
         }

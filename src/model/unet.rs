@@ -63,10 +63,7 @@ pub struct Conv1dBlock {
 
 impl Conv1dBlock {
     pub fn new(c_in: usize, c_out: usize, kernel: usize, n_groups: usize, device: &Device) -> Self {
-        Self {
-            conv: Conv1dCl::new(c_in, c_out, kernel, device),
-            norm: GroupNormCl::new(n_groups, c_out, device),
-        }
+        Self { conv: Conv1dCl::new(c_in, c_out, kernel, device), norm: GroupNormCl::new(n_groups, c_out, device) }
     }
 
     // [B, T, C_in] -> [B, T, C_out]
@@ -87,14 +84,7 @@ pub struct ConditionalResidualBlock1d {
 }
 
 impl ConditionalResidualBlock1d {
-    pub fn new(
-        c_in: usize,
-        c_out: usize,
-        cond_dim: usize,
-        kernel: usize,
-        n_groups: usize,
-        device: &Device,
-    ) -> Self {
+    pub fn new(c_in: usize, c_out: usize, cond_dim: usize, kernel: usize, n_groups: usize, device: &Device) -> Self {
         Self {
             block0: Conv1dBlock::new(c_in, c_out, kernel, n_groups, device),
             block1: Conv1dBlock::new(c_out, c_out, kernel, n_groups, device),
@@ -109,10 +99,7 @@ impl ConditionalResidualBlock1d {
     /// Returns `[B, T, C_out]`.
     pub fn forward(&self, x: Tensor<3>, cond_activated: Tensor<2>) -> Tensor<3> {
         let out = self.block0.forward(x.clone());
-        let embed = self
-            .cond_encoder
-            .forward(cond_activated)
-            .unsqueeze_dim::<3>(1); // [B, 1, 2·C_out]
+        let embed = self.cond_encoder.forward(cond_activated).unsqueeze_dim::<3>(1); // [B, 1, 2·C_out]
         let scale = embed.clone().narrow(2, 0, self.out_channels);
         let bias = embed.narrow(2, self.out_channels, self.out_channels);
         let out = self.block1.forward(out * scale + bias);
@@ -186,9 +173,7 @@ impl ConditionalUnet1d {
             })
             .collect();
         let mid_dim = *opts.down_dims.last().expect("down_dims must not be empty");
-        let mid = (0..2)
-            .map(|_| ConditionalResidualBlock1d::new(mid_dim, mid_dim, cond_dim, k, g, device))
-            .collect();
+        let mid = (0..2).map(|_| ConditionalResidualBlock1d::new(mid_dim, mid_dim, cond_dim, k, g, device)).collect();
         let up = in_out[1..]
             .iter()
             .rev()
@@ -215,12 +200,7 @@ impl ConditionalUnet1d {
     ///
     /// `sample`: `[B, T, D_a]`, `timesteps`: one diffusion step per sample, `global_cond`:
     /// `[B, global_cond_dim]`; returns `[B, T, D_a]`.
-    pub fn forward(
-        &self,
-        sample: Tensor<3>,
-        timesteps: &[f32],
-        global_cond: Tensor<2>,
-    ) -> Tensor<3> {
+    pub fn forward(&self, sample: Tensor<3>, timesteps: &[f32], global_cond: Tensor<2>) -> Tensor<3> {
         let device = sample.device();
         let step = sinusoidal_embedding(timesteps, self.step_embed_dim, &device);
         let step = self.step_fc1.forward(mish(self.step_fc0.forward(step))); // [B, dsed]
@@ -268,22 +248,14 @@ mod tests {
             step_embed_dim: 8,
         };
         let unet = ConditionalUnet1d::new(&opts, &device);
-        let out = unet.forward(
-            Tensor::zeros([2, 8, 3], &device),
-            &[1.0, 50.0],
-            Tensor::ones([2, 5], &device),
-        );
+        let out = unet.forward(Tensor::zeros([2, 8, 3], &device), &[1.0, 50.0], Tensor::ones([2, 5], &device));
         assert_eq!(out.dims(), [2, 8, 3]);
     }
 
     #[test]
     fn mish_matches_burn() {
         let device = Device::flex();
-        let x = super::super::tensor_from_vec(
-            (0..81).map(|i| (i as f32 - 40.0) * 0.75).collect(),
-            [81],
-            &device,
-        );
+        let x = super::super::tensor_from_vec((0..81).map(|i| (i as f32 - 40.0) * 0.75).collect(), [81], &device);
         let a = super::super::tensor_to_vec(mish(x.clone()));
         let b = super::super::tensor_to_vec(mish_reference(x));
         for (p, q) in a.iter().zip(&b) {

@@ -151,12 +151,20 @@ impl TwoRateStep {
         TwoRateStep { encoder_optim: adamw(weight_decay) }
     }
 
-    pub fn step(&mut self, trainer: &mut PolicyTrainer, batch: &PolicyBatch, lr: f64, encoder_lr: f64, rng: &mut Rng) -> f32 {
+    pub fn step(
+        &mut self,
+        trainer: &mut PolicyTrainer,
+        batch: &PolicyBatch,
+        lr: f64,
+        encoder_lr: f64,
+        rng: &mut Rng,
+    ) -> f32 {
         let shards = shard_count(trainer.train.shards);
-        let (value, parts) = trainer.model.backward_sharded(batch, &trainer.schedule, rng, shards, |model, mut grads| {
-            let encoder = GradientsParams::from_module(&mut grads, &model.encoder);
-            (encoder, GradientsParams::from_grads(grads, model))
-        });
+        let (value, parts) =
+            trainer.model.backward_sharded(batch, &trainer.schedule, rng, shards, |model, mut grads| {
+                let encoder = GradientsParams::from_module(&mut grads, &model.encoder);
+                (encoder, GradientsParams::from_grads(grads, model))
+            });
         let (encoder_parts, rest_parts): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
         let encoder_grads = sum_grads(&trainer.model.encoder, encoder_parts);
         let rest = sum_grads(&trainer.model, rest_parts);
@@ -187,7 +195,12 @@ pub struct DiffusionChunkPolicy {
 }
 
 impl DiffusionChunkPolicy {
-    pub fn new(trainer: PolicyTrainer, norms: BTreeMap<String, MinMaxNormalizer>, ddim_steps: usize, device: &Device) -> Self {
+    pub fn new(
+        trainer: PolicyTrainer,
+        norms: BTreeMap<String, MinMaxNormalizer>,
+        ddim_steps: usize,
+        device: &Device,
+    ) -> Self {
         let condition = trainer.opts.adapter_embed_dim.map(|_| Condition::Good);
         DiffusionChunkPolicy {
             model: trainer.ema.model.valid(),
@@ -211,7 +224,11 @@ impl ChunkPolicy for DiffusionChunkPolicy {
         // [B, H_o, D_o]
         let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device));
         // [B·N, H_p, D_a]
-        let noise = tensor_from_vec(noise.to_vec(), [batch * candidates, self.opts.horizon, self.opts.action_dim], &self.device);
+        let noise = tensor_from_vec(
+            noise.to_vec(),
+            [batch * candidates, self.opts.horizon, self.opts.action_dim],
+            &self.device,
+        );
         let chunks = self.model.sample_from_noise(&obs, noise, self.ddim_steps, &self.schedule, self.condition);
         self.norms[ACTION].unnormalize(&tensor_to_vec(chunks))
     }
@@ -234,7 +251,8 @@ impl ChunkScorer for CriticChunkScorer {
         let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device))
             .repeat_interleave(candidates);
         // [B·N, H_a, D_a]
-        let actions = tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
+        let actions =
+            tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
         tensor_to_vec(self.critic.score(&obs, actions, self.opts.action_slots()))
     }
 }

@@ -25,6 +25,7 @@ use crate::config::{Conditioning, Count, CriticVariant, Experiment, Method};
 use crate::dataset::{ChunkDataset, DataPart, StepRef};
 use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
 use crate::episode_file;
+use crate::model::Device;
 use crate::model::adapter::Condition;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{self as critic_model, CriticOptions, CriticTrainer};
@@ -32,7 +33,6 @@ use crate::model::encoder::EncoderOptions;
 use crate::model::labels::{self, ChunkScore, ChunkSource};
 use crate::model::policy::{PolicyOptions, PolicyTrainer, TrainOptions};
 use crate::model::rng::Rng;
-use crate::model::Device;
 use crate::rollout::{self, RolloutSpec};
 use crate::runner::{StageContext, StageError, StageExecutor, StageKind};
 use crate::sim;
@@ -67,7 +67,12 @@ pub struct PaclExecutor {
 impl PaclExecutor {
     pub fn new(jobs: usize) -> Self {
         let jobs = if jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { jobs };
-        PaclExecutor { jobs, device: Device::flex(), progress: std::io::IsTerminal::is_terminal(&std::io::stderr()), train_shards: 0 }
+        PaclExecutor {
+            jobs,
+            device: Device::flex(),
+            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            train_shards: 0,
+        }
     }
 
     /// The same executor training and running its models on `device`.
@@ -195,7 +200,10 @@ fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>,
     }
     let compiled = sim::compile(task_name(exp)).map_err(fail)?;
     Ok((0..n)
-        .map(|_| Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize }) as Box<dyn Environment>)
+        .map(|_| {
+            Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize })
+                as Box<dyn Environment>
+        })
         .collect())
 }
 
@@ -244,7 +252,8 @@ fn critic_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> Crit
         CriticVariant::Chunk => critic_model::CriticVariant::Chunk,
         CriticVariant::Pacl => critic_model::CriticVariant::Pacl,
     };
-    let encoder = EncoderOptions::lowdim(exp.policy.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    let encoder =
+        EncoderOptions::lowdim(exp.policy.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
     let mut opts = CriticOptions::new(variant, encoder, action_dim, exp.policy.action_horizon.get() as usize);
     opts.gamma = c.gamma;
     opts.expectile = c.expectile;
@@ -351,7 +360,6 @@ pub struct EvalMetrics {
     pub seconds: f64,
 }
 
-
 /// The loss terms of one optimiser step: the total, and the critic's `L_Q`, `L_V`, `L_dyn`
 /// (`None` for the policy's denoising loss).
 type StepLosses = (f64, Option<[f64; 3]>);
@@ -393,15 +401,18 @@ impl PaclExecutor {
                 None => bar.set_message(format!("loss {:.4}", mean(total))),
             }
             bar.inc(1);
-            append_metrics(metrics, &EpochMetrics {
-                epoch,
-                steps,
-                loss: mean(total),
-                l_q: terms.map(|t| t[0]),
-                l_v: terms.map(|t| t[1]),
-                l_dyn: terms.map(|t| t[2]),
-                seconds: started.elapsed().as_secs_f64(),
-            })?;
+            append_metrics(
+                metrics,
+                &EpochMetrics {
+                    epoch,
+                    steps,
+                    loss: mean(total),
+                    l_q: terms.map(|t| t[0]),
+                    l_v: terms.map(|t| t[1]),
+                    l_dyn: terms.map(|t| t[2]),
+                    seconds: started.elapsed().as_secs_f64(),
+                },
+            )?;
         }
         bar.finish_and_clear();
         Ok(())
@@ -416,7 +427,10 @@ impl PaclExecutor {
             let mut eps = episode_file::read_dir(Path::new(source)).map_err(fail)?;
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
             if eps.len() < wanted {
-                return Err(fail(format!("{source} holds {} successful demonstrations, data.human asks for {wanted}", eps.len())));
+                return Err(fail(format!(
+                    "{source} holds {} successful demonstrations, data.human asks for {wanted}",
+                    eps.len()
+                )));
             }
             eps.truncate(wanted);
             eps
@@ -439,7 +453,9 @@ impl PaclExecutor {
                             .into_par_iter()
                             .map_init(
                                 || sim::SimEnv::new(&compiled),
-                                |env, i| sim::run_demo(env, task_name(exp), profile, sim::episode_seed(exp.data.seed, i), i),
+                                |env, i| {
+                                    sim::run_demo(env, task_name(exp), profile, sim::episode_seed(exp.data.seed, i), i)
+                                },
                             )
                             .collect()
                     })
@@ -473,7 +489,12 @@ impl PaclExecutor {
         let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys).map_err(fail)?;
         let norms = fit_normalizers(&data);
         let opts = policy_options(exp, data.state_dim, data.action_dim);
-        let train = TrainOptions { lr: exp.pretrain.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, shards: self.train_shards, ..Default::default() };
+        let train = TrainOptions {
+            lr: exp.pretrain.learning_rate,
+            weight_decay: exp.pretrain.weight_decay as f32,
+            shards: self.train_shards,
+            ..Default::default()
+        };
         self.device.seed(exp.seed);
         let mut trainer = PolicyTrainer::new(opts, train, &self.device);
         let refs = data.step_refs(|_| true);
@@ -482,11 +503,19 @@ impl PaclExecutor {
         let total = epochs as u64 * refs.len().div_ceil(batch) as u64;
         let mut rng = Rng::new(exp.seed ^ 0x5052_4554);
         let ad = self.device.clone().autodiff();
-        self.train_epochs("pretrain", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
-            let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, None, &ad);
-            let lr = cosine_lr(trainer.train.lr, trainer.steps, total);
-            (trainer.step(&b, Some(lr), rng) as f64, None)
-        })?;
+        self.train_epochs(
+            "pretrain",
+            epochs,
+            &refs,
+            batch,
+            &mut rng,
+            &ctx.output_dir.join("metrics.jsonl"),
+            |chunk, rng| {
+                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, None, &ad);
+                let lr = cosine_lr(trainer.train.lr, trainer.steps, total);
+                (trainer.step(&b, Some(lr), rng) as f64, None)
+            },
+        )?;
         save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
     }
 
@@ -562,11 +591,19 @@ impl PaclExecutor {
         let mut rng = Rng::new(exp.seed ^ 0xC217_1C);
         let ad = self.device.clone().autodiff();
         let timeout_is_terminal = exp.critic.timeout_is_terminal;
-        self.train_epochs("critic", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
-            let b = learn::critic_batch(&data, chunk, &trainer.opts, &norms, timeout_is_terminal, rng, &ad);
-            let l = trainer.step(&b, None, rng);
-            (l.total as f64, Some([l.q as f64, l.v as f64, l.dynamics as f64]))
-        })?;
+        self.train_epochs(
+            "critic",
+            epochs,
+            &refs,
+            batch,
+            &mut rng,
+            &ctx.output_dir.join("metrics.jsonl"),
+            |chunk, rng| {
+                let b = learn::critic_batch(&data, chunk, &trainer.opts, &norms, timeout_is_terminal, rng, &ad);
+                let l = trainer.step(&b, None, rng);
+                (l.total as f64, Some([l.q as f64, l.v as f64, l.dynamics as f64]))
+            },
+        )?;
         save_critic(&ctx.output_dir.join("critic"), &trainer, &norms).map_err(fail)
     }
 
@@ -617,8 +654,8 @@ impl PaclExecutor {
             })
             .collect();
         let [lo, hi] = exp.actor.percentiles;
-        let (conditions, thresholds) =
-            labels::quality_conditions(strategy, &scores, (lo, hi)).ok_or_else(|| fail("no labels for this strategy"))?;
+        let (conditions, thresholds) = labels::quality_conditions(strategy, &scores, (lo, hi))
+            .ok_or_else(|| fail("no labels for this strategy"))?;
         let mut counts = BTreeMap::new();
         for c in &conditions {
             *counts.entry(format!("{c:?}").to_lowercase()).or_insert(0) += 1;
@@ -677,11 +714,8 @@ impl PaclExecutor {
         let refs = data.step_refs(|_| true);
         // Conditions per step, in dataset order, looked up by episode identity.
         let conditions: Option<Vec<Condition>> = labels.as_ref().map(|labels| {
-            let by_episode: BTreeMap<(bool, u64, u64), &EpisodeLabels> = labels
-                .episodes
-                .iter()
-                .map(|l| ((l.source == Source::Human, l.seed, l.episode_id), l))
-                .collect();
+            let by_episode: BTreeMap<(bool, u64, u64), &EpisodeLabels> =
+                labels.episodes.iter().map(|l| ((l.source == Source::Human, l.seed, l.episode_id), l)).collect();
             refs.iter()
                 .map(|r| {
                     let span = &data.episodes[r.episode as usize];
@@ -703,7 +737,12 @@ impl PaclExecutor {
         } else {
             model
         };
-        let train = TrainOptions { lr: exp.actor.learning_rate, weight_decay: exp.pretrain.weight_decay as f32, shards: self.train_shards, ..Default::default() };
+        let train = TrainOptions {
+            lr: exp.actor.learning_rate,
+            weight_decay: exp.pretrain.weight_decay as f32,
+            shards: self.train_shards,
+            ..Default::default()
+        };
         self.device.seed(exp.seed ^ 0x9057);
         let mut trainer = PolicyTrainer::from_model(opts, train, model);
         let mut two_rate = TwoRateStep::new(exp.pretrain.weight_decay as f32);
@@ -713,14 +752,22 @@ impl PaclExecutor {
         let index: BTreeMap<StepRef, usize> = refs.iter().enumerate().map(|(i, r)| (*r, i)).collect();
         let mut rng = Rng::new(exp.seed ^ 0x9057_7241);
         let ad = self.device.clone().autodiff();
-        self.train_epochs("posttrain", epochs, &refs, batch, &mut rng, &ctx.output_dir.join("metrics.jsonl"), |chunk, rng| {
-            let c = conditions.as_ref().map(|all| chunk.iter().map(|r| all[index[r]]).collect());
-            let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, c, &ad);
-            let step = trainer.steps;
-            let lr = cosine_lr(exp.actor.learning_rate, step, total);
-            let encoder_lr = cosine_lr(exp.actor.encoder_learning_rate, step, total);
-            (two_rate.step(&mut trainer, &b, lr, encoder_lr, rng) as f64, None)
-        })?;
+        self.train_epochs(
+            "posttrain",
+            epochs,
+            &refs,
+            batch,
+            &mut rng,
+            &ctx.output_dir.join("metrics.jsonl"),
+            |chunk, rng| {
+                let c = conditions.as_ref().map(|all| chunk.iter().map(|r| all[index[r]]).collect());
+                let b = learn::policy_batch(&data, chunk, &trainer.opts, &norms, c, &ad);
+                let step = trainer.steps;
+                let lr = cosine_lr(exp.actor.learning_rate, step, total);
+                let encoder_lr = cosine_lr(exp.actor.encoder_learning_rate, step, total);
+                (two_rate.step(&mut trainer, &b, lr, encoder_lr, rng) as f64, None)
+            },
+        )?;
         save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
     }
 
@@ -746,7 +793,11 @@ impl PaclExecutor {
         if let Some(seed) = seeds.iter().find(|s| seen.contains(s)) {
             return Err(fail(format!("evaluation seed {seed} was already used to collect data")));
         }
-        let producer = format!("{}:{}", if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" }, ctx.stage.key);
+        let producer = format!(
+            "{}:{}",
+            if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
+            ctx.stage.key
+        );
         let (episodes, decision) =
             self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
         let summary = summarise(&episodes);

@@ -67,8 +67,7 @@ fn write_both(
 ) -> Result<Vec<PathBuf>, FigureError> {
     ensure_font()?;
     if let Some(parent) = stem.parent() {
-        std::fs::create_dir_all(parent)
-            .map_err(|source| FigureError::Io { path: parent.to_path_buf(), source })?;
+        std::fs::create_dir_all(parent).map_err(|source| FigureError::Io { path: parent.to_path_buf(), source })?;
     }
     let mut written = Vec::new();
     for ext in ["svg", "png"] {
@@ -190,7 +189,9 @@ pub fn q_histograms(stem: &Path, success: &[f64], failure: &[f64], bins: usize) 
             .build_cartesian_2d(lo..hi, 0.0..top)
             .map_err(err)?;
         chart.configure_mesh().x_desc("min_j Q_j").y_desc("chunks").draw().map_err(err)?;
-        for (counts, color, name) in [(&cs, SUCCESS_COLOR, "successful rollouts"), (&cf, FAILURE_COLOR, "failed rollouts")] {
+        for (counts, color, name) in
+            [(&cs, SUCCESS_COLOR, "successful rollouts"), (&cf, FAILURE_COLOR, "failed rollouts")]
+        {
             chart
                 .draw_series(counts.iter().enumerate().map(|(i, &c)| {
                     let x0 = lo + i as f64 * width;
@@ -283,11 +284,7 @@ pub fn candidate_ranking(stem: &Path, candidates: &[RankedCandidate]) -> Result<
     let points = || candidates.iter().flat_map(|c| c.path.iter());
     let (xb, yb) = (bounds(points().map(|p| p.0)), bounds(points().map(|p| p.1)));
     let (qlo, qhi) = candidates.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), c| (l.min(c.q), h.max(c.q)));
-    let best = candidates
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.q.total_cmp(&b.1.q))
-        .map(|(i, _)| i);
+    let best = candidates.iter().enumerate().max_by(|a, b| a.1.q.total_cmp(&b.1.q)).map(|(i, _)| i);
     let color = move |q: f64| {
         let s = if qhi > qlo { (q - qlo) / (qhi - qlo) } else { 1.0 };
         RGBColor((40.0 + 200.0 * s) as u8, 60, (240.0 - 200.0 * s) as u8)
@@ -349,7 +346,8 @@ mod tests {
     fn draws_all_figures_with_their_statistics() {
         let dir = tmpdir("all");
         let success: Vec<(f64, f64)> = (0..50).map(|i| (0.5 + 0.01 * i as f64, 0.48 + 0.01 * i as f64)).collect();
-        let failure: Vec<(f64, f64)> = (0..50).map(|i| (0.1 + 0.004 * i as f64, 0.12 + 0.003 * (i % 7) as f64)).collect();
+        let failure: Vec<(f64, f64)> =
+            (0..50).map(|i| (0.1 + 0.004 * i as f64, 0.12 + 0.003 * (i % 7) as f64)).collect();
         let (files, rs, rf) = q_against_v(&dir.join("q_v"), &success, &failure).unwrap();
         assert_figure(&files);
         assert!((rs.unwrap() - 1.0).abs() < 1e-9);

@@ -175,7 +175,11 @@ pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Resu
         let Some(eval) = run.stage("evaluate") else { continue };
         let Ok(text) = std::fs::read_to_string(eval.join("decision.json")) else { continue };
         let d: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        let (Some(eef), Some(chunks), Some(scores)) = (d["eef_pos"].as_array(), d["candidates"].as_array(), d["scores"].as_array()) else { continue };
+        let (Some(eef), Some(chunks), Some(scores)) =
+            (d["eef_pos"].as_array(), d["candidates"].as_array(), d["scores"].as_array())
+        else {
+            continue;
+        };
         if scores.len() < 2 {
             continue;
         }

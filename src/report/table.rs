@@ -37,8 +37,21 @@ pub enum ReportFormat {
 }
 
 const COLUMNS: [&str; 15] = [
-    "experiment", "run_id", "task", "method", "critic", "conditioning", "candidates", "use_human",
-    "use_success", "use_failure", "episodes", "successes", "success_rate", "ci_low", "ci_high",
+    "experiment",
+    "run_id",
+    "task",
+    "method",
+    "critic",
+    "conditioning",
+    "candidates",
+    "use_human",
+    "use_success",
+    "use_failure",
+    "episodes",
+    "successes",
+    "success_rate",
+    "ci_low",
+    "ci_high",
 ];
 
 fn cells(row: &ReportRow) -> [String; 15] {
@@ -63,12 +76,7 @@ fn cells(row: &ReportRow) -> [String; 15] {
 
 /// A success rate as the paper prints it, in percent, with its 95% interval.
 pub fn percent_with_interval(row: &ReportRow) -> String {
-    format!(
-        "{:.1} [{:.1}, {:.1}]",
-        100.0 * row.success_rate,
-        100.0 * row.ci_low,
-        100.0 * row.ci_high
-    )
+    format!("{:.1} [{:.1}, {:.1}]", 100.0 * row.success_rate, 100.0 * row.ci_low, 100.0 * row.ci_high)
 }
 
 /// Renders the rows (one per run) in `format`. JSON is a list of row objects.
@@ -91,11 +99,7 @@ pub fn render_rows(rows: &[ReportRow], format: ReportFormat) -> String {
 }
 
 fn csv_cell(cell: &str) -> String {
-    if cell.contains([',', '"', '\n']) {
-        format!("\"{}\"", cell.replace('"', "\"\""))
-    } else {
-        cell.to_string()
-    }
+    if cell.contains([',', '"', '\n']) { format!("\"{}\"", cell.replace('"', "\"\"")) } else { cell.to_string() }
 }
 
 fn markdown(header: &[String], table: &[Vec<String>]) -> String {
@@ -141,8 +145,7 @@ pub fn pivot(
     for row in rows {
         details.entry((row_key(row), column_key(row))).or_default().insert(detail(row));
     }
-    let split: BTreeSet<String> =
-        details.into_iter().filter(|(_, d)| d.len() > 1).map(|((r, _), _)| r).collect();
+    let split: BTreeSet<String> = details.into_iter().filter(|(_, d)| d.len() > 1).map(|((r, _), _)| r).collect();
     let mut grid: BTreeMap<String, BTreeMap<String, Vec<String>>> = BTreeMap::new();
     let mut columns = BTreeSet::new();
     for row in rows {
@@ -185,7 +188,11 @@ pub fn pivot(
 
 /// "N=4, pacl critic" (or "N=1" for a policy without a critic).
 fn inference_detail(row: &ReportRow) -> String {
-    if row.candidates > 1 { format!("N={}, {} critic", row.candidates, row.critic) } else { format!("N={}", row.candidates) }
+    if row.candidates > 1 {
+        format!("N={}, {} critic", row.candidates, row.critic)
+    } else {
+        format!("N={}", row.candidates)
+    }
 }
 
 /// The paper's main-results layout: methods × tasks. A method evaluated in several ways on one
@@ -281,7 +288,10 @@ mod tests {
         assert!(lines[3].starts_with("| pacl | 70.0 ["), "pacl has one way, no label: {md}");
         // The pacl critic ranks at N = 4 under two methods: one line each.
         let variants = variants_by_candidates(&rows, ReportFormat::Markdown);
-        assert!(variants.contains("| pacl (dp) |  | 80.0 [") && variants.contains("| pacl (pacl) |  | 70.0 ["), "{variants}");
+        assert!(
+            variants.contains("| pacl (dp) |  | 80.0 [") && variants.contains("| pacl (pacl) |  | 70.0 ["),
+            "{variants}"
+        );
         assert!(variants.contains("| one-step |  | 60.0 ["), "{variants}");
         // Seeds of one setting still share a cell.
         let seeds = vec![row("dp", "lift", "-", 1, 5, 10), row("dp", "lift", "-", 1, 6, 10)];

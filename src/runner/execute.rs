@@ -189,7 +189,8 @@ pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: u
                 .all(|(k, key)| matches!(outcome_of(*k, key), Some(Outcome::Ran | Outcome::Cached)))
         });
         for n in blocked {
-            *results[n].lock().expect("lock") = Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, compute_seconds: None, error: None });
+            *results[n].lock().expect("lock") =
+                Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, compute_seconds: None, error: None });
         }
         tracing::info!("{kind}: {} to run", ready.len());
         pool.install(|| {

@@ -127,8 +127,16 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Demos,
         runs_when: When::Always,
         reads: &[
-            "task", "backend", "robot", "max_steps", "data.human", "data.source", "data.profile", "data.seed",
-            "policy.cameras", "policy.image_size",
+            "task",
+            "backend",
+            "robot",
+            "max_steps",
+            "data.human",
+            "data.source",
+            "data.profile",
+            "data.seed",
+            "policy.cameras",
+            "policy.image_size",
         ],
         inputs: &[],
     },
@@ -148,8 +156,16 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Critic,
         runs_when: When::UsesCritic,
         reads: &[
-            "critic", "data.use_human", "data.use_success", "data.use_failure", "policy.obs_horizon",
-            "policy.action_horizon", "policy.obs_keys", "policy.cameras", "policy.image_size", "seed",
+            "critic",
+            "data.use_human",
+            "data.use_success",
+            "data.use_failure",
+            "policy.obs_horizon",
+            "policy.action_horizon",
+            "policy.obs_keys",
+            "policy.cameras",
+            "policy.image_size",
+            "seed",
         ],
         inputs: &[(S::Demos, When::Always), (S::Deploy, When::Always)],
     },
@@ -163,8 +179,16 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Posttrain,
         runs_when: When::Posttrains,
         reads: &[
-            "actor.method", "actor.conditioning", "actor.epochs", "actor.batch_size", "actor.learning_rate",
-            "actor.encoder_learning_rate", "data.use_human", "data.use_success", "data.use_failure", "seed",
+            "actor.method",
+            "actor.conditioning",
+            "actor.epochs",
+            "actor.batch_size",
+            "actor.learning_rate",
+            "actor.encoder_learning_rate",
+            "data.use_human",
+            "data.use_success",
+            "data.use_failure",
+            "seed",
         ],
         inputs: &[
             (S::Demos, When::Always),
@@ -205,11 +229,8 @@ pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
         if !spec.runs_when.holds(exp) {
             continue;
         }
-        let reads: BTreeMap<String, serde_json::Value> = spec
-            .reads
-            .iter()
-            .map(|path| (path.to_string(), crate::config::experiment::lookup(&json, path)))
-            .collect();
+        let reads: BTreeMap<String, serde_json::Value> =
+            spec.reads.iter().map(|path| (path.to_string(), crate::config::experiment::lookup(&json, path))).collect();
         let inputs: BTreeMap<StageKind, StageKey> = spec
             .inputs
             .iter()

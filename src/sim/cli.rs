@@ -44,8 +44,15 @@ pub fn run_tasks(args: &TasksArgs) -> anyhow::Result<()> {
             let mut env = super::make_env(task)?;
             let obs = env.reset(0);
             println!("task        {task}");
-            println!("horizon     {} control steps at {} Hz ({SUBSTEPS} physics steps each)", env.horizon(), env.control_hz());
-            println!("action      {} (per arm: 3 translation × 0.05 m, 3 axis-angle × 0.5 rad, 1 gripper)", env.action_dim());
+            println!(
+                "horizon     {} control steps at {} Hz ({SUBSTEPS} physics steps each)",
+                env.horizon(),
+                env.control_hz()
+            );
+            println!(
+                "action      {} (per arm: 3 translation × 0.05 m, 3 axis-angle × 0.5 rad, 1 gripper)",
+                env.action_dim()
+            );
             for (key, value) in &obs.low_dim {
                 println!("obs         {key:<22} {}", value.len());
             }
@@ -316,7 +323,10 @@ pub fn run_bench_sim(args: &BenchSimArgs) -> anyhow::Result<()> {
             result.task, result.control_steps_per_s, result.bare_physics_steps_per_s, result.bare_control_steps_per_s
         );
         if let (Some(c), Some(b)) = (result.control_steps_per_cpu_s, result.bare_physics_steps_per_cpu_s) {
-            println!("per CPU second: {c:.0} control steps/s; bare {b:.0} physics steps/s = {:.0} control steps/s", b / SUBSTEPS as f64);
+            println!(
+                "per CPU second: {c:.0} control steps/s; bare {b:.0} physics steps/s = {:.0} control steps/s",
+                b / SUBSTEPS as f64
+            );
         }
     }
     Ok(())

@@ -322,8 +322,7 @@ impl Operator {
                 let target = math::add(grasp, [0.0, 0.0, clearance]);
                 let err = math::sub(target, v.eef);
                 let yaw_err = math::wrap_angle(yaw - math::yaw_of(&v.rot)).abs();
-                if (err[0].hypot(err[1]) < 0.008 && err[2].abs() < 0.025 && yaw_err < 0.1)
-                    || self.phase_steps > timeout
+                if (err[0].hypot(err[1]) < 0.008 && err[2].abs() < 0.025 && yaw_err < 0.1) || self.phase_steps > timeout
                 {
                     self.grasp_yaw = yaw;
                     self.enter(Phase::Descend);
@@ -410,7 +409,8 @@ impl Operator {
                 if self.task == TaskKind::Square {
                     // Above the peg top, go down only while the nut is centred over the peg.
                     let off = (v.obj[0] - square::PEG_POS[0]).hypot(v.obj[1] - square::PEG_POS[1]);
-                    let above_peg = v.obj[2] - square::NUT_HALF_THICKNESS > square::PEG_POS[2] + square::PEG_HALF[2] - 0.005;
+                    let above_peg =
+                        v.obj[2] - square::NUT_HALF_THICKNESS > square::PEG_POS[2] + square::PEG_HALF[2] - 0.005;
                     if above_peg && off > 0.0025 {
                         target[2] = v.eef[2];
                     }
@@ -466,8 +466,7 @@ impl Operator {
             }
             TaskKind::Square => {
                 let residual = math::wrap_angle(v.obj_yaw - self.place_yaw);
-                (v.obj[0] - square::PEG_POS[0]).hypot(v.obj[1] - square::PEG_POS[1]) < 0.003
-                    && residual.abs() < 0.04
+                (v.obj[0] - square::PEG_POS[0]).hypot(v.obj[1] - square::PEG_POS[1]) < 0.003 && residual.abs() < 0.04
             }
             TaskKind::Lift => (v.eef[0] - goal_xy[0]).hypot(v.eef[1] - goal_xy[1]) < 0.01,
         }

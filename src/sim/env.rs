@@ -134,11 +134,8 @@ pub struct SimEnv {
 impl SimEnv {
     pub fn new(compiled: &CompiledTask) -> Self {
         let sim = Sim::new(&compiled.model);
-        let arms = compiled
-            .arm_ids
-            .iter()
-            .map(|ids| Osc::new(&compiled.model, ids.clone(), OscGains::default()))
-            .collect();
+        let arms =
+            compiled.arm_ids.iter().map(|ids| Osc::new(&compiled.model, ids.clone(), OscGains::default())).collect();
         Self { compiled: compiled.clone(), sim, arms, steps: 0, cameras: Vec::new(), image_size: (84, 84) }
     }
 

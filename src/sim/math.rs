@@ -217,8 +217,8 @@ pub fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
 /// Inverse of a symmetric 3×3 matrix, pseudo-inverse-like near singularity (eigenvalues below
 /// `eps` relative to the largest are treated as `eps`) so the controller stays bounded.
 pub fn sym3_inverse(m: &Mat3) -> Mat3 {
-    let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
-        + m[2] * (m[3] * m[7] - m[4] * m[6]);
+    let det =
+        m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
     let trace = m[0] + m[4] + m[8];
     // Regularise when the matrix is badly conditioned (near a singular arm configuration).
     let floor = 1e-9 * trace.abs().max(1e-12).powi(3);

@@ -228,11 +228,8 @@ impl Sim {
             let index = match renderers.iter().position(|(size, _)| *size == (width, height)) {
                 Some(i) => i,
                 None => {
-                    let renderer = MjRenderer::builder()
-                        .width(width)
-                        .height(height)
-                        .build(self.data.model())
-                        .map_err(err)?;
+                    let renderer =
+                        MjRenderer::builder().width(width).height(height).build(self.data.model()).map_err(err)?;
                     renderers.push(((width, height), renderer));
                     renderers.len() - 1
                 }
@@ -248,10 +245,7 @@ impl Sim {
     /// Whether geoms `a` and `b` are in contact now.
     pub fn in_contact(&self, a: usize, b: usize) -> bool {
         let (a, b) = (a as i32, b as i32);
-        self.data
-            .contact()
-            .iter()
-            .any(|c| (c.geom1 == a && c.geom2 == b) || (c.geom1 == b && c.geom2 == a))
+        self.data.contact().iter().any(|c| (c.geom1 == a && c.geom2 == b) || (c.geom1 == b && c.geom2 == a))
     }
 }
 

@@ -16,15 +16,15 @@ pub mod panda;
 pub mod rng;
 pub mod tasks;
 
-use std::sync::{Arc, Mutex, OnceLock};
 use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use rayon::prelude::*;
 
 pub use demo::Profile;
 pub use env::{CameraError, CompiledTask, SimEnv};
 
-use crate::episode::{Environment, Episode, EpisodeMeta, Outcome, Source, EPISODE_SCHEMA_VERSION};
+use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Outcome, Source};
 
 /// The tasks this module provides, with a one-line description each.
 pub const TASKS: [(&str, &str); 3] = [
@@ -75,10 +75,7 @@ fn new_task(name: &str) -> Result<Box<dyn env::Task>, SimError> {
         "can" => Box::new(tasks::can::Can::default()),
         "square" => Box::new(tasks::square::Square::default()),
         _ => {
-            return Err(SimError::UnknownTask {
-                name: name.to_string(),
-                known: TASKS.map(|(n, _)| n).join(", "),
-            });
+            return Err(SimError::UnknownTask { name: name.to_string(), known: TASKS.map(|(n, _)| n).join(", ") });
         }
     })
 }

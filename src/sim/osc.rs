@@ -199,15 +199,13 @@ impl Osc {
         let wrench = [wrench_pos[0], wrench_pos[1], wrench_pos[2], wrench_ori[0], wrench_ori[1], wrench_ori[2]];
 
         let bias = sim.qfrc_bias();
-        let mut tau: [f64; 7] = std::array::from_fn(|k| {
-            (0..6).map(|r| jac[r][k] * wrench[r]).sum::<f64>() + bias[ids.dof[k]]
-        });
+        let mut tau: [f64; 7] =
+            std::array::from_fn(|k| (0..6).map(|r| jac[r][k] * wrench[r]).sum::<f64>() + bias[ids.dof[k]]);
 
         // Null space: τ₀ = M (kp (q_home − q) − kd q̇), projected by Nᵀ = I − Jᵀ J̄ᵀ with
         // J̄ = M⁻¹ Jᵀ Λ (the dynamically consistent inverse), Λ = (J M⁻¹ Jᵀ)⁻¹.
         let null_kd = 2.0 * g.null_kp.sqrt();
-        let acc: [f64; 7] =
-            std::array::from_fn(|k| g.null_kp * (panda::HOME_QPOS[k] - q[k]) - null_kd * dq[k]);
+        let acc: [f64; 7] = std::array::from_fn(|k| g.null_kp * (panda::HOME_QPOS[k] - q[k]) - null_kd * dq[k]);
         let tau0: [f64; 7] = std::array::from_fn(|i| (0..7).map(|j| m_full[i * 7 + j] * acc[j]).sum());
         let mut lambda_full = [0.0f64; 36];
         for a in 0..6 {

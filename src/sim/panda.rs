@@ -101,11 +101,7 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
     let p = &mount.prefix;
     let mut xml = String::new();
     let base_q = math::quat_from_axis_angle([0.0, 0.0, 1.0], mount.base_yaw);
-    xml.push_str(&format!(
-        "<body name=\"{p}base\" pos=\"{}\" quat=\"{}\">\n",
-        fmt_v(mount.base_pos),
-        fmt_q(base_q)
-    ));
+    xml.push_str(&format!("<body name=\"{p}base\" pos=\"{}\" quat=\"{}\">\n", fmt_v(mount.base_pos), fmt_q(base_q)));
     let (a, b, r, _) = link_shape(0);
     xml.push_str(&format!(
         "<geom class=\"panda_visual\" type=\"capsule\" fromto=\"{} {}\" size=\"{r}\"/>\n",
@@ -153,11 +149,7 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
         LINK_MASSES[7]
     ));
     for (finger, sign) in [(1, 1.0), (2, -1.0)] {
-        let range = if sign > 0.0 {
-            format!("0 {FINGER_TRAVEL}")
-        } else {
-            format!("-{FINGER_TRAVEL} 0")
-        };
+        let range = if sign > 0.0 { format!("0 {FINGER_TRAVEL}") } else { format!("-{FINGER_TRAVEL} 0") };
         // The finger's inner pad face sits at y = q: pads meet at q = 0.
         xml.push_str(&format!(
             "<body name=\"{p}finger{finger}\" pos=\"0 0 0.0584\">\n\

@@ -25,7 +25,10 @@ fn expand_prints_one_json_line_per_run_with_unique_ids() {
             assert_eq!(l["axes"]["critic.variant"], l["config"]["critic"]["variant"]);
             assert_eq!(l["axes"]["inference.candidates"], l["config"]["inference"]["candidates"]);
             assert_eq!(l["axes"]["seed"], l["config"]["seed"]);
-            (l["axes"]["critic.variant"].as_str().unwrap().to_string(), l["axes"]["inference.candidates"].as_u64().unwrap())
+            (
+                l["axes"]["critic.variant"].as_str().unwrap().to_string(),
+                l["axes"]["inference.candidates"].as_u64().unwrap(),
+            )
         })
         .collect();
     assert_eq!(pairs.len(), 16, "every (variant, N) pair once");
@@ -40,17 +43,14 @@ fn expand_table_and_overrides() {
     let stdout = stdout_of(&["expand", "experiments/quickstart.toml", "--format", "table"]);
     assert!(stdout.contains("2 runs"), "{stdout}");
     assert!(stdout.lines().any(|l| l.contains(" dp ")), "{stdout}");
-    let stdout = stdout_of(&["expand", "experiments/quickstart.toml", "--set", "eval.episodes=7", "--profile", "smoke"]);
+    let stdout =
+        stdout_of(&["expand", "experiments/quickstart.toml", "--set", "eval.episodes=7", "--profile", "smoke"]);
     for line in stdout.lines() {
         let v: Value = serde_json::from_str(line).unwrap();
         assert_eq!(v["config"]["eval"]["episodes"], 7, "--set wins over the profile");
         assert_eq!(v["config"]["data"]["human"], 4, "the profile wins over the file");
     }
-    let out = pacl()
-        .args(["expand", "experiments/quickstart.toml"])
-        .env("PACL_EVAL__EPISODES", "9")
-        .output()
-        .unwrap();
+    let out = pacl().args(["expand", "experiments/quickstart.toml"]).env("PACL_EVAL__EPISODES", "9").output().unwrap();
     let v: Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
     assert_eq!(v["config"]["eval"]["episodes"], 9, "PACL_ variables override the file");
     let out = pacl()
@@ -66,7 +66,8 @@ fn expand_table_and_overrides() {
 fn dry_run_shows_pretrain_shared_by_all_runs() {
     let out = scratch("cli-dry-run");
     let stdout = stdout_of(&["run", "experiments/square_ablation.toml", "--dry-run", "--out", out.to_str().unwrap()]);
-    let rows: Vec<&str> = stdout.lines().filter(|l| l.len() > 16 && l[..16].chars().all(|c| c.is_ascii_hexdigit())).collect();
+    let rows: Vec<&str> =
+        stdout.lines().filter(|l| l.len() > 16 && l[..16].chars().all(|c| c.is_ascii_hexdigit())).collect();
     assert_eq!(rows.len(), 16, "{stdout}");
     for row in &rows {
         let cells: Vec<&str> = row.split_whitespace().collect();
@@ -122,7 +123,8 @@ fn run_then_rerun_then_report() {
     let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert!(methods.contains(&"dp") && methods.contains(&"pacl"), "{json}");
     for row in &rows {
-        let (rate, low, high) = (row["success_rate"].as_f64().unwrap(), row["ci_low"].as_f64().unwrap(), row["ci_high"].as_f64().unwrap());
+        let (rate, low, high) =
+            (row["success_rate"].as_f64().unwrap(), row["ci_low"].as_f64().unwrap(), row["ci_high"].as_f64().unwrap());
         assert!(low <= rate && rate <= high, "the interval contains the rate: {row}");
         assert_eq!(row["episodes"], 4);
     }

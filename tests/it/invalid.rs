@@ -45,11 +45,16 @@ fn every_invalid_fixture_fails_with_status_2_and_a_located_error() {
         // A file problem names FILE:LINE:COL; an override problem names the override.
         let path = relative.display().to_string();
         assert!(
-            stderr.contains(&format!("{path}:")) || stderr.contains("--set ") || stderr.contains("--profile ")
+            stderr.contains(&format!("{path}:"))
+                || stderr.contains("--set ")
+                || stderr.contains("--profile ")
                 || stderr.contains("environment variable"),
             "{name}: the error is not located:\n{stderr}"
         );
-        let mut report = format!("command: pacl check {}\n", std::iter::once(path.clone()).chain(args.iter().cloned()).collect::<Vec<_>>().join(" "));
+        let mut report = format!(
+            "command: pacl check {}\n",
+            std::iter::once(path.clone()).chain(args.iter().cloned()).collect::<Vec<_>>().join(" ")
+        );
         if !env.is_empty() {
             report.push_str(&format!("env: {}\n", env.join(" ")));
         }

@@ -147,7 +147,15 @@ fn success_checks_read_the_simulated_state() {
     // Put the object where the check must pass, and where it must not, in the real scenes.
     let cases: [(&str, &str, [f64; 3], [f64; 3]); 3] = [
         ("lift", "cube_joint", [0.0, 0.0, 0.9], [0.0, 0.0, 0.822]),
-        ("can", "Can_joint", { let c = can::target_center(); [c[0], c[1], 0.871] }, [0.1, -0.25, 0.871]),
+        (
+            "can",
+            "Can_joint",
+            {
+                let c = can::target_center();
+                [c[0], c[1], 0.871]
+            },
+            [0.1, -0.25, 0.871],
+        ),
         ("square", "SquareNut_joint", [square::PEG_POS[0], square::PEG_POS[1], 0.83], [-0.11, 0.15, 0.83]),
     ];
     for (task, joint, good, bad) in cases {

@@ -31,10 +31,14 @@ fn file_text(grid: &[usize], zip: usize, seeds: usize, reversed: bool) -> String
         .filter(|(_, n)| **n > 0)
         .map(|((axis, f), n)| format!("\"{axis}\" = {}", list(*f, *n)))
         .collect();
-    let mut zip_lines: Vec<String> =
-        if zip > 0 { ZIP_AXES.iter().map(|(axis, f)| format!("\"{axis}\" = {}", list(*f, zip))).collect() } else { vec![] };
+    let mut zip_lines: Vec<String> = if zip > 0 {
+        ZIP_AXES.iter().map(|(axis, f)| format!("\"{axis}\" = {}", list(*f, zip))).collect()
+    } else {
+        vec![]
+    };
     let seeds: Vec<String> = (0..seeds).map(|s| (s * 3).to_string()).collect();
-    let mut head = vec!["name = \"prop\"".to_string(), "task = \"square\"".into(), format!("seeds = [{}]", seeds.join(", "))];
+    let mut head =
+        vec!["name = \"prop\"".to_string(), "task = \"square\"".into(), format!("seeds = [{}]", seeds.join(", "))];
     let mut critic = vec!["[critic]".to_string(), "epochs = 3".into(), "batch_size = 8".into()];
     if reversed {
         grid_lines.reverse();

@@ -24,9 +24,7 @@ pub const NUT_HALF_THICKNESS: f64 = 0.01;
 
 /// robosuite's `on_peg` for the square peg.
 pub fn on_peg(nut_pos: Vec3) -> bool {
-    (nut_pos[0] - PEG_POS[0]).abs() < 0.03
-        && (nut_pos[1] - PEG_POS[1]).abs() < 0.03
-        && nut_pos[2] < TABLE_TOP + 0.05
+    (nut_pos[0] - PEG_POS[0]).abs() < 0.03 && (nut_pos[1] - PEG_POS[1]).abs() < 0.03 && nut_pos[2] < TABLE_TOP + 0.05
 }
 
 /// The success check on positions.
