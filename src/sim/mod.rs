@@ -26,6 +26,68 @@ pub use env::{CameraError, CompiledTask, SimEnv};
 
 use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Outcome, Source};
 
+/// A simulated task: the typed id every function below the command line takes. Parsed from its
+/// name once, at the edge (`"lift".parse::<TaskId>()`), or converted from the experiment's
+/// [`config::Task`](crate::config::Task) (which also names tasks this build does not simulate).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum TaskId {
+    Lift,
+    Can,
+    Square,
+}
+
+impl TaskId {
+    /// Every task this module provides, in the order `pacl tasks` lists them.
+    pub const ALL: [TaskId; 3] = [TaskId::Lift, TaskId::Can, TaskId::Square];
+
+    /// The name used in experiment files, episode metadata and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskId::Lift => "lift",
+            TaskId::Can => "can",
+            TaskId::Square => "square",
+        }
+    }
+
+    /// A one-line description.
+    pub fn description(self) -> &'static str {
+        match self {
+            TaskId::Lift => "Lift a ~4 cm cube until its centre is 4 cm above the table; 1 Panda, horizon 400",
+            TaskId::Can => "Move a can from bin 1 into its compartment of bin 2; 1 Panda, horizon 400",
+            TaskId::Square => "Fit the square nut over the square peg; 1 Panda, horizon 400",
+        }
+    }
+}
+
+impl std::fmt::Display for TaskId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for TaskId {
+    type Err = SimError;
+    fn from_str(name: &str) -> Result<Self, SimError> {
+        TaskId::ALL.into_iter().find(|t| t.name() == name).ok_or_else(|| SimError::UnknownTask {
+            name: name.to_string(),
+            known: TaskId::ALL.map(TaskId::name).join(", "),
+        })
+    }
+}
+
+impl TryFrom<crate::config::Task> for TaskId {
+    type Error = SimError;
+    fn try_from(task: crate::config::Task) -> Result<Self, SimError> {
+        use crate::config::Task;
+        match task {
+            Task::Lift => Ok(TaskId::Lift),
+            Task::Can => Ok(TaskId::Can),
+            Task::Square => Ok(TaskId::Square),
+            Task::Transport | Task::ToolHang => Err(SimError::NotSimulated(task)),
+        }
+    }
+}
+
 /// The tasks this module provides, with a one-line description each.
 pub const TASKS: [(&str, &str); 3] = [
     ("lift", "Lift a ~4 cm cube until its centre is 4 cm above the table; 1 Panda, horizon 400"),
@@ -38,6 +100,8 @@ pub const TASKS: [(&str, &str); 3] = [
 pub enum SimError {
     #[error("unknown task `{name}` (known: {known})")]
     UnknownTask { name: String, known: String },
+    #[error("task `{0:?}` is not simulated in this version (simulated: lift, can, square)")]
+    NotSimulated(crate::config::Task),
     #[error(transparent)]
     MuJoCo(#[from] mj::MjError),
     #[error(transparent)]
