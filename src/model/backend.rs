@@ -26,18 +26,6 @@ impl BackendKind {
         }
     }
 
-    pub fn parse(name: &str) -> Result<Self, ModelError> {
-        match name {
-            "flex" => Ok(BackendKind::Flex),
-            "tch" => Ok(BackendKind::Tch),
-            "tch-cuda" => Ok(BackendKind::TchCuda),
-            "cuda" => Ok(BackendKind::Cuda),
-            other => {
-                Err(ModelError::Option(format!("unknown backend `{other}`, expected one of flex, tch, tch-cuda, cuda")))
-            }
-        }
-    }
-
     /// Data-parallel shards of a training batch on this backend (`TrainOptions::shards`): one per
     /// worker thread (0) on the CPU backends, where one pass leaves cores idle; the whole batch
     /// on a GPU, which has no idle cores to fill.

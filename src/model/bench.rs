@@ -24,30 +24,21 @@ use super::{tensor_from_vec, tensor_to_vec};
 /// Parameters of the benchmark network; PyTorch's count of the same network.
 pub const BENCH_PARAMS: usize = 5_527_367;
 
-#[derive(Debug, Clone, clap::Args)]
-pub struct Args {
-    /// Print one JSON object per figure.
-    #[arg(long)]
-    pub json: bool,
-    /// Backend: flex, tch, tch-cuda or cuda.
-    #[arg(long, default_value = "flex")]
-    pub backend: String,
+/// What `pacl bench model` measures, and how.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub backend: BackendKind,
     /// Worker threads of the CPU backend (0: the machine's default).
-    #[arg(long, default_value_t = 2)]
     pub threads: usize,
     /// Timed runs per figure (the median is reported).
-    #[arg(long, default_value_t = 10)]
     pub iters: usize,
     /// Untimed runs before timing.
-    #[arg(long, default_value_t = 3)]
     pub warmup: usize,
     /// Data-parallel shards of the training step's batch (0: the backend's default, one per
     /// worker thread on a CPU and 1 on a GPU; 1: the whole batch in one pass).
-    #[arg(long, default_value_t = 0)]
     pub shards: usize,
-    /// Only these figures (comma separated names); all by default.
-    #[arg(long)]
-    pub only: Option<String>,
+    /// Only the figures of these names; every figure when empty.
+    pub only: Vec<String>,
 }
 
 /// The fixed benchmark network's options.
@@ -96,14 +87,14 @@ fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) 
 }
 
 /// Runs the benchmark and returns the figures.
-pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
+pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
     if args.threads > 0 {
         // The flex backend runs on rayon's global pool; it may already exist (tests).
         let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
     }
-    let kind = BackendKind::parse(&args.backend)?;
+    let kind = args.backend;
     let device = kind.device()?;
-    let wanted = |name: &str| args.only.as_ref().is_none_or(|o| o.split(',').any(|x| x.trim() == name));
+    let wanted = |name: &str| args.only.is_empty() || args.only.iter().any(|x| x == name);
     device.seed(0);
     let opts = bench_policy_options();
     let ad = device.clone().autodiff();
@@ -166,22 +157,6 @@ pub fn measure(args: &Args) -> anyhow::Result<Vec<Figure>> {
         push("critic_score_n12", ms, cparams, None);
     }
     Ok(figures)
-}
-
-/// Entry point of `pacl bench model`.
-pub fn run(args: &Args) -> anyhow::Result<()> {
-    let figures = measure(args)?;
-    for f in &figures {
-        if args.json {
-            println!("{}", serde_json::to_string(f)?);
-        } else {
-            println!(
-                "{:<20} {:>10.2} ms  params {:>9}  backend {} ({} threads)",
-                f.name, f.ms, f.params, f.backend, f.threads
-            );
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]

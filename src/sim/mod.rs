@@ -6,7 +6,7 @@
 //!
 //! Entry points for the pipeline: [`make_env`], [`compile`], [`collect_demos`].
 
-pub mod cli;
+pub mod bench;
 pub mod demo;
 pub mod env;
 pub mod math;

@@ -24,11 +24,13 @@ fn at_least_fifteen_classes() {
     assert!(fixtures().len() >= 15, "only {} invalid fixtures", fixtures().len());
 }
 
+/// One snapshot per fixture (`insta::glob!` checks every file and reports all that differ, so
+/// one failure does not hide the rest).
 #[test]
-fn every_invalid_fixture_fails_with_status_2_and_a_located_error() {
-    for file in fixtures() {
+fn check() {
+    insta::glob!("../fixtures/invalid", "*.toml", |file| {
         let name = file.file_stem().unwrap().to_string_lossy().into_owned();
-        let text = std::fs::read_to_string(&file).unwrap();
+        let text = std::fs::read_to_string(file).unwrap();
         let relative = file.strip_prefix(root()).unwrap().to_path_buf();
         let args = directives(&text, "args");
         let env = directives(&text, "env");
@@ -59,6 +61,6 @@ fn every_invalid_fixture_fails_with_status_2_and_a_located_error() {
             report.push_str(&format!("env: {}\n", env.join(" ")));
         }
         report.push_str(&format!("status: {}\n--- stderr ---\n{stderr}", out.status.code().unwrap()));
-        insta::assert_snapshot!(name.as_str(), report);
-    }
+        insta::assert_snapshot!(report);
+    });
 }

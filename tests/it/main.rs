@@ -5,6 +5,7 @@ mod cli;
 mod episode_file;
 mod experiments;
 mod invalid;
+mod output;
 mod schema;
 mod sim;
 mod sweep;

@@ -1,0 +1,119 @@
+//! `pacl bench sim` and `pacl bench model`: the figures that speed goals are stated in. What they
+//! measure lives with what is measured (`sim::bench`, `model::bench`); this file parses the flags
+//! and prints.
+
+use clap::{Args, Subcommand};
+
+use super::run::ModelBackend;
+use super::tasks::parse_task;
+use super::{ExitStatus, Printer};
+use crate::model::bench::{self as model_bench, BenchOptions};
+use crate::sim::{self, TaskId, env::SUBSTEPS};
+
+pub const EXAMPLES: &str = "Examples:
+  pacl bench sim --task lift --json
+  pacl bench model --json --threads 2 --only train_step_b256,sample_n12_ddim10";
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Simulation speed: control steps per second on one thread, beside bare MuJoCo stepping.
+    #[command(
+        after_help = "Examples:\n  pacl bench sim --task lift --json\n  pacl bench sim --task square --steps 5000"
+    )]
+    Sim(BenchSimArgs),
+    /// Time the fixed Diffusion Policy benchmark network (compare with benches/dp_bench.py).
+    #[command(
+        after_help = "Examples:\n  pacl bench model --json\n  pacl bench model --backend tch --threads 2 --shards 1 --only train_step_b256"
+    )]
+    Model(BenchModelArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Task name.
+    #[arg(long, value_parser = parse_task)]
+    pub task: TaskId,
+    /// Control steps to time (scripted-operator episodes, repeated).
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Print JSON lines (the last one holds the result).
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchModelArgs {
+    /// Print one JSON object per figure.
+    #[arg(long)]
+    pub json: bool,
+    /// Backend.
+    #[arg(long, value_enum, default_value_t)]
+    pub backend: ModelBackend,
+    /// Worker threads of the CPU backend (0: the machine's default).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Timed runs per figure (the median is reported).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// Untimed runs before timing.
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Data-parallel shards of the training step's batch (0: the backend's default, one per
+    /// worker thread on a CPU and 1 on a GPU; 1: the whole batch in one pass).
+    #[arg(long, default_value_t = 0)]
+    pub shards: usize,
+    /// Only these figures (comma separated names); all by default.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+}
+
+pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    match command {
+        BenchCommand::Sim(args) => bench_sim(args, printer),
+        BenchCommand::Model(args) => bench_model(args, printer),
+    }
+}
+
+fn bench_sim(args: &BenchSimArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    let result = sim::bench::bench_sim(args.task, args.steps)?;
+    if args.json {
+        writeln!(printer, "{}", serde_json::to_string(&result)?)?;
+        return Ok(ExitStatus::Success);
+    }
+    writeln!(
+        printer,
+        "{}: {:.0} control steps/s (OSC + {SUBSTEPS} substeps + task, 1 thread); bare MuJoCo {:.0} physics steps/s = {:.0} control steps/s",
+        result.task, result.control_steps_per_s, result.bare_physics_steps_per_s, result.bare_control_steps_per_s
+    )?;
+    if let (Some(c), Some(b)) = (result.control_steps_per_cpu_s, result.bare_physics_steps_per_cpu_s) {
+        writeln!(
+            printer,
+            "per CPU second: {c:.0} control steps/s; bare {b:.0} physics steps/s = {:.0} control steps/s",
+            b / SUBSTEPS as f64
+        )?;
+    }
+    Ok(ExitStatus::Success)
+}
+
+fn bench_model(args: &BenchModelArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    let options = BenchOptions {
+        backend: args.backend.into(),
+        threads: args.threads,
+        iters: args.iters,
+        warmup: args.warmup,
+        shards: args.shards,
+        only: args.only.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+    };
+    for f in model_bench::measure(&options)? {
+        if args.json {
+            writeln!(printer, "{}", serde_json::to_string(&f)?)?;
+        } else {
+            writeln!(
+                printer,
+                "{:<20} {:>10.2} ms  params {:>9}  backend {} ({} threads)",
+                f.name, f.ms, f.params, f.backend, f.threads
+            )?;
+        }
+    }
+    Ok(ExitStatus::Success)
+}
