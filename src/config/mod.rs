@@ -1,6 +1,6 @@
-//! Experiment configuration: the schema (`sections`, `raw`), loading with layered overrides and
-//! located errors (`load`, `diagnostic`), sweep expansion and the semantic checks (`validate`)
-//! that produce one resolved [`Experiment`] per run.
+//! Experiment configuration: the schema (`sections`, `raw`), loading with located errors (`load`,
+//! `diagnostic`), layered overrides with their provenance (`layer`), sweep expansion (`sweep`) and
+//! the semantic checks (`validate`) that produce one resolved [`Experiment`] per run.
 //!
 //! `raw::ExperimentFile` is what the TOML says, checked for form by serde; [`Experiment`] is a
 //! run's validated configuration with every default and implied choice filled in.
@@ -8,14 +8,17 @@
 pub mod diagnostic;
 pub mod experiment;
 pub mod fields;
+pub mod layer;
 pub mod load;
 pub mod raw;
 pub mod sections;
+pub mod sweep;
 pub mod validate;
 
 pub use diagnostic::{Diagnostic, Location};
 pub use experiment::{Experiment, ResolvedActor, stable_hash};
-pub use load::{Expanded, Invalid, Overrides, Run, load, load_str};
+pub use layer::Overrides;
+pub use load::{Expanded, Invalid, Run, load, load_str};
 pub use raw::ExperimentFile;
 pub use sections::*;
 
