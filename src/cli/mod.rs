@@ -311,7 +311,7 @@ fn report(args: ReportArgs) -> anyhow::Result<()> {
     use crate::report::{self as rep, ReportFormat};
     let format = match args.format {
         ReportFormatArg::Table => {
-            print!("{}", runner::report::render(&runner::report::collect(&args.dir)?));
+            print!("{}", rep::progress::render(&rep::progress::collect(&args.dir)?));
             None
         }
         ReportFormatArg::Markdown => Some(ReportFormat::Markdown),

@@ -9,9 +9,10 @@ use burn::module::Module;
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
-/// A chunk's quality condition `c_t`.
+/// A chunk's quality condition `c_t`. On disk (`labels.json`) a condition is its code, the
+/// embedding's row: 0 bad, 1 good, 2 null; any other code is an error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[serde(try_from = "u8", into = "u8")]
 pub enum Condition {
     Bad = 0,
     Good = 1,
@@ -22,6 +23,29 @@ pub enum Condition {
 impl Condition {
     pub fn index(self) -> i64 {
         self as i64
+    }
+}
+
+impl From<Condition> for u8 {
+    fn from(c: Condition) -> u8 {
+        c as u8
+    }
+}
+
+/// A condition code that names no [`Condition`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("unknown condition code {0} (0 bad, 1 good, 2 null)")]
+pub struct UnknownCondition(pub u8);
+
+impl TryFrom<u8> for Condition {
+    type Error = UnknownCondition;
+    fn try_from(code: u8) -> Result<Condition, UnknownCondition> {
+        match code {
+            0 => Ok(Condition::Bad),
+            1 => Ok(Condition::Good),
+            2 => Ok(Condition::Null),
+            other => Err(UnknownCondition(other)),
+        }
     }
 }
 

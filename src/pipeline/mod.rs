@@ -4,7 +4,8 @@
 //! closed-loop evaluation. Each stage reads only its declared inputs and writes into the
 //! temporary directory the runner renames into place.
 //!
-//! Stage outputs:
+//! Stage outputs (the records that later stages and `pacl report` read are declared in
+//! [`outputs`]):
 //! - `demos/`, `deploy/`: `episodes/*.mcap` and `summary.json`;
 //! - `pretrain/`, `posttrain/`: `policy/` (checkpoint) and `metrics.jsonl`;
 //! - `critic/`: `critic/` (checkpoint) and `metrics.jsonl` (`L_Q`, `L_V`, `L_dyn` per epoch);
@@ -13,13 +14,14 @@
 //!   `decision.json` (the first candidate ranking, for the figure).
 
 pub mod learn;
+pub mod outputs;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::config::{Conditioning, Count, CriticVariant, Experiment, Method};
 use crate::dataset::{ChunkDataset, DataPart, StepRef};
@@ -34,11 +36,13 @@ use crate::model::labels::{self, ChunkScore, ChunkSource};
 use crate::model::policy::{PolicyOptions, PolicyTrainer, TrainOptions};
 use crate::model::rng::Rng;
 use crate::rollout::{self, RolloutSpec};
+use crate::runner::store::write_json;
 use crate::runner::{StageContext, StageError, StageExecutor, StageKind};
 use crate::sim;
 use crate::stats::{Z_95, wilson_interval};
 
 use learn::{CriticChunkScorer, DiffusionChunkPolicy, TwoRateStep, cosine_lr, fit_normalizers};
+use outputs::{CollectionSummary, DecisionRecord, EpisodeLabels, EvalMetrics, Labels};
 
 /// Hidden and feature widths of the low-dim observation encoder (an MLP, as in the benchmark
 /// network; the paper's image encoders are not used by low-dim runs).
@@ -103,52 +107,27 @@ impl StageExecutor for PaclExecutor {
     }
 }
 
+/// A failure of the pipeline's own (lower layers' errors convert with `?`).
 fn fail(message: impl std::fmt::Display) -> StageError {
     StageError::Failed(message.to_string())
-}
-
-fn write_json(path: &Path, value: &impl Serialize) -> Result<(), StageError> {
-    let text = serde_json::to_string_pretty(value).map_err(fail)?;
-    std::fs::write(path, text + "\n")?;
-    Ok(())
-}
-
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, StageError> {
-    let text = std::fs::read_to_string(path).map_err(|e| fail(format!("{}: {e}", path.display())))?;
-    serde_json::from_str(&text).map_err(|e| fail(format!("{}: {e}", path.display())))
 }
 
 fn input<'a>(ctx: &'a StageContext, kind: StageKind) -> Result<&'a Path, StageError> {
     ctx.input(kind).ok_or_else(|| fail(format!("{} needs the output of {kind}", ctx.stage.kind)))
 }
 
-/// Summary of a collection of episodes (`summary.json`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct CollectionSummary {
-    pub episodes: usize,
-    pub successes: usize,
-    pub mean_length: f64,
-}
-
-fn summarise(episodes: &[Episode]) -> CollectionSummary {
-    CollectionSummary {
-        episodes: episodes.len(),
-        successes: episodes.iter().filter(|e| e.outcome == Outcome::Success).count(),
-        mean_length: episodes.iter().map(|e| e.len() as f64).sum::<f64>() / episodes.len().max(1) as f64,
-    }
-}
-
 fn write_episodes(dir: &Path, episodes: &[Episode]) -> Result<(), StageError> {
     let files = dir.join("episodes");
     std::fs::create_dir_all(&files)?;
     for episode in episodes {
-        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode).map_err(fail)?;
+        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
     }
-    write_json(&dir.join("summary.json"), &summarise(episodes))
+    CollectionSummary::of(episodes).write(dir)?;
+    Ok(())
 }
 
 fn read_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
-    let mut episodes = episode_file::read_dir(&dir.join("episodes")).map_err(fail)?;
+    let mut episodes = episode_file::read_dir(&dir.join("episodes"))?;
     episodes.sort_by_key(|e| e.meta.episode_id);
     Ok(episodes)
 }
@@ -198,7 +177,7 @@ fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>,
     if exp.backend != crate::config::Backend::Sim {
         return Err(fail("the robot backend has no environment in this version: run with backend = \"sim\""));
     }
-    let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+    let compiled = sim::compile(task_name(exp))?;
     Ok((0..n)
         .map(|_| {
             Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize })
@@ -304,60 +283,8 @@ struct EpochMetrics {
 fn append_metrics(path: &Path, metrics: &EpochMetrics) -> Result<(), StageError> {
     use std::io::Write;
     let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
-    writeln!(file, "{}", serde_json::to_string(metrics).map_err(fail)?)?;
+    writeln!(file, "{}", serde_json::to_string(metrics).map_err(std::io::Error::from)?)?;
     Ok(())
-}
-
-/// What the label stage writes per episode: the chunk values and conditions, by step.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct EpisodeLabels {
-    pub source: Source,
-    pub outcome: Outcome,
-    pub seed: u64,
-    pub episode_id: u64,
-    /// Per step: `q_t = min_j Q_j` (absent for labels that use no critic).
-    pub q: Vec<f32>,
-    pub v: Vec<f32>,
-    /// Per step: 0 bad, 1 good, 2 null.
-    pub condition: Vec<u8>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Labels {
-    pub strategy: String,
-    pub lower: Option<f32>,
-    pub upper: Option<f32>,
-    pub counts: BTreeMap<String, usize>,
-    pub episodes: Vec<EpisodeLabels>,
-}
-
-fn condition_code(c: Condition) -> u8 {
-    match c {
-        Condition::Bad => 0,
-        Condition::Good => 1,
-        Condition::Null => 2,
-    }
-}
-
-fn condition_from_code(c: u8) -> Condition {
-    match c {
-        0 => Condition::Bad,
-        1 => Condition::Good,
-        _ => Condition::Null,
-    }
-}
-
-/// What `evaluate` writes (`metrics.json`), read by `pacl report`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct EvalMetrics {
-    pub episodes: u64,
-    pub successes: u64,
-    pub success_rate: f64,
-    pub ci_low: f64,
-    pub ci_high: f64,
-    pub mean_length: f64,
-    pub candidates: u32,
-    pub seconds: f64,
 }
 
 /// The loss terms of one optimiser step: the total, and the critic's `L_Q`, `L_V`, `L_dyn`
@@ -424,7 +351,7 @@ impl PaclExecutor {
         let exp = ctx.experiment;
         let wanted = exp.data.human.get() as usize;
         let episodes = if let Some(source) = &exp.data.source {
-            let mut eps = episode_file::read_dir(Path::new(source)).map_err(fail)?;
+            let mut eps = episode_file::read_dir(Path::new(source))?;
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
             if eps.len() < wanted {
                 return Err(fail(format!(
@@ -441,9 +368,12 @@ impl PaclExecutor {
             let mut kept = Vec::new();
             let mut next = 0u64;
             let mut attempts = 0usize;
-            let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+            let compiled = sim::compile(task_name(exp))?;
             let profile = profile(exp);
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(self.jobs).build().map_err(fail)?;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(self.jobs)
+                .build()
+                .map_err(|e| StageError::Other(Box::new(e)))?;
             while kept.len() < wanted {
                 let batch = (wanted - kept.len()).max(self.jobs);
                 let eps: Vec<Episode> = {
@@ -486,7 +416,7 @@ impl PaclExecutor {
     fn pretrain(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let demos = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys).map_err(fail)?;
+        let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys)?;
         let norms = fit_normalizers(&data);
         let opts = policy_options(exp, data.state_dim, data.action_dim);
         let train = TrainOptions {
@@ -516,11 +446,12 @@ impl PaclExecutor {
                 (trainer.step(&b, Some(lr), rng) as f64, None)
             },
         )?;
-        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
+        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms)?;
+        Ok(())
     }
 
     fn load_chunk_policy(&self, dir: &Path, ddim_steps: usize) -> Result<DiffusionChunkPolicy, StageError> {
-        let loaded = load_policy(&dir.join("policy"), &self.device, None).map_err(fail)?;
+        let loaded = load_policy(&dir.join("policy"), &self.device, None)?;
         Ok(DiffusionChunkPolicy::new(loaded.trainer, loaded.normalizers, ddim_steps, &self.device))
     }
 
@@ -570,7 +501,7 @@ impl PaclExecutor {
         let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.seed ^ DEPLOY_DOMAIN, i)).collect();
         let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
         let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy")?;
-        let summary = summarise(&episodes);
+        let summary = CollectionSummary::of(&episodes);
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
         write_episodes(ctx.output_dir, &episodes)
     }
@@ -580,7 +511,7 @@ impl PaclExecutor {
         let human = read_episodes(input(ctx, StageKind::Demos)?)?;
         let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = compose(exp, human, rollouts);
-        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).map_err(fail)?;
+        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let norms = fit_normalizers(&data);
         let opts = critic_options(exp, data.state_dim, data.action_dim);
         self.device.seed(exp.seed ^ 0xC217);
@@ -604,12 +535,13 @@ impl PaclExecutor {
                 (l.total as f64, Some([l.q as f64, l.v as f64, l.dynamics as f64]))
             },
         )?;
-        save_critic(&ctx.output_dir.join("critic"), &trainer, &norms).map_err(fail)
+        save_critic(&ctx.output_dir.join("critic"), &trainer, &norms)?;
+        Ok(())
     }
 
     fn load_scorer(&self, dir: &Path) -> Result<CriticChunkScorer, StageError> {
         use burn::module::Module;
-        let loaded = load_critic(&dir.join("critic"), &self.device, None).map_err(fail)?;
+        let loaded = load_critic(&dir.join("critic"), &self.device, None)?;
         Ok(CriticChunkScorer {
             critic: loaded.trainer.model.valid(),
             opts: loaded.trainer.opts,
@@ -631,7 +563,7 @@ impl PaclExecutor {
             Conditioning::Q => labels::Conditioning::Q,
         };
         let keys = &exp.policy.obs_keys;
-        let data = ChunkDataset::from_episodes(&episodes, keys).map_err(fail)?;
+        let data = ChunkDataset::from_episodes(&episodes, keys)?;
         let refs = data.step_refs(|_| true);
         let (q, v) = match ctx.input(StageKind::Critic) {
             Some(dir) => {
@@ -678,11 +610,12 @@ impl PaclExecutor {
                 episode_id: span.episode_id,
                 q: if uses_critic { rows.iter().map(|&i| q[i]).collect() } else { Vec::new() },
                 v: if uses_critic { rows.iter().map(|&i| v[i]).collect() } else { Vec::new() },
-                condition: rows.iter().map(|&i| condition_code(conditions[i])).collect(),
+                condition: rows.iter().map(|&i| conditions[i]).collect(),
             });
         }
         tracing::info!(counts = ?out.counts, lower = ?out.lower, upper = ?out.upper, "labels");
-        write_json(&ctx.output_dir.join("labels.json"), &out)
+        out.write(ctx.output_dir)?;
+        Ok(())
     }
 
     fn posttrain(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -693,7 +626,7 @@ impl PaclExecutor {
             None => Vec::new(),
         };
         let labels: Option<Labels> = match ctx.input(StageKind::Label) {
-            Some(dir) => Some(read_json(&dir.join("labels.json"))?),
+            Some(dir) => Some(Labels::read(dir)?),
             None => None,
         };
         let episodes = match exp.actor.method {
@@ -710,7 +643,7 @@ impl PaclExecutor {
                 )));
             }
         };
-        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).map_err(fail)?;
+        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let refs = data.step_refs(|_| true);
         // Conditions per step, in dataset order, looked up by episode identity.
         let conditions: Option<Vec<Condition>> = labels.as_ref().map(|labels| {
@@ -722,12 +655,13 @@ impl PaclExecutor {
                     by_episode
                         .get(&(span.source == Source::Human, span.seed, span.episode_id))
                         .and_then(|l| l.condition.get(r.t as usize))
-                        .map_or(Condition::Null, |&c| condition_from_code(c))
+                        .copied()
+                        .unwrap_or(Condition::Null)
                 })
                 .collect()
         });
         let pretrain = input(ctx, StageKind::Pretrain)?;
-        let loaded = load_policy(&pretrain.join("policy"), &self.device, None).map_err(fail)?;
+        let loaded = load_policy(&pretrain.join("policy"), &self.device, None)?;
         let norms = loaded.normalizers;
         let mut opts = loaded.trainer.opts.clone();
         let model = loaded.trainer.ema.model;
@@ -768,7 +702,8 @@ impl PaclExecutor {
                 (two_rate.step(&mut trainer, &b, lr, encoder_lr, rng) as f64, None)
             },
         )?;
-        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms).map_err(fail)
+        save_policy(&ctx.output_dir.join("policy"), &trainer, &norms)?;
+        Ok(())
     }
 
     fn evaluate(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -800,7 +735,7 @@ impl PaclExecutor {
         );
         let (episodes, decision) =
             self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
-        let summary = summarise(&episodes);
+        let summary = CollectionSummary::of(&episodes);
         let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
         let metrics = EvalMetrics {
             episodes: ci.trials,
@@ -819,12 +754,17 @@ impl PaclExecutor {
             .collect();
         write_json(&ctx.output_dir.join("episodes.json"), &outcomes)?;
         if let (Some(d), Some(first)) = (decision, episodes.first()) {
-            let eef = first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec());
-            write_json(
-                &ctx.output_dir.join("decision.json"),
-                &serde_json::json!({ "step": d.step, "eef_pos": eef, "candidates": d.candidates, "scores": d.scores, "chosen": d.chosen, "action_dim": first.action_dim }),
-            )?;
+            let record = DecisionRecord {
+                step: d.step,
+                eef_pos: first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec()),
+                candidates: d.candidates,
+                scores: d.scores,
+                chosen: d.chosen,
+                action_dim: first.action_dim,
+            };
+            record.write(ctx.output_dir)?;
         }
-        write_json(&ctx.output_dir.join("metrics.json"), &metrics)
+        metrics.write(ctx.output_dir)?;
+        Ok(())
     }
 }

@@ -1,80 +1,94 @@
 //! `pacl report`: tables of evaluated runs (one row per run, the paper's layouts) and the
-//! analysis figures, read from a run store written by `pacl run`.
+//! analysis figures, read from a run store written by `pacl run`; and the progress table of
+//! `--format table` (`progress`).
 //!
-//! A run is found by its `run.json` (see `runner::report`); its resolved `config.toml` gives the
-//! task, method, critic, conditioning, N and data composition, and its evaluate stage's
+//! A run is found by its `run.json` (`runner::store::RunRecord`); its resolved `config.toml` gives
+//! the task, method, critic, conditioning, N and data composition, and its evaluate stage's
 //! `metrics.json` the success count and interval. Figures come from the label stage's
-//! `labels.json` (Q and V per chunk) and the evaluate stage's `decision.json`.
+//! `labels.json` (Q and V per chunk) and the evaluate stage's `decision.json`; each file is read
+//! through its one record type (`pipeline::outputs`).
 
 pub mod figures;
+pub mod progress;
 pub mod table;
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
 use thiserror::Error;
 
 use crate::config::{Count, Experiment};
 use crate::episode::{Outcome, Source};
-use crate::pipeline::{EvalMetrics, Labels};
+use crate::pipeline::outputs::{DecisionRecord, EvalMetrics, Labels};
+use crate::runner::StageKind;
+use crate::runner::store::{self, ReadError, RunRecord};
 
-pub use table::{ReportFormat, ReportRow};
+pub use progress::ProgressRow;
+pub use table::{ReportFormat, ResultRow};
 
+/// Why a report could not be made. A file that cannot be read is named, with the cause as the
+/// error's source.
 #[derive(Debug, Error)]
 pub enum ReportError {
+    #[error("{0} is not a directory")]
+    NotADirectory(PathBuf),
     #[error("no runs under {0} (looked for */run.json up to two levels down)")]
     NoRuns(PathBuf),
-    #[error("cannot read {path}: {message}")]
-    Read { path: PathBuf, message: String },
+    #[error("cannot read {}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot read {}", path.display())]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("cannot read {}", path.display())]
+    Toml {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
     #[error(transparent)]
     Figure(#[from] figures::FigureError),
 }
 
-#[derive(Debug, Deserialize)]
-struct RunRecord {
-    run_id: String,
-    name: String,
-    stages: Vec<RunStage>,
-}
-
-#[derive(Debug, Deserialize)]
-struct RunStage {
-    stage: String,
-    dir: PathBuf,
+impl From<ReadError> for ReportError {
+    fn from(err: ReadError) -> ReportError {
+        match err {
+            ReadError::Io { path, source } => ReportError::Io { path, source },
+            ReadError::Json { path, source } => ReportError::Json { path, source },
+        }
+    }
 }
 
 /// One stored run: its configuration and where its stage outputs are.
 pub struct StoredRun {
     pub run_id: String,
     pub experiment: Experiment,
-    pub stages: Vec<(String, PathBuf)>,
+    pub stages: Vec<(StageKind, PathBuf)>,
 }
 
 impl StoredRun {
     /// The finished output directory of `stage`, if the run has it and it is done.
-    pub fn stage(&self, stage: &str) -> Option<&Path> {
-        self.stages.iter().find(|(s, d)| s == stage && d.is_dir()).map(|(_, d)| d.as_path())
+    pub fn stage(&self, stage: StageKind) -> Option<&Path> {
+        self.stages.iter().find(|(s, d)| *s == stage && d.is_dir()).map(|(_, d)| d.as_path())
     }
-}
-
-fn read(path: &Path) -> Result<String, ReportError> {
-    std::fs::read_to_string(path).map_err(|e| ReportError::Read { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// Every run stored under `dir` (an output root, an experiment's directory or a run's).
 pub fn stored_runs(dir: &Path) -> Result<Vec<StoredRun>, ReportError> {
-    let mut files = Vec::new();
-    crate::runner::report::find_run_files(dir, 0, &mut files);
-    files.sort();
     let mut runs = Vec::new();
-    for file in files {
-        let bad = |message: String| ReportError::Read { path: file.clone(), message };
-        let record: RunRecord = serde_json::from_str(&read(&file)?).map_err(|e| bad(e.to_string()))?;
+    for file in store::find_run_files(dir) {
+        let record = RunRecord::read(&file)?;
         let run_dir = file.parent().expect("a file has a parent");
         let config = run_dir.join("config.toml");
-        let experiment: Experiment = toml::from_str(&read(&config)?)
-            .map_err(|e| ReportError::Read { path: config.clone(), message: e.to_string() })?;
-        let _ = &record.name;
+        let text =
+            std::fs::read_to_string(&config).map_err(|source| ReportError::Io { path: config.clone(), source })?;
+        let experiment: Experiment =
+            toml::from_str(&text).map_err(|source| ReportError::Toml { path: config.clone(), source })?;
         runs.push(StoredRun {
             run_id: record.run_id,
             experiment,
@@ -99,15 +113,13 @@ fn kebab(value: impl serde::Serialize) -> String {
 }
 
 /// One row per evaluated run (runs whose evaluation has not finished are left out).
-pub fn rows(runs: &[StoredRun]) -> Result<Vec<ReportRow>, ReportError> {
+pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
     let mut out = Vec::new();
     for run in runs {
-        let Some(dir) = run.stage("evaluate") else { continue };
-        let path = dir.join("metrics.json");
-        let m: EvalMetrics = serde_json::from_str(&read(&path)?)
-            .map_err(|e| ReportError::Read { path: path.clone(), message: e.to_string() })?;
+        let Some(dir) = run.stage(StageKind::Evaluate) else { continue };
+        let m = EvalMetrics::read(dir)?;
         let e = &run.experiment;
-        out.push(ReportRow {
+        out.push(ResultRow {
             experiment: e.name.clone(),
             run_id: run.run_id.clone(),
             task: kebab(e.task),
@@ -129,7 +141,7 @@ pub fn rows(runs: &[StoredRun]) -> Result<Vec<ReportRow>, ReportError> {
 }
 
 /// Writes the analysis figures of the runs into `dir`; returns the files written.
-pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Result<Vec<PathBuf>, ReportError> {
+pub fn write_figures(runs: &[StoredRun], rows: &[ResultRow], dir: &Path) -> Result<Vec<PathBuf>, ReportError> {
     let mut written = Vec::new();
     if !rows.is_empty() {
         let bars: Vec<figures::RateBar> = rows
@@ -145,16 +157,14 @@ pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Resu
     }
     let mut seen = std::collections::BTreeSet::new();
     for run in runs {
-        if let Some(label_dir) = run.stage("label") {
+        if let Some(label_dir) = run.stage(StageKind::Label) {
             // Runs sharing a label stage reach it through different relative paths: its key
             // (the directory's name) identifies it.
             let tag = label_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             if !seen.insert(tag.clone()) {
                 continue;
             }
-            let path = label_dir.join("labels.json");
-            let labels: Labels = serde_json::from_str(&read(&path)?)
-                .map_err(|e| ReportError::Read { path: path.clone(), message: e.to_string() })?;
+            let labels = Labels::read(label_dir)?;
             let (mut success, mut failure) = (Vec::new(), Vec::new());
             for ep in labels.episodes.iter().filter(|e| e.source == Source::Rollout && !e.q.is_empty()) {
                 let points = ep.q.iter().zip(&ep.v).map(|(&q, &v)| (q as f64, v as f64));
@@ -172,33 +182,29 @@ pub fn write_figures(runs: &[StoredRun], rows: &[ReportRow], dir: &Path) -> Resu
         }
     }
     for run in runs {
-        let Some(eval) = run.stage("evaluate") else { continue };
-        let Ok(text) = std::fs::read_to_string(eval.join("decision.json")) else { continue };
-        let d: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        let (Some(eef), Some(chunks), Some(scores)) =
-            (d["eef_pos"].as_array(), d["candidates"].as_array(), d["scores"].as_array())
-        else {
-            continue;
-        };
-        if scores.len() < 2 {
+        let Some(eval) = run.stage(StageKind::Evaluate) else { continue };
+        // The ranking figure is optional: a run without a readable `decision.json` that holds
+        // the end effector's position gets none.
+        let Ok(d) = DecisionRecord::read(eval) else { continue };
+        let Some(eef) = d.eef_pos.as_deref().filter(|p| p.len() >= 2) else { continue };
+        if d.scores.len() < 2 {
             continue;
         }
-        let dim = d["action_dim"].as_u64().unwrap_or(7) as usize;
-        let start = (eef[0].as_f64().unwrap_or(0.0), eef[1].as_f64().unwrap_or(0.0));
-        let values: Vec<f64> = chunks.iter().filter_map(|v| v.as_f64()).collect();
-        let per = values.len() / scores.len();
+        let start = (eef[0] as f64, eef[1] as f64);
+        let per = d.candidates.len() / d.scores.len();
         // The end-effector path a chunk commands: the OSC's translation deltas (0.05 m per unit).
-        let candidates: Vec<figures::RankedCandidate> = values
+        let candidates: Vec<figures::RankedCandidate> = d
+            .candidates
             .chunks(per)
-            .zip(scores)
-            .map(|(chunk, q)| {
+            .zip(&d.scores)
+            .map(|(chunk, &q)| {
                 let mut p = start;
                 let mut path = vec![p];
-                for a in chunk.chunks(dim) {
-                    p = (p.0 + 0.05 * a[0], p.1 + 0.05 * a[1]);
+                for a in chunk.chunks(d.action_dim) {
+                    p = (p.0 + 0.05 * a[0] as f64, p.1 + 0.05 * a[1] as f64);
                     path.push(p);
                 }
-                figures::RankedCandidate { path, q: q.as_f64().unwrap_or(0.0) }
+                figures::RankedCandidate { path, q: q as f64 }
             })
             .collect();
         written.extend(figures::candidate_ranking(&dir.join(format!("candidates_{}", run.run_id)), &candidates)?);

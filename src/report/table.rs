@@ -1,4 +1,4 @@
-//! Report rows and their renderings: one row per evaluated run, as markdown, CSV, JSON or LaTeX,
+//! Result rows and their renderings: one row per evaluated run, as markdown, CSV, JSON or LaTeX,
 //! plus the paper's two layouts (methods × tasks; critic variants × N).
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// One evaluated run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ReportRow {
+pub struct ResultRow {
     pub experiment: String,
     pub run_id: String,
     pub task: String,
@@ -54,7 +54,7 @@ const COLUMNS: [&str; 15] = [
     "ci_high",
 ];
 
-fn cells(row: &ReportRow) -> [String; 15] {
+fn cells(row: &ResultRow) -> [String; 15] {
     [
         row.experiment.clone(),
         row.run_id.clone(),
@@ -75,12 +75,12 @@ fn cells(row: &ReportRow) -> [String; 15] {
 }
 
 /// A success rate as the paper prints it, in percent, with its 95% interval.
-pub fn percent_with_interval(row: &ReportRow) -> String {
+pub fn percent_with_interval(row: &ResultRow) -> String {
     format!("{:.1} [{:.1}, {:.1}]", 100.0 * row.success_rate, 100.0 * row.ci_low, 100.0 * row.ci_high)
 }
 
 /// Renders the rows (one per run) in `format`. JSON is a list of row objects.
-pub fn render_rows(rows: &[ReportRow], format: ReportFormat) -> String {
+pub fn render_rows(rows: &[ResultRow], format: ReportFormat) -> String {
     let table: Vec<Vec<String>> = rows.iter().map(|r| cells(r).to_vec()).collect();
     let header: Vec<String> = COLUMNS.iter().map(|c| c.to_string()).collect();
     match format {
@@ -134,11 +134,11 @@ fn latex(header: &[String], table: &[Vec<String>]) -> String {
 /// labelled "key (detail)"; runs equal in both keys and detail (seeds of one setting) share a
 /// cell, separated by "; ".
 pub fn pivot(
-    rows: &[ReportRow],
+    rows: &[ResultRow],
     row_name: &str,
-    row_key: impl Fn(&ReportRow) -> String,
-    column_key: impl Fn(&ReportRow) -> String,
-    detail: impl Fn(&ReportRow) -> String,
+    row_key: impl Fn(&ResultRow) -> String,
+    column_key: impl Fn(&ResultRow) -> String,
+    detail: impl Fn(&ResultRow) -> String,
     format: ReportFormat,
 ) -> String {
     let mut details: BTreeMap<(String, String), BTreeSet<String>> = BTreeMap::new();
@@ -187,7 +187,7 @@ pub fn pivot(
 }
 
 /// "N=4, pacl critic" (or "N=1" for a policy without a critic).
-fn inference_detail(row: &ReportRow) -> String {
+fn inference_detail(row: &ResultRow) -> String {
     if row.candidates > 1 {
         format!("N={}, {} critic", row.candidates, row.critic)
     } else {
@@ -197,13 +197,13 @@ fn inference_detail(row: &ReportRow) -> String {
 
 /// The paper's main-results layout: methods × tasks. A method evaluated in several ways on one
 /// task (N, critic) gets one line per way, labelled with it.
-pub fn methods_by_tasks(rows: &[ReportRow], format: ReportFormat) -> String {
+pub fn methods_by_tasks(rows: &[ResultRow], format: ReportFormat) -> String {
     pivot(rows, "method", |r| r.method.clone(), |r| r.task.clone(), inference_detail, format)
 }
 
 /// The paper's critic-design layout: critic variants × N candidates. A variant used under
 /// several methods at one N gets one line per method.
-pub fn variants_by_candidates(rows: &[ReportRow], format: ReportFormat) -> String {
+pub fn variants_by_candidates(rows: &[ResultRow], format: ReportFormat) -> String {
     pivot(rows, "critic", |r| r.critic.clone(), |r| format!("N={}", r.candidates), |r| r.method.clone(), format)
 }
 
@@ -212,9 +212,9 @@ mod tests {
     use super::*;
     use crate::stats::{Z_95, wilson_interval};
 
-    fn row(method: &str, task: &str, critic: &str, n: u32, s: u64, e: u64) -> ReportRow {
+    fn row(method: &str, task: &str, critic: &str, n: u32, s: u64, e: u64) -> ResultRow {
         let ci = wilson_interval(s, e, Z_95);
-        ReportRow {
+        ResultRow {
             experiment: "x".into(),
             run_id: format!("{method}-{task}-{critic}-{n}"),
             task: task.into(),
@@ -237,7 +237,7 @@ mod tests {
     fn json_rows_round_trip() {
         let rows = vec![row("dp", "lift", "pacl", 1, 7, 10), row("pacl", "lift", "pacl", 12, 9, 10)];
         let json = render_rows(&rows, ReportFormat::Json);
-        let back: Vec<ReportRow> = serde_json::from_str(&json).unwrap();
+        let back: Vec<ResultRow> = serde_json::from_str(&json).unwrap();
         assert_eq!(back, rows);
     }
 

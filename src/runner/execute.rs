@@ -14,10 +14,14 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::config::Experiment;
+use crate::dataset::DatasetError;
+use crate::episode_file::EpisodeFileError;
+use crate::model::ModelError;
+use crate::sim::SimError;
 
 use super::plan::Plan;
 use super::stages::{StageInstance, StageKind};
-use super::store::{Store, relative, write_atomic};
+use super::store::{ReadError, RunRecord, RunStage, StageTiming, Store, relative, write_atomic};
 
 /// What a stage executor gets.
 pub struct StageContext<'a> {
@@ -39,15 +43,44 @@ impl StageContext<'_> {
     }
 }
 
-/// Why a stage failed.
+/// Why a stage failed: the typed error of the layer that failed, or a message of the pipeline's
+/// own. Printed once, by the runner, with [`with_causes`].
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {
+    /// A failure only the pipeline can see, e.g. a demonstrator that rarely succeeds.
     #[error("{0}")]
     Failed(String),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    EpisodeFile(#[from] EpisodeFileError),
+    /// An input's record (`labels.json`, …) could not be read; names the file.
+    #[error(transparent)]
+    Read(#[from] ReadError),
     #[error(transparent)]
     Io(#[from] std::io::Error),
     #[error(transparent)]
     Other(Box<dyn std::error::Error + Send + Sync>),
+}
+
+/// An error with its causes, `error: cause: cause`. A cause that the text already contains is
+/// not repeated (some errors print their source in their own message).
+pub fn with_causes(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = err.to_string();
+    let mut cause = err.source();
+    while let Some(c) = cause {
+        let c_text = c.to_string();
+        if !text.contains(&c_text) {
+            text.push_str(": ");
+            text.push_str(&c_text);
+        }
+        cause = c.source();
+    }
+    text
 }
 
 /// The work of the stages. A later pipeline plugs in simulation rollouts and training by
@@ -123,26 +156,12 @@ impl Summary {
 pub enum RunError {
     #[error("cannot write the run store: {0}")]
     Io(#[from] std::io::Error),
-    #[error("{failed} stage(s) failed, {skipped} skipped:\n{details}")]
-    StagesFailed { failed: usize, skipped: usize, details: String, summary: Summary },
+    /// Each failure was logged when it happened (stderr and `pacl.log`), so this does not
+    /// repeat them.
+    #[error("{failed} stage(s) failed, {skipped} skipped (each failure is reported above)")]
+    StagesFailed { failed: usize, skipped: usize, summary: Summary },
     #[error("cannot start {jobs} worker threads: {message}")]
     Pool { jobs: usize, message: String },
-}
-
-#[derive(Serialize)]
-struct RunRecord<'a> {
-    run_id: &'a str,
-    name: &'a str,
-    axes: &'a BTreeMap<String, serde_json::Value>,
-    stages: Vec<RunStage>,
-}
-
-#[derive(Serialize)]
-struct RunStage {
-    stage: StageKind,
-    key: String,
-    /// The output directory, relative to the run directory.
-    dir: PathBuf,
 }
 
 /// Writes each run's `config.toml` and `run.json`, executes the pending stages, then writes each
@@ -209,14 +228,7 @@ pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: u
     }
     let failed = summary.count(Outcome::Failed);
     if failed > 0 {
-        let mut details = String::new();
-        for (n, r) in summary.results.iter().enumerate() {
-            if let Some(err) = &r.error {
-                let node = &plan.nodes[n].instance;
-                details.push_str(&format!("  {} [{}]: {err}\n", node.kind, node.key));
-            }
-        }
-        return Err(RunError::StagesFailed { failed, skipped: summary.count(Outcome::Skipped), details, summary });
+        return Err(RunError::StagesFailed { failed, skipped: summary.count(Outcome::Skipped), summary });
     }
     Ok(summary)
 }
@@ -242,8 +254,7 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
             let meta = serde_json::to_string_pretty(instance).expect("JSON");
             std::fs::write(temp.join("stage.json"), meta + "\n")?;
             let computed = start.elapsed().as_secs_f64();
-            let timing = serde_json::json!({ "seconds": computed });
-            std::fs::write(temp.join(TIMING_FILE), timing.to_string() + "\n")?;
+            StageTiming { seconds: computed }.write(&temp)?;
             store.commit_stage_dir(&temp, instance.kind, &instance.key)?;
             Ok(computed)
         });
@@ -260,20 +271,17 @@ fn run_node(plan: &Plan, store: &Store, executor: &dyn StageExecutor, n: usize) 
             NodeResult { outcome: Outcome::Ran, seconds, compute_seconds: Some(computed), error: None }
         }
         Err(err) => {
-            tracing::error!("{} [{}] failed after {seconds:.2} s: {err}", instance.kind, instance.key);
-            NodeResult { outcome: Outcome::Failed, seconds, compute_seconds: None, error: Some(err.to_string()) }
+            let error = with_causes(&err);
+            tracing::error!("{} [{}] failed after {seconds:.2} s: {error}", instance.kind, instance.key);
+            NodeResult { outcome: Outcome::Failed, seconds, compute_seconds: None, error: Some(error) }
         }
     }
 }
 
-/// The file in a stage's output directory that records how long the stage took to run.
-pub const TIMING_FILE: &str = "timing.json";
-
 /// The recorded run time of a finished stage output (`None` for outputs written before the
 /// record existed, or by an executor outside this runner).
 fn recorded_seconds(store: &Store, kind: StageKind, key: &str) -> Option<f64> {
-    let text = std::fs::read_to_string(store.stage_dir(kind, key).join(TIMING_FILE)).ok()?;
-    serde_json::from_str::<serde_json::Value>(&text).ok()?["seconds"].as_f64()
+    StageTiming::read(&store.stage_dir(kind, key)).ok().map(|t| t.seconds)
 }
 
 fn write_run_files(plan: &Plan, store: &Store, run: &super::plan::PlannedRun) -> std::io::Result<()> {
@@ -290,9 +298,9 @@ fn write_run_files(plan: &Plan, store: &Store, run: &super::plan::PlannedRun) ->
             RunStage { stage: *kind, dir: relative(&dir, &store.stage_dir(*kind, &key)), key }
         })
         .collect();
-    let record = RunRecord { run_id: &run.run.run_id, name: &plan.name, axes: &run.run.axes, stages };
-    let text = serde_json::to_string_pretty(&record).expect("JSON") + "\n";
-    write_atomic(&dir.join("run.json"), text.as_bytes())
+    let record =
+        RunRecord { run_id: run.run.run_id.clone(), name: plan.name.clone(), axes: run.run.axes.clone(), stages };
+    record.write(&dir)
 }
 
 fn write_timings(plan: &Plan, store: &Store, run: &super::plan::PlannedRun, summary: &Summary) -> std::io::Result<()> {
@@ -316,4 +324,24 @@ fn write_timings(plan: &Plan, store: &Store, run: &super::plan::PlannedRun, summ
     });
     let text = serde_json::to_string_pretty(&record).expect("JSON") + "\n";
     write_atomic(&dir.join("timings.json"), text.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stage_error_shows_its_causes_once() {
+        let path = PathBuf::from("runs/stages/label/k/labels.json");
+        let source = serde_json::from_str::<serde_json::Value>("{").unwrap_err();
+        let cause = source.to_string();
+        let err = StageError::from(ReadError::Json { path: path.clone(), source });
+        assert_eq!(err.to_string(), "cannot read runs/stages/label/k/labels.json");
+        assert!(std::error::Error::source(&err).is_some(), "the cause stays typed");
+        assert_eq!(with_causes(&err), format!("cannot read runs/stages/label/k/labels.json: {cause}"));
+        // An error that prints its source itself does not get it twice.
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let err = StageError::from(EpisodeFileError::Io { path: path.clone(), source: io });
+        assert_eq!(with_causes(&err), "runs/stages/label/k/labels.json: no such file");
+    }
 }

@@ -6,14 +6,22 @@
 //! <out>/<name>/<run_id>/config.toml    the run's resolved configuration
 //! <out>/<name>/<run_id>/run.json       run id, sweep axis values, stage keys and output paths
 //! <out>/<name>/<run_id>/timings.json   per-stage status and wall time of the last `pacl run`
+//! <out>/stages/<stage>/<key>/timing.json   how long producing the output took
 //! ```
 //!
 //! Every file is written to a temporary name and renamed, so nothing is ever half-written; a
-//! stage output exists exactly when the stage finished.
+//! stage output exists exactly when the stage finished. The records the runner writes and
+//! `pacl report` reads are declared once, here: [`RunRecord`] (`run.json`) and [`StageTiming`]
+//! (`timing.json`); [`read_json`] and [`write_json`] read and write any such record, and the
+//! stage outputs' own records (`pipeline::outputs`) use them too.
 
+use std::collections::BTreeMap;
 use std::io;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
 use super::stages::StageKind;
 
@@ -110,6 +118,125 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     std::fs::rename(&temp, path)
 }
 
+/// A record of the store or of a stage output could not be read. The message names the file;
+/// the cause is the error's source.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("cannot read {}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: io::Error,
+    },
+    #[error("cannot read {}", path.display())]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// Reads the JSON record at `path`.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, ReadError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), source })?;
+    serde_json::from_str(&text).map_err(|source| ReadError::Json { path: path.to_path_buf(), source })
+}
+
+/// Writes `value` to `path` as pretty JSON with a final newline, atomically.
+pub fn write_json(path: &Path, value: &impl Serialize) -> io::Result<()> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    write_atomic(path, text.as_bytes())
+}
+
+/// The file in a run directory that records the run.
+pub const RUN_FILE: &str = "run.json";
+
+/// `run.json`: which run a run directory holds and where its stage outputs are. `pacl run`
+/// writes it before executing anything; `pacl report` finds runs by it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub run_id: String,
+    /// The experiment's name.
+    pub name: String,
+    /// The run's sweep axis values and its `seed`.
+    pub axes: BTreeMap<String, serde_json::Value>,
+    /// The run's stages, in pipeline order.
+    pub stages: Vec<RunStage>,
+}
+
+/// One stage of a run in `run.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunStage {
+    pub stage: StageKind,
+    pub key: String,
+    /// The output directory, relative to the run directory.
+    pub dir: PathBuf,
+}
+
+impl RunRecord {
+    /// Writes `run.json` into the run directory `run_dir`.
+    pub fn write(&self, run_dir: &Path) -> io::Result<()> {
+        write_json(&run_dir.join(RUN_FILE), self)
+    }
+
+    /// Reads a `run.json`.
+    pub fn read(path: &Path) -> Result<RunRecord, ReadError> {
+        read_json(path)
+    }
+}
+
+/// The file in a stage's output directory that records how long the stage took to run.
+pub const TIMING_FILE: &str = "timing.json";
+
+/// `timing.json`: the wall time it took to produce a stage output, so that a cached stage
+/// reports what it cost when it ran.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StageTiming {
+    pub seconds: f64,
+}
+
+impl StageTiming {
+    /// Writes `timing.json` into the stage output directory `dir`.
+    pub fn write(&self, dir: &Path) -> io::Result<()> {
+        write_json(&dir.join(TIMING_FILE), self)
+    }
+
+    /// Reads the `timing.json` of the stage output directory `dir`.
+    pub fn read(dir: &Path) -> Result<StageTiming, ReadError> {
+        read_json(&dir.join(TIMING_FILE))
+    }
+}
+
+/// The `run.json` files under `dir` (an output root, an experiment's directory or a run's), in
+/// path order: `dir`'s own, or those up to two levels down, outside the stage cache and hidden
+/// directories.
+pub fn find_run_files(dir: &Path) -> Vec<PathBuf> {
+    let mut files = Vec::new();
+    find_run_files_in(dir, 0, &mut files);
+    files.sort();
+    files
+}
+
+fn find_run_files_in(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+    let candidate = dir.join(RUN_FILE);
+    if candidate.is_file() {
+        out.push(candidate);
+        return;
+    }
+    if depth >= 2 {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let hidden = entry.file_name().to_string_lossy().starts_with('.');
+        let is_cache = depth == 0 && entry.file_name() == STAGES_DIR;
+        if path.is_dir() && !hidden && !is_cache {
+            find_run_files_in(&path, depth + 1, out);
+        }
+    }
+}
+
 /// The path from directory `from` to `to`, both under the same root (for links in run.json).
 pub fn relative(from: &Path, to: &Path) -> PathBuf {
     let from: Vec<_> = from.components().collect();
@@ -133,5 +260,33 @@ mod tests {
     fn relative_paths_climb_to_the_common_root() {
         let rel = relative(Path::new("runs/exp/abc"), Path::new("runs/stages/demos/k"));
         assert_eq!(rel, PathBuf::from("../../stages/demos/k"));
+    }
+
+    #[test]
+    fn run_json_round_trips_through_the_record() {
+        let dir = std::env::temp_dir().join(format!("pacl-run-record-{}", std::process::id()));
+        let record = RunRecord {
+            run_id: "r1a2".into(),
+            name: "exp".into(),
+            axes: BTreeMap::from([("critic.variant".to_string(), "chunk".into()), ("seed".to_string(), 3.into())]),
+            stages: vec![
+                RunStage { stage: StageKind::Demos, key: "k1".into(), dir: "../../stages/demos/k1".into() },
+                RunStage { stage: StageKind::Evaluate, key: "k2".into(), dir: "../../stages/evaluate/k2".into() },
+            ],
+        };
+        record.write(&dir).unwrap();
+        let text = std::fs::read_to_string(dir.join(RUN_FILE)).unwrap();
+        assert!(text.contains("\"stage\": \"demos\""), "a stage is written as its name: {text}");
+        assert_eq!(RunRecord::read(&dir.join(RUN_FILE)).unwrap(), record);
+        // A file written before the record was shared (the same fields, by hand) still reads.
+        let old = r#"{"run_id":"x","name":"e","axes":{"seed":0},"stages":[{"stage":"posttrain","key":"k","dir":"d"}]}"#;
+        std::fs::write(dir.join(RUN_FILE), old).unwrap();
+        assert_eq!(RunRecord::read(&dir.join(RUN_FILE)).unwrap().stages[0].stage, StageKind::Posttrain);
+        // An unknown stage is an error that names the file.
+        std::fs::write(dir.join(RUN_FILE), old.replace("posttrain", "polish")).unwrap();
+        let err = RunRecord::read(&dir.join(RUN_FILE)).unwrap_err();
+        assert!(matches!(err, ReadError::Json { .. }));
+        assert!(err.to_string().contains(&dir.join(RUN_FILE).display().to_string()), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -110,8 +110,12 @@ fn an_interrupted_run_resumes_without_redoing_finished_stages() {
 
     let interrupted = Counting::failing_at(StageKind::Critic);
     let err = runner::execute(&Plan::new(&expanded, &store), &store, &interrupted, 1).unwrap_err();
+    // Each failure is logged when it happens; the final error counts them without repeating them.
+    assert!(!err.to_string().contains("interrupted"), "{err}");
     let RunError::StagesFailed { failed, summary, .. } = err else { panic!("unexpected error {err}") };
     assert_eq!(failed, 4, "each critic variant fails");
+    let errors: Vec<&str> = summary.results.iter().filter_map(|r| r.error.as_deref()).collect();
+    assert_eq!(errors, vec!["critic interrupted"; 4], "timings.json keeps each failure's message");
     assert_eq!(summary.count(Outcome::Ran), 3, "demos, pretrain, deploy finished");
     // Label, posttrain and evaluate depend on a failed critic: never started.
     assert_eq!(summary.count(Outcome::Skipped), 4 + 4 + 8);
