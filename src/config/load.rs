@@ -129,10 +129,10 @@ fn missing_field(source: &Source, field: &str, span: Option<std::ops::Range<usiz
     let start = span.map_or(0, |s| s.start);
     let mut d = Diagnostic::new(format!("missing required field `{key}`"), Location::Span(start..start)).with_key(&key);
     let dotted = key.to_string();
-    if let Some(info) = fields::get(&dotted) {
-        if !info.allowed.is_empty() {
-            d = d.note(format!("expected one of the values: {}", info.allowed.join(", ")));
-        }
+    if let Some(info) = fields::get(&dotted)
+        && !info.allowed.is_empty()
+    {
+        d = d.note(format!("expected one of the values: {}", info.allowed.join(", ")));
     }
     let table = if parent.0.is_empty() { "at the top of the file".to_string() } else { format!("in [{parent}]") };
     d.note(format!("add `{field} = ...` {table}"))
