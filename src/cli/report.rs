@@ -7,7 +7,6 @@ use clap::{Args, ValueEnum};
 
 use super::{ExitStatus, Printer};
 use crate::report::{self as rep, ReportFormat};
-use crate::runner;
 
 pub const EXAMPLES: &str = "Examples:
   pacl report runs
@@ -46,7 +45,7 @@ pub enum ReportFormatArg {
 pub fn run(args: &ReportArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
     let format = match args.format {
         ReportFormatArg::Table => {
-            printer.write_str(&runner::report::render(&runner::report::collect(&args.dir)?))?;
+            printer.write_str(&rep::progress::render(&rep::progress::collect(&args.dir)?))?;
             None
         }
         ReportFormatArg::Markdown => Some(ReportFormat::Markdown),
