@@ -17,8 +17,10 @@ use super::backend::BackendKind;
 use super::critic::{Critic, CriticOptions, CriticVariant};
 use super::diffusion::{NoiseSchedule, normal_tensor};
 use super::encoder::{EncoderOptions, ObsInput};
-use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, adamw, shard_count};
+use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use super::rng::Rng;
+use super::shard::shard_count;
+use super::trainer::adamw;
 use super::{tensor_from_vec, tensor_to_vec};
 
 /// Parameters of the benchmark network; PyTorch's count of the same network.

@@ -18,7 +18,8 @@ use super::ModelError;
 use super::critic::{Critic, CriticOptions, CriticTarget, CriticTrainer};
 use super::ema::Ema;
 use super::normalizer::MinMaxNormalizer;
-use super::policy::{DiffusionPolicy, PolicyOptions, PolicyTrainer, TrainOptions, adamw};
+use super::policy::{DiffusionPolicy, PolicyOptions};
+use super::trainer::{PolicyTrainer, TrainOptions, adamw};
 
 pub const CHECKPOINT_VERSION: u32 = 1;
 const MANIFEST: &str = "checkpoint.json";

@@ -411,7 +411,7 @@ impl CriticTrainer {
         let device = model.devices().into_iter().next().expect("a critic has parameters").autodiff();
         let model = model.fork(&device).train();
         let target = model.target().no_grad();
-        let optim = super::policy::adamw(opts.weight_decay);
+        let optim = super::trainer::adamw(opts.weight_decay);
         Self { opts, model, target, optim, steps: 0 }
     }
 

@@ -22,6 +22,8 @@ pub mod normalizer;
 pub mod policy;
 pub mod rng;
 pub mod select;
+pub mod shard;
+pub mod trainer;
 pub mod unet;
 
 pub use backend::BackendKind;

@@ -1,14 +1,13 @@
 //! The Diffusion Policy: observation encoder → (condition adapter) → global condition of the
-//! conditional U-Net, trained with the DDPM denoising loss and sampled with DDIM. Also the
-//! trainer that owns the optimiser (AdamW) and the EMA copy used for evaluation.
+//! conditional U-Net, trained with the DDPM denoising loss and sampled with DDIM. This file is
+//! the model alone: its options, one training batch, the loss of one pass and sampling. The
+//! data-parallel backward is in `shard.rs`, the trainer (optimiser, EMA) in `trainer.rs`.
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Gradients, Tensor};
+use burn::tensor::{Device, Tensor};
 
 use super::adapter::{Condition, ConditionAdapter};
 use super::diffusion::{NoiseSchedule, denoising_denominator, denoising_loss_part, normal_tensor};
-use super::ema::{Ema, EmaSchedule};
 use super::encoder::{CropDraws, EncoderOptions, ObsEncoder, ObsInput};
 use super::rng::Rng;
 use super::unet::{ConditionalUnet1d, UnetOptions};
@@ -129,7 +128,7 @@ impl DiffusionPolicy {
     }
 
     /// The loss terms of `batch` (a whole batch or one shard of it) over `denominator`.
-    fn loss_part(
+    pub(super) fn loss_part(
         &self,
         batch: &PolicyBatch,
         schedule: &NoiseSchedule,
@@ -142,66 +141,6 @@ impl DiffusionPolicy {
         let t: Vec<f32> = draws.timesteps.iter().map(|&t| t as f32).collect();
         let pred = self.unet.forward(noisy, &t, cond);
         denoising_loss_part(pred, draws.noise.clone(), batch.action_mask.clone(), denominator)
-    }
-
-    /// Forward and backward of the denoising loss, data-parallel: the batch is split into
-    /// `shards` contiguous row ranges that run at once on rayon's pool, each on a fork of this
-    /// model (its own autodiff graph over the same parameter ids). `collect` turns one shard's
-    /// gradients into what the caller sums (e.g. [`GradientsParams`]); it gets the shard's fork,
-    /// whose parameters carry those gradients.
-    ///
-    /// The random numbers are drawn for the whole batch first, and every shard divides by the
-    /// whole batch's element count, so the shards' losses and gradients add up to those of one
-    /// pass: the shard count changes only the order of float additions. Returns the batch loss
-    /// and one `collect` result per shard, in row order.
-    pub fn backward_sharded<T: Send>(
-        &self,
-        batch: &PolicyBatch,
-        schedule: &NoiseSchedule,
-        rng: &mut Rng,
-        shards: usize,
-        collect: impl Fn(&DiffusionPolicy, Gradients) -> T + Sync,
-    ) -> (f32, Vec<T>) {
-        use rayon::prelude::*;
-        let draws = self.draw(batch, schedule, rng);
-        let denominator = denoising_denominator(batch.actions.dims(), batch.action_mask.as_ref());
-        let b = batch.actions.dims()[0];
-        let ranges = shard_ranges(b, shards);
-        let run = |model: &DiffusionPolicy, part: &PolicyBatch, draws: &LossDraws| {
-            let loss = model.loss_part(part, schedule, draws, denominator);
-            let value = super::tensor_to_vec(loss.clone().detach())[0];
-            (value, collect(model, loss.backward()))
-        };
-        if ranges.len() == 1 {
-            let (value, out) = run(self, batch, &draws);
-            return (value, vec![out]);
-        }
-        let h_o = batch.obs.obs_horizon();
-        let device = self.device();
-        let parts: Vec<(f32, T)> = ranges
-            .par_iter()
-            .map(|&(start, len)| {
-                let fork = self.clone().fork(&device);
-                let part = batch.rows(start, len);
-                run(&fork, &part, &draws.rows(start, len, h_o))
-            })
-            .collect();
-        let loss = parts.iter().map(|(v, _)| v).sum();
-        (loss, parts.into_iter().map(|(_, t)| t).collect())
-    }
-
-    /// The loss and its gradients for every parameter, over `shards` data-parallel shards (see
-    /// [`backward_sharded`](Self::backward_sharded)).
-    pub fn grads(
-        &self,
-        batch: &PolicyBatch,
-        schedule: &NoiseSchedule,
-        rng: &mut Rng,
-        shards: usize,
-    ) -> (f32, GradientsParams) {
-        let (loss, parts) = self
-            .backward_sharded(batch, schedule, rng, shards, |model, grads| GradientsParams::from_grads(grads, model));
-        (loss, sum_grads(self, parts))
     }
 
     /// Denoises `noise` `[B·N, H_p, D_a]` with DDIM; `obs` has `B` rows and each is used for `N`
@@ -272,37 +211,6 @@ impl LossDraws {
     }
 }
 
-/// `shards` contiguous `(start, len)` row ranges over `rows` rows, as even as possible (at most
-/// `rows` ranges, never an empty one; 0 shards means one).
-pub fn shard_ranges(rows: usize, shards: usize) -> Vec<(usize, usize)> {
-    let n = shards.clamp(1, rows.max(1));
-    let (base, extra) = (rows / n, rows % n);
-    let mut start = 0;
-    (0..n)
-        .map(|i| {
-            let len = base + usize::from(i < extra);
-            let range = (start, len);
-            start += len;
-            range
-        })
-        .collect()
-}
-
-/// The data-parallel shard count in effect for a configured one: `shards`, or for 0 one per
-/// worker thread of rayon's pool (the pool the CPU backend runs on).
-pub fn shard_count(shards: usize) -> usize {
-    if shards == 0 { rayon::current_num_threads().max(1) } else { shards }
-}
-
-/// Sums per-shard gradients of `module`'s parameters.
-pub fn sum_grads<M: Module>(module: &M, parts: Vec<GradientsParams>) -> GradientsParams {
-    let mut acc = GradientsAccumulator::<M>::new();
-    for part in parts {
-        acc.accumulate(module, part);
-    }
-    acc.grads()
-}
-
 /// One training batch of the policy.
 #[derive(Debug, Clone)]
 pub struct PolicyBatch {
@@ -327,95 +235,13 @@ impl PolicyBatch {
     }
 }
 
-/// Options of policy training.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct TrainOptions {
-    pub lr: f64,
-    pub weight_decay: f32,
-    pub ema: EmaSchedule,
-    /// Data-parallel shards of each training batch (see [`DiffusionPolicy::backward_sharded`]);
-    /// 0: one per worker thread ([`shard_count`]).
-    #[serde(default)]
-    pub shards: usize,
-}
-
-impl Default for TrainOptions {
-    fn default() -> Self {
-        // Chi et al.: AdamW lr 1e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6.
-        Self { lr: 1e-4, weight_decay: 1e-6, ema: EmaSchedule::default(), shards: 0 }
-    }
-}
-
-pub fn adamw(weight_decay: f32) -> ModuleOptimizer {
-    AdamWConfig::new().with_beta_1(0.95).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(weight_decay).init()
-}
-
-/// Owns the trained policy (on an autodiff device), its optimiser and its EMA copy.
-pub struct PolicyTrainer {
-    pub opts: PolicyOptions,
-    pub train: TrainOptions,
-    pub model: DiffusionPolicy,
-    pub ema: Ema<DiffusionPolicy>,
-    pub optim: ModuleOptimizer,
-    pub schedule: NoiseSchedule,
-    pub steps: u64,
-}
-
-impl PolicyTrainer {
-    /// A fresh policy on `device` (an inference device; autodiff is enabled here).
-    pub fn new(opts: PolicyOptions, train: TrainOptions, device: &Device) -> Self {
-        let model = DiffusionPolicy::new(&opts, &device.clone().autodiff());
-        Self::from_model(opts, train, model)
-    }
-
-    /// Continues from an existing policy (e.g. warm start for post-training).
-    pub fn from_model(opts: PolicyOptions, train: TrainOptions, model: DiffusionPolicy) -> Self {
-        let device = model.device().autodiff();
-        let model = model.fork(&device).train();
-        let ema = Ema::new(&model, train.ema.clone());
-        let schedule = NoiseSchedule::squaredcos_cap_v2(opts.train_steps);
-        let optim = adamw(train.weight_decay);
-        Self { opts, train, model, ema, optim, schedule, steps: 0 }
-    }
-
-    /// One optimiser step; returns the loss. `lr` overrides the configured rate (for schedules).
-    pub fn step(&mut self, batch: &PolicyBatch, lr: Option<f64>, rng: &mut Rng) -> f32 {
-        let (value, grads) = self.model.grads(batch, &self.schedule, rng, shard_count(self.train.shards));
-        let model = self.model.clone();
-        self.model = self.optim.step(lr.unwrap_or(self.train.lr), model, grads);
-        self.ema.update(&self.model);
-        self.steps += 1;
-        value
-    }
-
-    /// Draws `n` chunks per observation from the EMA policy (unnormalised by the caller).
-    pub fn sample_ema(
-        &self,
-        obs: &ObsInput,
-        n: usize,
-        ddim_steps: usize,
-        condition: Option<Condition>,
-        rng: &mut Rng,
-    ) -> Tensor<3> {
-        self.ema.model.sample(
-            obs,
-            n,
-            ddim_steps,
-            &self.schedule,
-            condition,
-            self.opts.action_dim,
-            self.opts.horizon,
-            rng,
-        )
-    }
-}
-
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::model::{tensor_from_vec, tensor_to_vec};
 
-    fn tiny(adapter: Option<usize>) -> PolicyOptions {
+    /// A policy small enough to train in a test (also used by the trainer's and the shards' tests).
+    pub(crate) fn tiny(adapter: Option<usize>) -> PolicyOptions {
         PolicyOptions {
             encoder: EncoderOptions::lowdim(1, 2, 16, 8),
             action_dim: 1,
@@ -466,166 +292,5 @@ mod tests {
             let out = tensor_to_vec(adapted.sample_from_noise(&obs, noise.clone(), 5, &schedule, Some(c)));
             assert_eq!(out, base, "condition {c:?}");
         }
-    }
-
-    #[test]
-    fn adapter_learns_to_separate_conditions() {
-        // After fine-tuning with good → +0.8, bad → −0.8, the conditions give different chunks.
-        let device = Device::flex();
-        device.seed(3);
-        let opts = tiny(Some(4));
-        let mut trainer = PolicyTrainer::new(opts.clone(), TrainOptions { lr: 3e-3, ..Default::default() }, &device);
-        let ad = device.clone().autodiff();
-        let mut rng = Rng::new(9);
-        let b = 32;
-        for _ in 0..150 {
-            let conditions: Vec<Condition> =
-                (0..b).map(|i| if i % 2 == 0 { Condition::Good } else { Condition::Bad }).collect();
-            let acts: Vec<f32> =
-                conditions.iter().flat_map(|c| vec![if *c == Condition::Good { 0.8 } else { -0.8 }; 4]).collect();
-            let batch = PolicyBatch {
-                obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
-                actions: tensor_from_vec(acts, [b, 4, 1], &ad),
-                conditions: Some(conditions),
-                action_mask: None,
-            };
-            trainer.step(&batch, None, &mut rng);
-        }
-        let obs = ObsInput::lowdim(Tensor::zeros([1, 1, 2], &device));
-        let good = tensor_to_vec(trainer.model.valid().sample(
-            &obs,
-            8,
-            10,
-            &trainer.schedule,
-            Some(Condition::Good),
-            1,
-            4,
-            &mut Rng::new(1),
-        ));
-        let bad = tensor_to_vec(trainer.model.valid().sample(
-            &obs,
-            8,
-            10,
-            &trainer.schedule,
-            Some(Condition::Bad),
-            1,
-            4,
-            &mut Rng::new(1),
-        ));
-        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-        assert!(mean(&good) > 0.4 && mean(&bad) < -0.4, "good {} bad {}", mean(&good), mean(&bad));
-    }
-
-    #[test]
-    fn tiny_policy_fits_a_bimodal_action_distribution() {
-        // Actions are +0.7 or −0.7 with equal probability, independent of the observation:
-        // a mean-regressing model would answer 0; the DP must sample both modes.
-        let device = Device::flex();
-        device.seed(7);
-        let opts = tiny(None);
-        let mut trainer = PolicyTrainer::new(opts, TrainOptions { lr: 3e-3, ..Default::default() }, &device);
-        let ad = device.clone().autodiff();
-        let mut rng = Rng::new(11);
-        let b = 64;
-        for _ in 0..300 {
-            let acts: Vec<f32> = (0..b).flat_map(|_| vec![if rng.uniform() < 0.5 { 0.7 } else { -0.7 }; 4]).collect();
-            let batch = PolicyBatch {
-                obs: ObsInput::lowdim(Tensor::zeros([b, 1, 2], &ad)),
-                actions: tensor_from_vec(acts, [b, 4, 1], &ad),
-                conditions: None,
-                action_mask: None,
-            };
-            trainer.step(&batch, None, &mut rng);
-        }
-        let obs = ObsInput::lowdim(Tensor::zeros([1, 1, 2], &device));
-        let samples =
-            tensor_to_vec(trainer.model.valid().sample(&obs, 64, 10, &trainer.schedule, None, 1, 4, &mut Rng::new(4)));
-        let chunk_means: Vec<f32> = samples.chunks(4).map(|c| c.iter().sum::<f32>() / 4.0).collect();
-        let near = |m: f32| chunk_means.iter().filter(|v| (**v - m).abs() < 0.25).count();
-        let (pos, neg) = (near(0.7), near(-0.7));
-        assert!(pos >= 12 && neg >= 12, "modes: +{pos} −{neg} of 64: {chunk_means:?}");
-        assert!(pos + neg >= 50, "most samples near a mode: +{pos} −{neg}");
-    }
-
-    /// Every parameter's gradient, flattened in visiting order.
-    fn flat_grads(model: &DiffusionPolicy, grads: &GradientsParams) -> Vec<f32> {
-        struct Collect<'a>(&'a GradientsParams, Vec<f32>);
-        impl burn::module::ModuleVisitor for Collect<'_> {
-            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-                let g = self.0.get::<D>(param.id).expect("every parameter has a gradient");
-                self.1.extend(tensor_to_vec(g));
-            }
-        }
-        let mut c = Collect(grads, Vec::new());
-        model.visit(&mut c);
-        c.1
-    }
-
-    #[test]
-    fn sharded_gradients_equal_one_pass() {
-        // Uneven shards (5 rows into 2 and 3), an action mask with padding, adapter conditions and
-        // a randomly cropped camera: the shards must see the rows' own crops, steps and noise, and
-        // divide by the whole batch's count, or the sums differ from the single pass.
-        let device = Device::flex();
-        device.seed(4);
-        let mut opts = tiny(Some(4));
-        opts.encoder.cameras = vec![crate::model::encoder::CameraOptions {
-            channels: 3,
-            // Large enough that the last ResNet stage keeps a 2 × 2 map (a 1 × 1 map makes the
-            // spatial softmax constant and the images irrelevant).
-            height: 40,
-            width: 40,
-            crop: [36, 36],
-            base_width: 4,
-            keypoints: 4,
-            feature_dim: 6,
-        }];
-        let ad = device.clone().autodiff();
-        let model = DiffusionPolicy::new(&opts, &ad);
-        let b = 5;
-        let mut data = Rng::new(9);
-        let batch = PolicyBatch {
-            obs: ObsInput {
-                lowdim: Some(tensor_from_vec(data.normals(b * 2), [b, 1, 2], &ad)),
-                images: vec![tensor_from_vec(
-                    data.normals(b * 3 * 1600).iter().map(|v| v.abs().min(1.0)).collect(),
-                    [b, 1, 3, 40, 40],
-                    &ad,
-                )],
-            },
-            actions: tensor_from_vec(data.normals(b * 4), [b, 4, 1], &ad),
-            conditions: Some(vec![Condition::Good, Condition::Bad, Condition::Null, Condition::Good, Condition::Bad]),
-            action_mask: Some(tensor_from_vec(
-                vec![1., 1., 1., 1., 1., 1., 0., 0., 1., 1., 1., 0., 1., 1., 1., 1., 1., 0., 0., 0.],
-                [b, 4],
-                &ad,
-            )),
-        };
-        let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        let (loss1, g1) = model.grads(&batch, &schedule, &mut Rng::new(3), 1);
-        let reference = tensor_to_vec(model.loss(&batch, &schedule, &mut Rng::new(3)))[0];
-        assert!((loss1 - reference).abs() < 1e-6, "{loss1} vs {reference}");
-        let g1 = flat_grads(&model, &g1);
-        assert!(g1.iter().any(|v| v.abs() > 1e-4));
-        for shards in [2, 3, 5] {
-            let (loss, g) = model.grads(&batch, &schedule, &mut Rng::new(3), shards);
-            assert!((loss - loss1).abs() < 1e-5, "{shards} shards: {loss} vs {loss1}");
-            let g = flat_grads(&model, &g);
-            assert_eq!(g.len(), g1.len());
-            for (a, c) in g.iter().zip(&g1) {
-                assert!((a - c).abs() <= 1e-4 * c.abs().max(1e-2), "{shards} shards: {a} vs {c}");
-            }
-        }
-        // Another seed draws other numbers: the comparison above is not between constants.
-        let (other, _) = model.grads(&batch, &schedule, &mut Rng::new(4), 2);
-        assert!((other - loss1).abs() > 1e-4);
-    }
-
-    #[test]
-    fn shard_ranges_cover_the_rows_evenly() {
-        assert_eq!(shard_ranges(5, 2), vec![(0, 3), (3, 2)]);
-        assert_eq!(shard_ranges(4, 0), vec![(0, 4)]);
-        assert_eq!(shard_ranges(2, 8), vec![(0, 1), (1, 1)]);
-        assert_eq!(shard_ranges(256, 3), vec![(0, 86), (86, 85), (171, 85)]);
     }
 }

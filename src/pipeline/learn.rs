@@ -13,8 +13,10 @@ use crate::model::critic::{Critic, CriticBatch, CriticOptions};
 use crate::model::diffusion::NoiseSchedule;
 use crate::model::encoder::ObsInput;
 use crate::model::normalizer::MinMaxNormalizer;
-use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions, PolicyTrainer, adamw, shard_count, sum_grads};
+use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use crate::model::rng::Rng;
+use crate::model::shard::{shard_count, sum_grads};
+use crate::model::trainer::{PolicyTrainer, adamw};
 use crate::model::{Device, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
 

@@ -31,8 +31,9 @@ use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_polic
 use crate::model::critic::{self as critic_model, CriticOptions, CriticTrainer};
 use crate::model::encoder::EncoderOptions;
 use crate::model::labels::{self, ChunkScore, ChunkSource};
-use crate::model::policy::{PolicyOptions, PolicyTrainer, TrainOptions};
+use crate::model::policy::PolicyOptions;
 use crate::model::rng::Rng;
+use crate::model::trainer::{PolicyTrainer, TrainOptions};
 use crate::rollout::{self, RolloutSpec};
 use crate::runner::{StageContext, StageError, StageExecutor, StageKind};
 use crate::sim;
