@@ -389,6 +389,30 @@ mod tests {
     }
 
     #[test]
+    fn chunk_k_terminal_and_bootstrap_step_near_the_end() {
+        // T = 6 with the success reward at the last step, H = 4, γ = 0.9: the targets the critic
+        // trains on.
+        let eps = [episode(0, 6, Source::Rollout, Outcome::Success), episode(1, 6, Source::Rollout, Outcome::Failure)];
+        let data = ChunkDataset::from_episodes(&eps, &keys()).unwrap();
+        let g = 0.9;
+        let at = |t: u32| data.chunk_target(StepRef { episode: 0, t }, 4, g, true);
+        let mid = at(0);
+        assert_eq!((mid.steps, mid.done, mid.next_t), (4, false, 4));
+        assert_eq!(mid.reward, 0.0);
+        let near = at(3); // K = min(4, 6 − 3) = 3
+        assert_eq!((near.steps, near.done, near.next_t), (3, true, 5));
+        assert!((near.reward - 0.81).abs() < 1e-6, "γ² · 1 = {}", near.reward);
+        let last = at(5);
+        assert_eq!((last.steps, last.done, last.reward), (1, true, 1.0));
+        // A failed episode whose timeout is not terminal.
+        let timeout = data.chunk_target(StepRef { episode: 1, t: 4 }, 4, g, false);
+        assert_eq!((timeout.steps, timeout.done), (2, false));
+        let exact = at(2); // t + K = T exactly
+        assert_eq!((exact.steps, exact.done), (4, true));
+        assert!((exact.reward - 0.729).abs() < 1e-6);
+    }
+
+    #[test]
     fn failures_earn_nothing_and_timeouts_follow_the_setting() {
         let data = dataset();
         let end = StepRef { episode: 1, t: 11 };

@@ -223,7 +223,7 @@ fn decide(
     let mut decisions = Vec::with_capacity(batch);
     for (b, &i) in needy.iter().enumerate() {
         let own = &scores[b * candidates..(b + 1) * candidates];
-        let chosen = own.iter().enumerate().fold(0, |best, (k, &s)| if s > own[best] { k } else { best });
+        let chosen = best_candidate(own);
         let run = slots[i].current.as_mut().unwrap();
         let start = (b * candidates + chosen) * chunk_len;
         for action in executed[start..start + chunk_len].chunks_exact(action_dim) {
@@ -238,6 +238,13 @@ fn decide(
         });
     }
     decisions
+}
+
+/// The candidate an environment executes: the index of its highest score (the critic's
+/// `min_j Q_j`), the first one on ties. Without a critic, or with `N = 1`, every score is 0 and
+/// the first candidate is executed.
+fn best_candidate(scores: &[f32]) -> usize {
+    scores.iter().enumerate().fold(0, |best, (k, &s)| if s > scores[best] { k } else { best })
 }
 
 #[cfg(test)]
@@ -345,6 +352,60 @@ mod tests {
         assert_eq!(d.scores[d.chosen], d.scores.iter().cloned().fold(f32::MIN, f32::max));
         // Every executed action of the selected run moved right.
         assert!(picked.iter().all(|e| e.actions.iter().all(|&a| a == 1.0)));
+    }
+
+    #[test]
+    fn best_candidate_is_the_highest_score_and_ties_keep_the_first() {
+        assert_eq!(best_candidate(&[0.1, 0.5, 0.2]), 1);
+        assert_eq!(best_candidate(&[3.0, -1.0, 2.0]), 0);
+        assert_eq!(best_candidate(&[-2.0, -1.0, -3.0]), 1);
+        assert_eq!(best_candidate(&[1.0, 1.0]), 0, "ties keep the first");
+        assert_eq!(best_candidate(&[0.5, 2.0, 2.0]), 1, "ties keep the first");
+        assert_eq!(best_candidate(&[0.7]), 0);
+    }
+
+    /// A critic that must not be asked.
+    struct UnusedScorer;
+    impl ChunkScorer for UnusedScorer {
+        fn score(&self, _obs: &[f32], _batch: usize, _candidates: usize, _chunks: &[f32]) -> Vec<f32> {
+            panic!("N = 1 must not call the critic")
+        }
+    }
+
+    #[test]
+    fn one_candidate_skips_the_critic() {
+        let seeds: Vec<u64> = (0..4).collect();
+        let (without, _) = run_episodes(envs(2), &seeds, &SignPolicy, None, &spec(1), &|_| {});
+        let (with, decision) = run_episodes(envs(2), &seeds, &SignPolicy, Some(&UnusedScorer), &spec(1), &|_| {});
+        assert_eq!(with, without);
+        let d = decision.unwrap();
+        assert_eq!((d.chosen, d.scores.len(), d.candidates.len()), (0, 1, 2));
+    }
+
+    #[test]
+    fn each_environment_executes_its_own_best_candidate() {
+        // Scores prefer candidate b mod N for the environment in batch row b: rows choose
+        // differently, so a mix-up of environment-major rows would execute another's chunk.
+        struct RowScorer;
+        impl ChunkScorer for RowScorer {
+            fn score(&self, _obs: &[f32], batch: usize, candidates: usize, _chunks: &[f32]) -> Vec<f32> {
+                (0..batch * candidates)
+                    .map(|r| if r % candidates == (r / candidates) % candidates { 1.0 } else { 0.0 })
+                    .collect()
+            }
+        }
+        let mut slots: Vec<Slot> = envs(3).into_iter().map(|env| Slot { env, current: None }).collect();
+        for (i, slot) in slots.iter_mut().enumerate() {
+            slot.current = Some(start(slot.env.as_mut(), i, 10 + i as u64, &spec(4)));
+        }
+        let decisions = decide(&mut slots, &[0, 1, 2], &SignPolicy, Some(&RowScorer), 4, &spec(4));
+        assert_eq!(decisions.iter().map(|d| d.chosen).collect::<Vec<_>>(), vec![0, 1, 2]);
+        for (d, slot) in decisions.iter().zip(&slots) {
+            // The queued actions are the chosen candidate's executed chunk ([N, H_a, D_a] = [4, 2, 1]).
+            let queued: Vec<f32> = slot.current.as_ref().unwrap().queue.iter().flatten().copied().collect();
+            assert_eq!(queued, d.candidates[d.chosen * 2..d.chosen * 2 + 2].to_vec());
+            assert_eq!(d.scores[d.chosen], 1.0);
+        }
     }
 
     #[test]

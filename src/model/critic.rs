@@ -15,9 +15,9 @@ use burn::tensor::{Device, Tensor};
 
 use super::ema::blend_into;
 use super::encoder::{EncoderOptions, ObsEncoder, ObsInput};
+use super::layers::Mlp;
 use super::rng::Rng;
-use super::unet::mish;
-use super::{ModelError, tensor_from_vec, tensor_to_vec};
+use super::{tensor_from_vec, tensor_to_vec};
 
 /// `critic.variant`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -30,18 +30,6 @@ pub enum CriticVariant {
 }
 
 impl CriticVariant {
-    pub fn parse(s: &str) -> Result<Self, ModelError> {
-        match s {
-            "one-step" => Ok(Self::OneStep),
-            "predictive-one-step" => Ok(Self::PredictiveOneStep),
-            "chunk" => Ok(Self::Chunk),
-            "pacl" => Ok(Self::Pacl),
-            other => Err(ModelError::Option(format!(
-                "unknown critic variant `{other}`, expected one of one-step, predictive-one-step, chunk, pacl"
-            ))),
-        }
-    }
-
     /// Whether Q sees the whole chunk and the TD target spans `K_t` steps.
     pub fn is_chunked(self) -> bool {
         matches!(self, Self::Chunk | Self::Pacl)
@@ -98,7 +86,8 @@ impl CriticOptions {
         if self.variant.is_chunked() { self.chunk } else { 1 }
     }
 
-    /// Steps one TD backup spans at most (`H_a` or 1): the `horizon` for [`chunk_transition`].
+    /// Steps one TD backup spans at most (`H_a` or 1): the `horizon` of the chunk TD target that
+    /// the pipeline reads with `ChunkDataset::chunk_target`.
     pub fn td_horizon(&self) -> usize {
         self.action_slots()
     }
@@ -112,42 +101,6 @@ impl CriticOptions {
     }
 }
 
-/// One transition of the chunk MDP, computed from an episode's rewards.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ChunkTransition {
-    /// `R_t = Σ_{k<K_t} γ^k r_{t+k}`.
-    pub reward: f32,
-    /// `K_t = min(horizon, T − t)`.
-    pub k: usize,
-    /// 1 when the episode ends within the chunk and its last step is terminal.
-    pub done: f32,
-    /// Index of the bootstrap observation `t + K_t`, clamped to the last step.
-    pub next_index: usize,
-}
-
-/// The chunk reward, `K_t`, the terminal flag and the bootstrap index at step `t` of an episode
-/// with per-step `rewards` (length `T`); `last_is_terminal` is false only for a timeout that is
-/// configured as non-terminal.
-pub fn chunk_transition(
-    rewards: &[f32],
-    t: usize,
-    horizon: usize,
-    gamma: f64,
-    last_is_terminal: bool,
-) -> ChunkTransition {
-    let len = rewards.len();
-    assert!(t < len, "step {t} outside an episode of {len} steps");
-    let k = horizon.min(len - t);
-    let reward = (0..k).map(|i| gamma.powi(i as i32) * rewards[t + i] as f64).sum::<f64>() as f32;
-    let ends = t + k == len;
-    ChunkTransition {
-        reward,
-        k,
-        done: if ends && last_is_terminal { 1.0 } else { 0.0 },
-        next_index: (t + k).min(len - 1),
-    }
-}
-
 /// Expectile loss `L_τ(u) = |τ − 1(u < 0)| u²`, averaged.
 pub fn expectile_loss(u: Tensor<1>, tau: f64) -> Tensor<1> {
     let negative = u.clone().lower_elem(0.0);
@@ -158,29 +111,6 @@ pub fn expectile_loss(u: Tensor<1>, tau: f64) -> Tensor<1> {
 /// `Y = R + (1 − d) γ^K V(z_{t+K})`, all `[B]`.
 pub fn td_target(reward: Tensor<1>, done: Tensor<1>, discount: Tensor<1>, next_value: Tensor<1>) -> Tensor<1> {
     reward + (done.neg().add_scalar(1.0)) * discount * next_value
-}
-
-/// Linear → Mish → … → Linear.
-#[derive(Module, Debug)]
-pub struct Mlp {
-    layers: Vec<Linear>,
-}
-
-impl Mlp {
-    pub fn new(dims: &[usize], device: &Device) -> Self {
-        Self { layers: dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect() }
-    }
-
-    pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
-        let last = self.layers.len() - 1;
-        for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x);
-            if i < last {
-                x = mish(x);
-            }
-        }
-        x
-    }
 }
 
 /// `f_ξ`: observation encoder and a projection to the latent `z`.
@@ -442,6 +372,8 @@ impl CriticTrainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::{ChunkDataset, ChunkTarget, EpisodeSpan, StepRef};
+    use crate::episode::{Outcome, Source};
 
     fn v(t: Tensor<1>) -> Vec<f32> {
         tensor_to_vec(t)
@@ -463,25 +395,6 @@ mod tests {
                 .abs()
                 < 1e-6
         );
-    }
-
-    #[test]
-    fn chunk_reward_and_k_near_the_end() {
-        let g = 0.9;
-        let rewards = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; // T = 6, success at the last step
-        let mid = chunk_transition(&rewards, 0, 4, g, true);
-        assert_eq!((mid.k, mid.done, mid.next_index), (4, 0.0, 4));
-        assert_eq!(mid.reward, 0.0);
-        let near = chunk_transition(&rewards, 3, 4, g, true); // K = min(4, 6 − 3) = 3
-        assert_eq!((near.k, near.done, near.next_index), (3, 1.0, 5));
-        assert!((near.reward - 0.81).abs() < 1e-6, "γ² · 1 = {}", near.reward);
-        let last = chunk_transition(&rewards, 5, 4, g, true);
-        assert_eq!((last.k, last.done, last.reward), (1, 1.0, 1.0));
-        let timeout = chunk_transition(&[0.0; 6], 4, 4, g, false);
-        assert_eq!((timeout.k, timeout.done), (2, 0.0));
-        let exact = chunk_transition(&rewards, 2, 4, g, true); // t + K = T exactly
-        assert_eq!((exact.k, exact.done), (4, 1.0));
-        assert!((exact.reward - 0.729).abs() < 1e-6);
     }
 
     #[test]
@@ -600,14 +513,33 @@ mod tests {
         opts.target_ema = 0.1;
         opts.lr = 3e-3;
         let mut trainer = CriticTrainer::new(opts.clone(), &device);
-        let mut rewards = vec![0.0; T];
-        rewards[T - 1] = 1.0;
+        // The chain as one successful episode of the pipeline's dataset (its rows are not read:
+        // the observations are the one-hot step indices below).
+        let chain = ChunkDataset {
+            obs_keys: Vec::new(),
+            state_dim: 0,
+            action_dim: 1,
+            states: Vec::new(),
+            actions: vec![0.0; T],
+            episodes: vec![EpisodeSpan {
+                start: 0,
+                len: T,
+                source: Source::Rollout,
+                outcome: Outcome::Success,
+                terminal_reward: 1.0,
+                seed: 0,
+                episode_id: 0,
+            }],
+        };
         let one_hot = |i: usize| (0..T).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
         let mut rng = Rng::new(3);
         for step in 0..steps {
-            let tr: Vec<ChunkTransition> =
-                (0..T).map(|t| chunk_transition(&rewards, t, opts.td_horizon(), opts.gamma, true)).collect();
-            let h: Vec<usize> = tr.iter().map(|x| opts.sample_h(x.k, &mut rng)).collect();
+            let tr: Vec<ChunkTarget> = (0..T)
+                .map(|t| {
+                    chain.chunk_target(StepRef { episode: 0, t: t as u32 }, opts.td_horizon(), opts.gamma as f32, true)
+                })
+                .collect();
+            let h: Vec<usize> = tr.iter().map(|x| opts.sample_h(x.steps, &mut rng)).collect();
             let rows = |idx: Vec<usize>| {
                 ObsInput::lowdim(tensor_from_vec(idx.into_iter().flat_map(one_hot).collect(), [T, 1, T], &ad))
             };
@@ -615,9 +547,9 @@ mod tests {
                 obs: rows((0..T).collect()),
                 actions: Tensor::zeros([T, 3, 1], &ad),
                 reward: tr.iter().map(|x| x.reward).collect(),
-                k: tr.iter().map(|x| x.k).collect(),
-                done: tr.iter().map(|x| x.done).collect(),
-                next_obs: rows(tr.iter().map(|x| x.next_index).collect()),
+                k: tr.iter().map(|x| x.steps).collect(),
+                done: tr.iter().map(|x| if x.done { 1.0 } else { 0.0 }).collect(),
+                next_obs: rows(tr.iter().map(|x| x.next_t).collect()),
                 dyn_obs: Some(rows((0..T).map(|t| (t + h[t]).min(T - 1)).collect())),
                 h,
             };

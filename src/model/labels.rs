@@ -9,7 +9,6 @@
 //! so an uninformative critic labels every deployment chunk null instead of calling all of them
 //! good.
 
-use super::ModelError;
 use super::adapter::Condition;
 
 /// Where a chunk comes from.
@@ -33,21 +32,6 @@ pub enum Conditioning {
     Outcome,
     QMinusV,
     Q,
-}
-
-impl Conditioning {
-    pub fn parse(s: &str) -> Result<Self, ModelError> {
-        match s {
-            "none" => Ok(Self::None),
-            "source" => Ok(Self::Source),
-            "outcome" => Ok(Self::Outcome),
-            "q-minus-v" => Ok(Self::QMinusV),
-            "q" => Ok(Self::Q),
-            other => Err(ModelError::Option(format!(
-                "unknown conditioning `{other}`, expected one of none, source, outcome, q-minus-v, q"
-            ))),
-        }
-    }
 }
 
 /// The critic's view of one chunk.

@@ -1,15 +1,18 @@
-//! Channels-last 1-D layers for the U-Net, written as large matrix products so that the
-//! CPU backend runs them as a single GEMM over `batch × time` rows instead of one small
-//! convolution per sample (profiling burn-flex showed its conv1d spending most of the step in
-//! 1-row GEMM micro-kernels at these short horizons).
+//! The layers the networks are built from. Channels-last 1-D layers for the U-Net, written as
+//! large matrix products so that the CPU backend runs them as a single GEMM over `batch × time`
+//! rows instead of one small convolution per sample (profiling burn-flex showed its conv1d
+//! spending most of the step in 1-row GEMM micro-kernels at these short horizons); and the Mish
+//! MLP of the critic's heads.
 //!
-//! Activations are `[B, T, C]`. Parameters keep PyTorch's shapes and initialisation
-//! (`Conv1d.weight: [C_out, C_in, k]`, `ConvTranspose1d.weight: [C_in, C_out, k]`, uniform
-//! `±1/√fan_in`), so the parameter count equals the PyTorch network's.
+//! Activations of the 1-D layers are `[B, T, C]`. Parameters keep PyTorch's shapes and
+//! initialisation (`Conv1d.weight: [C_out, C_in, k]`, `ConvTranspose1d.weight: [C_in, C_out, k]`,
+//! uniform `±1/√fan_in`), so the parameter count equals the PyTorch network's.
 
 use burn::module::{Module, Param};
-use burn::nn::Initializer;
+use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
+
+use super::unet::mish;
 
 fn uniform_init<const D: usize>(shape: [usize; D], fan_in: usize, fan_out: usize, device: &Device) -> Param<Tensor<D>> {
     Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false }.init_with(
@@ -190,6 +193,30 @@ impl GroupNormCl {
     }
 }
 
+/// Linear → Mish → … → Linear over `[B, C]` rows: the critic's value, Q and dynamics heads.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub(crate) layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// One linear layer per consecutive pair of `dims` (`[in, hidden…, out]`).
+    pub fn new(dims: &[usize], device: &Device) -> Self {
+        Self { layers: dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect() }
+    }
+
+    pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last {
+                x = mish(x);
+            }
+        }
+        x
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -246,5 +273,18 @@ mod tests {
             &tensor_to_vec(mine.forward(x6.clone().swap_dims(1, 2))),
             &tensor_to_vec(reference.forward(x6).swap_dims(1, 2)),
         );
+    }
+
+    #[test]
+    fn mlp_is_linear_mish_linear_without_a_final_activation() {
+        let device = Device::flex();
+        device.seed(6);
+        let mlp = Mlp::new(&[3, 5, 2], &device);
+        assert_eq!(mlp.layers.len(), 2);
+        let x = tensor_from_vec(vec![0.5, -1.0, 2.0, 0.0, 0.3, -0.7], [2, 3], &device);
+        let out = mlp.forward(x.clone());
+        assert_eq!(out.dims(), [2, 2]);
+        let by_hand = mlp.layers[1].forward(mish(mlp.layers[0].forward(x)));
+        close(&tensor_to_vec(out), &tensor_to_vec(by_hand));
     }
 }

@@ -1,7 +1,8 @@
 //! The learning side of PACL, in burn: the Diffusion Policy (observation encoders, conditional
 //! 1-D U-Net, DDPM training, DDIM sampling, EMA, normaliser), the condition adapter, the
-//! predictive action-chunk critic and its four variants, quality labelling, candidate selection,
-//! checkpoints, and the model benchmark.
+//! predictive action-chunk critic and its four variants, quality labelling, checkpoints, and the
+//! model benchmark. Choosing among candidate chunks is the rollout engine's (`crate::rollout`),
+//! which scores them through the critic.
 //!
 //! This module knows nothing of files formats of episodes or of simulators: it takes batches of
 //! plain `Vec<f32>` (or burn tensors) with their shapes written down, and returns tensors.
@@ -21,7 +22,6 @@ pub mod layers;
 pub mod normalizer;
 pub mod policy;
 pub mod rng;
-pub mod select;
 pub mod shard;
 pub mod trainer;
 pub mod unet;

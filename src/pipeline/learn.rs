@@ -262,6 +262,8 @@ impl ChunkScorer for CriticChunkScorer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::critic::CriticVariant;
+    use crate::model::encoder::EncoderOptions;
 
     #[test]
     fn cosine_schedule_starts_at_base_and_ends_at_zero() {
@@ -269,5 +271,32 @@ mod tests {
         assert!((cosine_lr(1e-4, 50, 100) - 5e-5).abs() < 1e-12);
         assert!(cosine_lr(1e-4, 100, 100).abs() < 1e-18);
         assert!(cosine_lr(1e-4, 200, 100).abs() < 1e-18);
+    }
+
+    #[test]
+    fn critic_scorer_scores_candidates_environment_major() {
+        // The rollout's min-Q over N·B candidates in one call agrees with one environment at a
+        // time: row b·N + i is candidate i of environment b.
+        let device = Device::flex();
+        device.seed(8);
+        let mut opts = CriticOptions::new(CriticVariant::Pacl, EncoderOptions::lowdim(2, 3, 16, 8), 2, 4);
+        opts.hidden_dim = 16;
+        let norms = BTreeMap::from([
+            (STATE.to_string(), MinMaxNormalizer::fit(&[0.0, 0.0, 0.0, 1.0, 1.0, 1.0], 3)),
+            (ACTION.to_string(), MinMaxNormalizer::fit(&[-1.0, -1.0, 1.0, 1.0], 2)),
+        ]);
+        let scorer = CriticChunkScorer { critic: Critic::new(&opts, &device), opts, norms, device };
+        let (b, n, chunk) = (3, 5, 4 * 2);
+        let obs: Vec<f32> = (0..b * 2 * 3).map(|i| i as f32 * 0.05).collect(); // [B, H_o, D_o]
+        let chunks: Vec<f32> = Rng::new(1).normals(b * n * chunk).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let all = scorer.score(&obs, b, n, &chunks); // [B·N]
+        assert_eq!(all.len(), b * n);
+        assert!(all.windows(2).any(|w| w[0] != w[1]), "candidates get different scores: {all:?}");
+        for env in 0..b {
+            let one = scorer.score(&obs[env * 6..(env + 1) * 6], 1, n, &chunks[env * n * chunk..(env + 1) * n * chunk]);
+            for (a, c) in one.iter().zip(&all[env * n..(env + 1) * n]) {
+                assert!((a - c).abs() < 1e-5, "environment {env}: {a} vs {c}");
+            }
+        }
     }
 }
