@@ -3,7 +3,8 @@
 //! with a `checkpoint.json` manifest. A directory is written under a temporary name and renamed
 //! into place, so a checkpoint is never half-written. Loading checks the format version and, when
 //! the caller says what it expects, the network's shape, before any weight is read; a weights file
-//! whose tensors don't fit is reported with its path.
+//! whose tensors don't fit is reported with its path. Failures are [`CheckpointError`]s, which
+//! keep the I/O, JSON or burn record error as their source.
 //!
 //! Layout of `<dir>/`: `checkpoint.json`, `model.bpk`, `ema.bpk` (policy) or `target.bpk`
 //! (critic), `optim.bpk`.
@@ -12,6 +13,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
+use burn::store::RecordError;
 use burn::tensor::Device;
 
 use super::ModelError;
@@ -41,80 +43,112 @@ pub struct Manifest<C> {
     pub train: Option<TrainOptions>,
 }
 
-fn err(path: &Path, message: impl Into<String>) -> ModelError {
-    ModelError::Checkpoint { path: path.display().to_string(), message: message.into() }
+/// Why a checkpoint could not be written or read. Every variant names the file or directory;
+/// the cause (I/O, JSON, burn's record error) is kept as the error's source.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("io error at {}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("checkpoint {}: not a directory name", path.display())]
+    NotADirectoryName { path: PathBuf },
+    #[error("checkpoint {}: {source}", path.display())]
+    WriteManifest { path: PathBuf, source: serde_json::Error },
+    #[error("checkpoint {}: not valid JSON: {source}", path.display())]
+    NotJson { path: PathBuf, source: serde_json::Error },
+    #[error("checkpoint {}: checkpoint format version {found:?}, this build reads version {CHECKPOINT_VERSION}", path.display())]
+    Version { path: PathBuf, found: Option<u64> },
+    #[error("checkpoint {}: unreadable manifest: {source}", path.display())]
+    Manifest { path: PathBuf, source: serde_json::Error },
+    #[error("checkpoint {}: holds a {found}, expected a {expected}", path.display())]
+    Kind { path: PathBuf, found: String, expected: String },
+    /// The stored network options differ from the ones the caller expects (both as JSON).
+    #[error(
+        "checkpoint {}: checkpoint of another shape: it was made with options {stored}, but {expected} was expected",
+        path.display()
+    )]
+    OtherShape { path: PathBuf, stored: String, expected: String },
+    /// A weights file whose tensors do not fit the network built from the manifest.
+    #[error("checkpoint {}: weights do not fit the network built from the manifest: {source}", path.display())]
+    Weights { path: PathBuf, source: RecordError },
+    /// Writing weights, or writing or reading an optimiser state.
+    #[error("checkpoint {}: {source}", path.display())]
+    Record { path: PathBuf, source: RecordError },
 }
 
-fn write_dir(dir: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Result<(), ModelError> {
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+}
+
+fn record(path: &Path) -> impl FnOnce(RecordError) -> CheckpointError + '_ {
+    move |source| CheckpointError::Record { path: path.to_path_buf(), source }
+}
+
+fn write_dir(dir: &Path, fill: impl FnOnce(&Path) -> Result<(), CheckpointError>) -> Result<(), CheckpointError> {
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|source| ModelError::Io { path: parent.display().to_string(), source })?;
-    let name = dir.file_name().ok_or_else(|| err(dir, "not a directory name"))?.to_string_lossy().to_string();
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let name = dir
+        .file_name()
+        .ok_or_else(|| CheckpointError::NotADirectoryName { path: dir.to_path_buf() })?
+        .to_string_lossy()
+        .to_string();
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|source| ModelError::Io { path: tmp.display().to_string(), source })?;
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     fill(&tmp)?;
     if dir.exists() {
         let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        std::fs::rename(dir, &old).map_err(|source| ModelError::Io { path: dir.display().to_string(), source })?;
-        std::fs::rename(&tmp, dir).map_err(|source| ModelError::Io { path: dir.display().to_string(), source })?;
+        std::fs::rename(dir, &old).map_err(io(dir))?;
+        std::fs::rename(&tmp, dir).map_err(io(dir))?;
         let _ = std::fs::remove_dir_all(&old);
     } else {
-        std::fs::rename(&tmp, dir).map_err(|source| ModelError::Io { path: dir.display().to_string(), source })?;
+        std::fs::rename(&tmp, dir).map_err(io(dir))?;
     }
     Ok(())
 }
 
-fn write_manifest<C: serde::Serialize>(dir: &Path, manifest: &Manifest<C>) -> Result<(), ModelError> {
+fn write_manifest<C: serde::Serialize>(dir: &Path, manifest: &Manifest<C>) -> Result<(), CheckpointError> {
     let path = dir.join(MANIFEST);
-    let text = serde_json::to_string_pretty(manifest).map_err(|e| err(&path, e.to_string()))?;
-    std::fs::write(&path, text).map_err(|source| ModelError::Io { path: path.display().to_string(), source })
+    let text = serde_json::to_string_pretty(manifest)
+        .map_err(|source| CheckpointError::WriteManifest { path: path.clone(), source })?;
+    std::fs::write(&path, text).map_err(io(&path))
 }
 
-fn read_manifest<C: serde::de::DeserializeOwned>(dir: &Path, kind: &str) -> Result<Manifest<C>, ModelError> {
+fn read_manifest<C: serde::de::DeserializeOwned>(dir: &Path, kind: &str) -> Result<Manifest<C>, CheckpointError> {
     let path = dir.join(MANIFEST);
-    let text =
-        std::fs::read_to_string(&path).map_err(|source| ModelError::Io { path: path.display().to_string(), source })?;
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
     let version: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| err(&path, format!("not valid JSON: {e}")))?;
+        serde_json::from_str(&text).map_err(|source| CheckpointError::NotJson { path: path.clone(), source })?;
     let found = version.get("format_version").and_then(|v| v.as_u64());
     if found != Some(CHECKPOINT_VERSION as u64) {
-        return Err(err(
-            &path,
-            format!("checkpoint format version {found:?}, this build reads version {CHECKPOINT_VERSION}"),
-        ));
+        return Err(CheckpointError::Version { path, found });
     }
     let manifest: Manifest<C> =
-        serde_json::from_str(&text).map_err(|e| err(&path, format!("unreadable manifest: {e}")))?;
+        serde_json::from_str(&text).map_err(|source| CheckpointError::Manifest { path: path.clone(), source })?;
     if manifest.kind != kind {
-        return Err(err(&path, format!("holds a {}, expected a {kind}", manifest.kind)));
+        return Err(CheckpointError::Kind { path, found: manifest.kind, expected: kind.to_string() });
     }
     Ok(manifest)
 }
 
-fn save_module<M: Module>(module: M, path: PathBuf) -> Result<(), ModelError> {
-    module.save_file(&path).map_err(|e| err(&path, e.to_string()))
+fn save_module<M: Module>(module: M, path: PathBuf) -> Result<(), CheckpointError> {
+    module.save_file(&path).map_err(record(&path))
 }
 
-fn load_module<M: Module>(module: M, path: PathBuf) -> Result<M, ModelError> {
-    module
-        .try_load_file(&path)
-        .map_err(|e| err(&path, format!("weights do not fit the network built from the manifest: {e}")))
+fn load_module<M: Module>(module: M, path: PathBuf) -> Result<M, CheckpointError> {
+    module.try_load_file(&path).map_err(|source| CheckpointError::Weights { path, source })
 }
 
 fn check_shape<C: serde::Serialize + PartialEq>(
     dir: &Path,
     stored: &C,
     expected: Option<&C>,
-) -> Result<(), ModelError> {
+) -> Result<(), CheckpointError> {
     match expected {
-        Some(e) if e != stored => Err(err(
-            dir,
-            format!(
-                "checkpoint of another shape: it was made with options {}, but {} was expected",
-                serde_json::to_string(stored).unwrap_or_default(),
-                serde_json::to_string(e).unwrap_or_default()
-            ),
-        )),
+        Some(e) if e != stored => Err(CheckpointError::OtherShape {
+            path: dir.to_path_buf(),
+            stored: serde_json::to_string(stored).unwrap_or_default(),
+            expected: serde_json::to_string(e).unwrap_or_default(),
+        }),
         _ => Ok(()),
     }
 }
@@ -129,7 +163,7 @@ pub fn save_policy(
         save_module(trainer.model.valid(), tmp.join("model.bpk"))?;
         save_module(trainer.ema.model.clone(), tmp.join("ema.bpk"))?;
         let path = tmp.join("optim.bpk");
-        trainer.optim.save(&path).map_err(|e| err(&path, e.to_string()))?;
+        trainer.optim.save(&path).map_err(record(&path))?;
         write_manifest(
             tmp,
             &Manifest {
@@ -143,6 +177,7 @@ pub fn save_policy(
             },
         )
     })
+    .map_err(ModelError::from)
 }
 
 /// A loaded policy checkpoint.
@@ -162,7 +197,7 @@ pub fn load_policy(dir: &Path, device: &Device, expected: Option<&PolicyOptions>
     let mut trainer = PolicyTrainer::from_model(manifest.options.clone(), train.clone(), model);
     trainer.ema = Ema { model: ema_model, schedule: train.ema.clone(), optimization_step: manifest.ema_step };
     let path = dir.join("optim.bpk");
-    trainer.optim = adamw(train.weight_decay).load(&path).map_err(|e| err(&path, e.to_string()))?;
+    trainer.optim = adamw(train.weight_decay).load(&path).map_err(record(&path))?;
     trainer.steps = manifest.steps;
     Ok(LoadedPolicy { trainer, normalizers: manifest.normalizers })
 }
@@ -177,7 +212,7 @@ pub fn save_critic(
         save_module(trainer.model.valid(), tmp.join("model.bpk"))?;
         save_module(trainer.target.valid(), tmp.join("target.bpk"))?;
         let path = tmp.join("optim.bpk");
-        trainer.optim.save(&path).map_err(|e| err(&path, e.to_string()))?;
+        trainer.optim.save(&path).map_err(record(&path))?;
         write_manifest(
             tmp,
             &Manifest {
@@ -191,6 +226,7 @@ pub fn save_critic(
             },
         )
     })
+    .map_err(ModelError::from)
 }
 
 pub struct LoadedCritic {
@@ -207,7 +243,7 @@ pub fn load_critic(dir: &Path, device: &Device, expected: Option<&CriticOptions>
     let mut trainer = CriticTrainer::from_model(manifest.options.clone(), model);
     trainer.target = target.fork(&device.clone().autodiff()).no_grad();
     let path = dir.join("optim.bpk");
-    trainer.optim = adamw(manifest.options.weight_decay).load(&path).map_err(|e| err(&path, e.to_string()))?;
+    trainer.optim = adamw(manifest.options.weight_decay).load(&path).map_err(record(&path))?;
     trainer.steps = manifest.steps;
     Ok(LoadedCritic { trainer, normalizers: manifest.normalizers })
 }
@@ -252,14 +288,36 @@ mod tests {
         let e = load_policy(&path, &device, Some(&tiny(3))).err().expect("another shape must fail");
         let msg = e.to_string();
         assert!(msg.contains("another shape") && msg.contains("pretrain"), "{msg}");
+        assert!(matches!(e, ModelError::Checkpoint(CheckpointError::OtherShape { .. })), "{e:?}");
+        // A policy's manifest does not parse as a critic's: the JSON error is the typed source.
+        let e = load_critic(&path, &device, None).err().expect("a policy is not a critic");
+        assert!(
+            matches!(&e, ModelError::Checkpoint(CheckpointError::Manifest { path: p, .. }) if p == &path.join(MANIFEST)),
+            "{e:?}"
+        );
+        assert!(std::error::Error::source(&e).is_some_and(|s| s.is::<serde_json::Error>()));
+
+        // A manifest of another kind.
+        let manifest_path = path.join(MANIFEST);
+        let original = std::fs::read_to_string(&manifest_path).unwrap();
+        std::fs::write(&manifest_path, original.replacen("\"kind\": \"policy\"", "\"kind\": \"critic\"", 1)).unwrap();
+        let e = load_policy(&path, &device, None).err().expect("a critic's manifest is not a policy's");
+        assert_eq!(e.to_string(), format!("checkpoint {}: holds a critic, expected a policy", manifest_path.display()));
+        std::fs::write(&manifest_path, &original).unwrap();
 
         // Weights that don't fit the manifest (a hand-edited manifest) fail with the file's name.
-        let manifest_path = path.join(MANIFEST);
         let text =
             std::fs::read_to_string(&manifest_path).unwrap().replacen("\"action_dim\": 2", "\"action_dim\": 5", 1);
         std::fs::write(&manifest_path, text).unwrap();
-        let msg = load_policy(&path, &device, None).err().expect("mismatched weights must fail").to_string();
+        let e = load_policy(&path, &device, None).err().expect("mismatched weights must fail");
+        let msg = e.to_string();
         assert!(msg.contains("model.bpk"), "{msg}");
+        // The burn record error stays the typed source.
+        let ModelError::Checkpoint(CheckpointError::Weights { path: weights, source }) = &e else {
+            panic!("not a weights error: {e:?}")
+        };
+        assert_eq!(weights, &path.join("model.bpk"));
+        assert!(std::error::Error::source(&e).is_some_and(|s| s.to_string() == source.to_string()));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1,8 +1,8 @@
 //! The learning side of PACL, in burn: the Diffusion Policy (observation encoders, conditional
-//! 1-D U-Net, DDPM training, DDIM sampling, EMA, normaliser), the condition adapter, the
-//! predictive action-chunk critic and its four variants, quality labelling, checkpoints, and the
-//! model benchmark. Choosing among candidate chunks is the rollout engine's (`crate::rollout`),
-//! which scores them through the critic.
+//! 1-D U-Net, DDPM training, DDIM sampling, EMA, normaliser), its data-parallel training step and
+//! its trainer, the condition adapter, the predictive action-chunk critic and its four variants,
+//! quality labelling, checkpoints, and the model benchmark. Choosing among candidate chunks is
+//! the rollout engine's (`crate::rollout`), which scores them through the critic.
 //!
 //! This module knows nothing of files formats of episodes or of simulators: it takes batches of
 //! plain `Vec<f32>` (or burn tensors) with their shapes written down, and returns tensors.
@@ -32,16 +32,12 @@ pub use burn::tensor::{Device, Int, Tensor, TensorData};
 /// Errors of the model layer.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
-    #[error("shape mismatch: {0}")]
-    Shape(String),
     #[error("invalid option: {0}")]
     Option(String),
-    #[error("checkpoint {path}: {message}")]
-    Checkpoint { path: String, message: String },
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
     #[error("backend `{0}` is not compiled into this binary (enable the cargo feature of that name)")]
     BackendUnavailable(String),
-    #[error("io error at {path}: {source}")]
-    Io { path: String, source: std::io::Error },
 }
 
 /// Builds a float tensor from a flat row-major vector and its shape.
