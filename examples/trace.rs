@@ -6,24 +6,27 @@
 //! those of `pacl demos --seed S` (default 1).
 
 use pacl::episode::Environment;
-use pacl::sim::{self, Profile, demo::Operator};
+use pacl::sim::{self, Profile, TaskId, demo::Operator};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let usage = "usage: trace TASK EPISODES [PROFILE] [--all] [--seed S]";
-    let task = args.first().expect(usage).clone();
+    let task: TaskId = args.first().expect(usage).parse().unwrap_or_else(|e| {
+        eprintln!("{e}");
+        std::process::exit(2)
+    });
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).expect(usage);
-    let profile = args.get(2).and_then(|s| Profile::parse(s)).unwrap_or(Profile::Okay);
+    let profile = args.get(2).and_then(|s| s.parse::<Profile>().ok()).unwrap_or(Profile::Okay);
     let all = args.iter().any(|a| a == "--all");
     let base_seed: u64 =
         args.iter().position(|a| a == "--seed").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(1);
-    let mut env = sim::make_env(&task).expect("known task");
+    let mut env = sim::make_env(task).expect("the scene compiles");
     let (mut successes, mut total_len) = (0, 0);
     for i in 0..n {
         let seed = sim::episode_seed(base_seed, i);
-        let mut operator = Operator::new(&task, profile, seed);
+        let mut operator = Operator::new(task, profile, seed);
         let mut obs = env.reset(seed);
-        let (mut timeline, mut last, mut len, mut success) = (String::new(), String::new(), 0, false);
+        let (mut timeline, mut last, mut len, mut success) = (String::new(), "", 0, false);
         for step in 0..env.horizon() {
             let action = operator.act(&obs);
             let phase = operator.phase_name();

@@ -16,6 +16,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
 use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Observation, Outcome, Source};
+use crate::sim::TaskId;
 
 /// Proposes action chunks for a batch of observation windows.
 pub trait ChunkPolicy: Sync {
@@ -43,7 +44,8 @@ pub struct RolloutSpec {
     pub action_offset: usize,
     /// `N`: candidates per decision; 1 means no critic.
     pub candidates: usize,
-    pub task: String,
+    /// Recorded as the episodes' task (its name).
+    pub task: TaskId,
     pub source: Source,
     /// Recorded as the episodes' producer (the checkpoint id).
     pub producer: String,
@@ -161,7 +163,7 @@ fn start(env: &mut dyn Environment, index: usize, seed: u64, spec: &RolloutSpec)
         )
     });
     let meta = EpisodeMeta {
-        task: spec.task.clone(),
+        task: spec.task.name().to_string(),
         source: spec.source,
         seed,
         episode_id: index as u64,
@@ -310,7 +312,7 @@ mod tests {
             action_horizon: 2,
             action_offset: 1,
             candidates,
-            task: "line".into(),
+            task: TaskId::Lift,
             source: Source::Rollout,
             producer: "test".into(),
         }

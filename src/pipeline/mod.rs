@@ -198,34 +198,13 @@ fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>,
     if exp.backend != crate::config::Backend::Sim {
         return Err(fail("the robot backend has no environment in this version: run with backend = \"sim\""));
     }
-    let compiled = sim::compile(task_name(exp)).map_err(fail)?;
+    let compiled = sim::compile(sim::TaskId::try_from(exp.task).map_err(fail)?).map_err(fail)?;
     Ok((0..n)
         .map(|_| {
             Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize })
                 as Box<dyn Environment>
         })
         .collect())
-}
-
-fn task_name(exp: &Experiment) -> &'static str {
-    use crate::config::Task;
-    match exp.task {
-        Task::Lift => "lift",
-        Task::Can => "can",
-        Task::Square => "square",
-        Task::Transport => "transport",
-        Task::ToolHang => "tool_hang",
-    }
-}
-
-fn profile(exp: &Experiment) -> sim::Profile {
-    use crate::config::DemoProfile;
-    match exp.data.profile {
-        DemoProfile::Better => sim::Profile::parse("better"),
-        DemoProfile::Okay => sim::Profile::parse("okay"),
-        DemoProfile::Worse => sim::Profile::parse("worse"),
-    }
-    .expect("every profile of the schema exists in the simulator")
 }
 
 fn policy_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> PolicyOptions {
@@ -441,8 +420,9 @@ impl PaclExecutor {
             let mut kept = Vec::new();
             let mut next = 0u64;
             let mut attempts = 0usize;
-            let compiled = sim::compile(task_name(exp)).map_err(fail)?;
-            let profile = profile(exp);
+            let task = sim::TaskId::try_from(exp.task).map_err(fail)?;
+            let compiled = sim::compile(task).map_err(fail)?;
+            let profile = sim::Profile::from(exp.data.profile);
             let pool = rayon::ThreadPoolBuilder::new().num_threads(self.jobs).build().map_err(fail)?;
             while kept.len() < wanted {
                 let batch = (wanted - kept.len()).max(self.jobs);
@@ -453,9 +433,7 @@ impl PaclExecutor {
                             .into_par_iter()
                             .map_init(
                                 || sim::SimEnv::new(&compiled),
-                                |env, i| {
-                                    sim::run_demo(env, task_name(exp), profile, sim::episode_seed(exp.data.seed, i), i)
-                                },
+                                |env, i| sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i),
                             )
                             .collect()
                     })
@@ -544,7 +522,7 @@ impl PaclExecutor {
             action_horizon: exp.policy.action_horizon.get() as usize,
             action_offset: policy.opts.action_start(),
             candidates,
-            task: task_name(exp).to_string(),
+            task: sim::TaskId::try_from(exp.task).map_err(fail)?,
             source,
             producer,
         };

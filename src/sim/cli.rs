@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::{Profile, demo, env::SUBSTEPS};
+use super::{Profile, TaskId, demo, env::SUBSTEPS};
 use crate::episode::{Environment, Episode, Outcome};
 use crate::episode_file;
 
@@ -35,12 +35,13 @@ pub enum TasksCommand {
 pub fn run_tasks(args: &TasksArgs) -> anyhow::Result<()> {
     match &args.command {
         None => {
-            for (name, description) in super::TASKS {
-                println!("{name:<8} {description}");
+            for task in TaskId::ALL {
+                println!("{:<8} {}", task.name(), task.description());
             }
         }
-        Some(TasksCommand::Show { task, mjcf: true }) => print!("{}", super::scene_mjcf(task)?),
+        Some(TasksCommand::Show { task, mjcf: true }) => print!("{}", super::scene_mjcf(task.parse::<TaskId>()?)),
         Some(TasksCommand::Show { task, mjcf: false }) => {
+            let task = task.parse::<TaskId>()?;
             let mut env = super::make_env(task)?;
             let obs = env.reset(0);
             println!("task        {task}");
@@ -92,10 +93,11 @@ pub struct DemosArgs {
 }
 
 fn parse_profile(s: &str) -> Result<Profile, String> {
-    Profile::parse(s).ok_or_else(|| format!("unknown profile `{s}` (better, okay, worse)"))
+    s.parse::<Profile>().map_err(|e| e.to_string())
 }
 
 pub fn run_demos(args: &DemosArgs) -> anyhow::Result<()> {
+    let task = args.task.parse::<TaskId>()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(
@@ -120,7 +122,7 @@ pub fn run_demos(args: &DemosArgs) -> anyhow::Result<()> {
     };
     let cameras = super::Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
     let episodes =
-        super::collect_demos_with(&args.task, args.episodes, args.seed, args.profile, args.jobs, &cameras, &on_done)?;
+        super::collect_demos_with(task, args.episodes, args.seed, args.profile, args.jobs, &cameras, &on_done)?;
     bar.finish();
     if let Some(e) = write_error.into_inner().expect("lock") {
         return Err(e.into());
@@ -261,7 +263,7 @@ fn thread_cpu_seconds() -> Option<f64> {
 }
 
 /// Times `steps` control steps of scripted episodes on this thread, then bare stepping.
-pub fn bench_sim(task: &str, steps: usize) -> anyhow::Result<BenchResult> {
+pub fn bench_sim(task: TaskId, steps: usize) -> anyhow::Result<BenchResult> {
     if steps == 0 {
         bail!("--steps must be positive");
     }
@@ -302,7 +304,7 @@ pub fn bench_sim(task: &str, steps: usize) -> anyhow::Result<BenchResult> {
     let bare_cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
     let per_cpu = |n: f64, cpu: Option<f64>| cpu.filter(|&c| c > 0.05).map(|c| n / c);
     Ok(BenchResult {
-        task: task.to_string(),
+        task: task.name().to_string(),
         control_steps: done_steps,
         control_steps_per_s,
         bare_physics_steps_per_s: bare,
@@ -314,7 +316,7 @@ pub fn bench_sim(task: &str, steps: usize) -> anyhow::Result<BenchResult> {
 }
 
 pub fn run_bench_sim(args: &BenchSimArgs) -> anyhow::Result<()> {
-    let result = bench_sim(&args.task, args.steps)?;
+    let result = bench_sim(args.task.parse::<TaskId>()?, args.steps)?;
     if args.json {
         println!("{}", serde_json::to_string(&result)?);
     } else {

@@ -1,16 +1,18 @@
 //! Scripted demonstrators that behave like human teleoperators (the paper's `D_h`), acting only
-//! on the low-dimensional observation. Each task is a sequence of phases (approach, descend,
-//! grasp, lift, carry, place, release, retreat) whose waypoints come from the observed object
-//! pose; the operator's imperfection comes from its [`Profile`]: a speed cap, time-correlated
+//! on the low-dimensional observation. An [`Operator`] runs one shared phase machine (approach,
+//! descend, grasp, lift, carry, lower, release, retreat, with a regrasp after a failed grasp);
+//! what differs between tasks (where to grasp, at which yaw and depth, how high to lift, where
+//! and how to put the object down) is the task's [`Script`], implemented next to its scene in
+//! [`tasks`](super::tasks) and picked by [`TaskId::script`](super::TaskId::script). The
+//! operator's imperfection comes from its [`Profile`]: a speed cap, time-correlated
 //! (Ornstein–Uhlenbeck) action noise, hesitations at phase changes, per-attempt waypoint
 //! offsets, and occasional failed grasps (closing too high) that are noticed on lifting and
-//! followed by a regrasp. Everything random is drawn from the episode's seed.
+//! followed by a regrasp. Everything random is drawn from the episode's seed, by the phase
+//! machine only: scripts are deterministic functions of the observation.
 
-use std::f64::consts::{FRAC_PI_2, PI};
-
+use super::TaskId;
 use super::math::{self, Mat3, Vec3};
 use super::rng::Rng;
-use super::tasks::{can, square};
 use crate::episode::Observation;
 
 /// How skilled the simulated operator is.
@@ -24,16 +26,13 @@ pub enum Profile {
 impl Profile {
     pub const ALL: [Profile; 3] = [Profile::Better, Profile::Okay, Profile::Worse];
 
+    /// The name used on the command line and recorded as a human episode's producer.
     pub fn name(self) -> &'static str {
         match self {
             Profile::Better => "better",
             Profile::Okay => "okay",
             Profile::Worse => "worse",
         }
-    }
-
-    pub fn parse(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|p| p.name() == name)
     }
 
     fn params(self) -> Skill {
@@ -72,6 +71,29 @@ impl std::fmt::Display for Profile {
     }
 }
 
+impl std::str::FromStr for Profile {
+    type Err = UnknownProfile;
+    fn from_str(name: &str) -> Result<Self, UnknownProfile> {
+        Self::ALL.into_iter().find(|p| p.name() == name).ok_or_else(|| UnknownProfile(name.to_string()))
+    }
+}
+
+/// A profile name that is none of [`Profile::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown profile `{0}` (better, okay, worse)")]
+pub struct UnknownProfile(pub String);
+
+impl From<crate::config::DemoProfile> for Profile {
+    fn from(profile: crate::config::DemoProfile) -> Self {
+        use crate::config::DemoProfile;
+        match profile {
+            DemoProfile::Better => Profile::Better,
+            DemoProfile::Okay => Profile::Okay,
+            DemoProfile::Worse => Profile::Worse,
+        }
+    }
+}
+
 /// The numbers behind a profile.
 #[derive(Debug, Clone, Copy)]
 struct Skill {
@@ -88,46 +110,108 @@ struct Skill {
     failed_grasp: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum TaskKind {
-    Lift,
-    Can,
-    Square,
+/// What one observation tells the operator (world frame, metres and radians).
+#[derive(Debug, Clone, Copy)]
+pub struct View {
+    /// The tool centre point.
+    pub eef: Vec3,
+    /// The gripper's orientation.
+    pub rot: Mat3,
+    /// The object's position.
+    pub obj: Vec3,
+    /// The object's rotation about world z.
+    pub obj_yaw: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Phase {
-    Approach,
-    Descend,
-    Grasp,
-    Lift,
-    Regrasp,
-    Carry,
-    Lower,
-    Release,
-    Retreat,
-}
-
-/// What one observation tells the operator.
-struct View {
-    eef: Vec3,
-    rot: Mat3,
-    obj: Vec3,
-    obj_yaw: f64,
-}
-
-fn view(obs: &Observation) -> View {
-    let eef = &obs.low_dim["robot0_eef_pos"];
-    let q = &obs.low_dim["robot0_eef_quat"];
-    let o = &obs.low_dim["object"];
-    let rot = math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64]);
-    let obj_rot = math::quat_to_mat([o[6] as f64, o[3] as f64, o[4] as f64, o[5] as f64]);
-    View {
-        eef: [eef[0] as f64, eef[1] as f64, eef[2] as f64],
-        rot,
-        obj: [o[0] as f64, o[1] as f64, o[2] as f64],
-        obj_yaw: math::yaw_of(&obj_rot),
+impl View {
+    /// Reads the arm's pose and the object's pose (the first 7 entries of `object`: position and
+    /// `[x, y, z, w]` quaternion, as every task lays it out).
+    fn of(obs: &Observation) -> Self {
+        let eef = &obs.low_dim["robot0_eef_pos"];
+        let q = &obs.low_dim["robot0_eef_quat"];
+        let o = &obs.low_dim["object"];
+        let rot = math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64]);
+        let obj_rot = math::quat_to_mat([o[6] as f64, o[3] as f64, o[4] as f64, o[5] as f64]);
+        View {
+            eef: [eef[0] as f64, eef[1] as f64, eef[2] as f64],
+            rot,
+            obj: [o[0] as f64, o[1] as f64, o[2] as f64],
+            obj_yaw: math::yaw_of(&obj_rot),
+        }
     }
+
+    /// The gripper's current yaw.
+    pub fn eef_yaw(&self) -> f64 {
+        math::yaw_of(&self.rot)
+    }
+}
+
+/// The task-specific half of a scripted operator: how to pick the object up. The shared phase
+/// machine of [`Operator`] asks these questions; the answers are deterministic functions of the
+/// observation (the operator draws everything random itself, in a fixed order).
+pub trait Script: Sync {
+    /// The point to grasp (the object's centre, or the nut's handle).
+    fn grasp_point(&self, v: &View) -> Vec3;
+    /// The gripper yaw for grasping, respecting the object's symmetry: of the yaws that grip it
+    /// alike, the one nearest the gripper's yaw now.
+    fn grasp_yaw(&self, v: &View) -> f64;
+    /// Height of the tool centre point above the grasp point when closing.
+    fn grasp_depth(&self) -> f64;
+    /// How much too high a failed grasp closes: the pads pass just above the object's top.
+    fn miss_height(&self) -> f64;
+    /// Height above the grasp point to approach at before descending.
+    fn approach_clearance(&self) -> f64;
+    /// Horizontal distance to the grasp point within which the operator descends.
+    fn centring_tolerance(&self) -> f64;
+    /// Factor on the profile's per-attempt grasp offset (below 1 for objects that must be
+    /// gripped on their axis).
+    fn offset_scale(&self) -> f64;
+    /// The height to lift the tool centre point to, given its height when the gripper closed.
+    fn lift_height(&self, grasp_eef_z: f64) -> f64;
+    /// How to put the object down once lifted; `None` for a task that is done when the object
+    /// is up (Lift): the operator then holds it.
+    fn placing(&self) -> Option<&dyn Placing>;
+}
+
+/// The task-specific half of a pick-and-place operator: how to carry, lower and release.
+pub trait Placing: Sync {
+    /// The object yaw to place at, fixed when the carry begins.
+    fn place_yaw(&self, v: &View) -> f64;
+    /// Whether the gripper should only rise, not yet move across (Can: until the can clears the
+    /// bin walls).
+    fn hold_position_while_carrying(&self, _v: &View) -> bool {
+        false
+    }
+    /// Where the gripper should go (x, y; z is ignored) so that the object ends over its goal,
+    /// and the gripper yaw.
+    fn placement(&self, v: &View, carry: &Carry) -> (Vec3, f64);
+    /// Whether the object is over its goal, ready to be lowered.
+    fn aligned(&self, v: &View, carry: &Carry) -> bool;
+    /// The release height (for [`Placing::lowered`]) and the lowest tool-centre-point target
+    /// while lowering.
+    fn release_heights(&self) -> (f64, f64);
+    /// Whether to stop going down for now (Square: above the peg, while the nut is off centre).
+    fn hold_height_while_lowering(&self, _v: &View) -> bool {
+        false
+    }
+    /// Whether the object is low enough to let go: the object's or the gripper's height below
+    /// the release height.
+    fn lowered(&self, v: &View, release_z: f64) -> bool;
+}
+
+/// What the operator fixed by the time it carries the object, for the task's placement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Carry {
+    /// The gripper yaw the object was grasped at.
+    pub grasp_yaw: f64,
+    /// [`Placing::place_yaw`] at the start of the carry.
+    pub place_yaw: f64,
+}
+
+/// The angle in `base + k·period` closest to `current`.
+pub fn nearest_symmetric(base: f64, period: f64, current: f64) -> f64 {
+    let k = ((current - base) / period).round();
+    base + k * period
 }
 
 /// The gripper pointing straight down with yaw `yaw`: x axis at angle `yaw` in the table plane,
@@ -137,35 +221,39 @@ fn down_rot(yaw: f64) -> Mat3 {
     [c, s, 0.0, s, -c, 0.0, 0.0, 0.0, -1.0]
 }
 
-/// The angle in `base + k·period` closest to `current`.
-fn nearest_symmetric(base: f64, period: f64, current: f64) -> f64 {
-    let k = ((current - base) / period).round();
-    base + k * period
+#[derive(Clone, Copy)]
+enum Phase {
+    Approach,
+    Descend,
+    Grasp,
+    Lift,
+    Regrasp,
+    /// Carrying and lowering exist only for tasks with a [`Placing`].
+    Carry(&'static dyn Placing),
+    Lower(&'static dyn Placing),
+    Release,
+    Retreat,
 }
 
-/// Where operators drop the can: inside its compartment, clear of the dividers by a can
-/// radius and a margin, on the side nearer the robot (the far corner is at the arm's reach).
-fn can_drop_point() -> Vec3 {
-    let (x0, _, y0, _) = can::target_region();
-    let margin = can::CAN_RADIUS + 0.03;
-    [x0 + margin, y0 + margin + 0.01, 0.0]
-}
-
-/// The nut yaw at which to fit the nut: its square matches the peg's at every multiple of π/2;
-/// operators avoid the ones with the handle pointing away from the robot (out of the arm's reach
-/// beyond the peg) and take the smallest turn among the rest.
-fn square_place_yaw(nut_yaw: f64) -> f64 {
-    let base = nearest_symmetric(0.0, FRAC_PI_2, nut_yaw);
-    (-2..=2)
-        .map(|k| base + k as f64 * FRAC_PI_2)
-        .filter(|yaw| yaw.cos() < 0.5)
-        .min_by(|a, b| (a - nut_yaw).abs().total_cmp(&(b - nut_yaw).abs()))
-        .expect("two of five candidates point the handle sideways or back")
+impl Phase {
+    fn name(self) -> &'static str {
+        match self {
+            Phase::Approach => "approach",
+            Phase::Descend => "descend",
+            Phase::Grasp => "grasp",
+            Phase::Lift => "lift",
+            Phase::Regrasp => "regrasp",
+            Phase::Carry(_) => "carry",
+            Phase::Lower(_) => "lower",
+            Phase::Release => "release",
+            Phase::Retreat => "retreat",
+        }
+    }
 }
 
 /// A scripted operator for one episode.
 pub struct Operator {
-    task: TaskKind,
+    script: &'static dyn Script,
     skill: Skill,
     rng: Rng,
     phase: Phase,
@@ -178,20 +266,13 @@ pub struct Operator {
     grasp_eef_z: f64,
     grasp_obj_z: f64,
     carry_z: f64,
-    /// Square: the nut yaw to place at (a multiple of π/2 with the handle not pointing away).
     place_yaw: f64,
 }
 
 impl Operator {
-    pub fn new(task: &str, profile: Profile, seed: u64) -> Self {
-        let task = match task {
-            "lift" => TaskKind::Lift,
-            "can" => TaskKind::Can,
-            "square" => TaskKind::Square,
-            other => panic!("no demonstrator for task `{other}`"),
-        };
+    pub fn new(task: TaskId, profile: Profile, seed: u64) -> Self {
         let mut op = Self {
-            task,
+            script: task.script(),
             skill: profile.params(),
             rng: Rng::stream(seed, 2),
             phase: Phase::Approach,
@@ -211,8 +292,7 @@ impl Operator {
     }
 
     fn new_attempt(&mut self, first: bool) {
-        // A can held off its axis rolls out between flat pads: operators centre round objects.
-        let s = self.skill.offset * if self.task == TaskKind::Can { 0.4 } else { 1.0 };
+        let s = self.skill.offset * self.script.offset_scale();
         self.offset = [s * self.rng.normal(), s * self.rng.normal(), 0.0];
         // A regrasp is done with more care.
         let p = if first { self.skill.failed_grasp } else { self.skill.failed_grasp / 3.0 };
@@ -228,54 +308,22 @@ impl Operator {
         }
     }
 
-    /// The grasp point of the object (its centre, or the nut's handle).
-    fn grasp_point(&self, v: &View) -> Vec3 {
-        match self.task {
-            TaskKind::Square => {
-                let (s, c) = v.obj_yaw.sin_cos();
-                // Operators take the handle towards its outer end, clear of the ring.
-                let reach = square::HANDLE_OFFSET + 0.008;
-                math::add(v.obj, [c * reach, s * reach, 0.0])
-            }
-            _ => v.obj,
-        }
-    }
-
-    /// The gripper yaw for grasping, respecting the object's symmetry.
-    fn grasp_yaw_for(&self, v: &View) -> f64 {
-        let current = math::yaw_of(&v.rot);
-        match self.task {
-            TaskKind::Lift => nearest_symmetric(v.obj_yaw, FRAC_PI_2, current),
-            TaskKind::Square => nearest_symmetric(v.obj_yaw, PI, current),
-            TaskKind::Can => nearest_symmetric(0.0, PI, current),
-        }
-    }
-
-    /// Height of the tool centre point above the grasp point when closing.
-    fn grasp_depth(&self) -> f64 {
-        match self.task {
-            TaskKind::Lift => -0.003,
-            TaskKind::Can => 0.01,
-            TaskKind::Square => 0.01,
-        }
-    }
-
     /// The current phase, for diagnostics (`approach`, `descend`, `grasp`, ...).
-    pub fn phase_name(&self) -> String {
-        format!("{:?}", self.phase).to_lowercase()
+    pub fn phase_name(&self) -> &'static str {
+        self.phase.name()
     }
 
-    /// How much too high a failed grasp closes: the pads pass just above the object's top.
-    fn miss_height(&self) -> f64 {
-        match self.task {
-            TaskKind::Can => 0.075,
-            _ => 0.045,
-        }
+    /// Where to close the gripper: the grasp point with this attempt's offset, at the grasp depth
+    /// (or too high, for an attempt that is to miss).
+    fn grasp_target(&self, v: &View) -> Vec3 {
+        let grasp = math::add(self.script.grasp_point(v), self.offset);
+        let depth = self.script.grasp_depth() + if self.miss { self.script.miss_height() } else { 0.0 };
+        math::add(grasp, [0.0, 0.0, depth])
     }
 
     /// The action for the next control step.
     pub fn act(&mut self, obs: &Observation) -> Vec<f32> {
-        let v = view(obs);
+        let v = View::of(obs);
         self.phase_steps += 1;
         let (target, yaw, grip) = self.plan(&v);
         let mut action = [0.0f64; 7];
@@ -297,7 +345,7 @@ impl Operator {
             }
         }
         // Time-correlated noise, smaller when close to the object (operators slow down).
-        let near = matches!(self.phase, Phase::Descend | Phase::Grasp | Phase::Lower);
+        let near = matches!(self.phase, Phase::Descend | Phase::Grasp | Phase::Lower(_));
         let sigma = self.skill.noise * if near { 0.4 } else { 1.0 };
         let theta: f64 = 0.25;
         let drive = sigma * (2.0 * theta - theta * theta).sqrt();
@@ -314,14 +362,14 @@ impl Operator {
         let open = -1.0;
         let close = 1.0;
         let timeout = 60;
+        let script = self.script;
         match self.phase {
             Phase::Approach => {
-                let grasp = math::add(self.grasp_point(v), self.offset);
-                let yaw = self.grasp_yaw_for(v);
-                let clearance = if self.task == TaskKind::Can { 0.11 } else { 0.07 };
-                let target = math::add(grasp, [0.0, 0.0, clearance]);
+                let grasp = math::add(script.grasp_point(v), self.offset);
+                let yaw = script.grasp_yaw(v);
+                let target = math::add(grasp, [0.0, 0.0, script.approach_clearance()]);
                 let err = math::sub(target, v.eef);
-                let yaw_err = math::wrap_angle(yaw - math::yaw_of(&v.rot)).abs();
+                let yaw_err = math::wrap_angle(yaw - v.eef_yaw()).abs();
                 if (err[0].hypot(err[1]) < 0.008 && err[2].abs() < 0.025 && yaw_err < 0.1) || self.phase_steps > timeout
                 {
                     self.grasp_yaw = yaw;
@@ -330,12 +378,10 @@ impl Operator {
                 (target, yaw, open)
             }
             Phase::Descend => {
-                let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
-                let mut target = math::add(grasp, [0.0, 0.0, depth]);
+                let mut target = self.grasp_target(v);
                 let err = math::sub(target, v.eef);
                 // Go down only while centred over the grasp point.
-                let centred = if self.task == TaskKind::Can { 0.004 } else { 0.006 };
+                let centred = script.centring_tolerance();
                 if err[0].hypot(err[1]) > centred {
                     target[2] = v.eef[2];
                 }
@@ -345,9 +391,7 @@ impl Operator {
                 (target, self.grasp_yaw, open)
             }
             Phase::Grasp => {
-                let grasp = math::add(self.grasp_point(v), self.offset);
-                let depth = self.grasp_depth() + if self.miss { self.miss_height() } else { 0.0 };
-                let target = math::add(grasp, [0.0, 0.0, depth]);
+                let target = self.grasp_target(v);
                 if self.phase_steps >= 9 {
                     self.grasp_eef_z = v.eef[2];
                     self.grasp_obj_z = v.obj[2];
@@ -356,21 +400,19 @@ impl Operator {
                 (target, self.grasp_yaw, close)
             }
             Phase::Lift => {
-                let lift_to = match self.task {
-                    TaskKind::Lift => self.grasp_eef_z + 0.12,
-                    TaskKind::Can => 1.02,
-                    TaskKind::Square => 1.02,
-                };
+                let lift_to = script.lift_height(self.grasp_eef_z);
                 let target = [v.eef[0], v.eef[1], lift_to];
                 let raised = v.eef[2] - self.grasp_eef_z;
                 let obj_raised = v.obj[2] - self.grasp_obj_z;
                 if raised > 0.035 && obj_raised < 0.5 * raised - 0.005 {
                     // Nothing came up with the gripper: the grasp failed.
                     self.enter(Phase::Regrasp);
-                } else if self.task != TaskKind::Lift && (lift_to - v.eef[2]) < 0.03 {
+                } else if let Some(placing) = script.placing()
+                    && (lift_to - v.eef[2]) < 0.03
+                {
                     self.carry_z = lift_to;
-                    self.place_yaw = square_place_yaw(v.obj_yaw);
-                    self.enter(Phase::Carry);
+                    self.place_yaw = placing.place_yaw(v);
+                    self.enter(Phase::Carry(placing));
                 }
                 (target, self.grasp_yaw, close)
             }
@@ -382,44 +424,30 @@ impl Operator {
                 }
                 (target, self.grasp_yaw, open)
             }
-            Phase::Carry => {
-                let (goal_xy, yaw) = self.placement(v);
+            Phase::Carry(placing) => {
+                let carry = self.carry();
+                let (goal_xy, yaw) = placing.placement(v, &carry);
                 let mut target = [goal_xy[0], goal_xy[1], self.carry_z];
-                // Clear the bin walls (0.9 m) with the can's bottom before moving across.
-                if self.task == TaskKind::Can && v.obj[2] - can::CAN_HALF_HEIGHT < 0.915 {
+                if placing.hold_position_while_carrying(v) {
                     target[0] = v.eef[0];
                     target[1] = v.eef[1];
                 }
-                let aligned = self.aligned(v, goal_xy);
-                if aligned || self.phase_steps > 2 * timeout {
-                    self.enter(Phase::Lower);
+                if placing.aligned(v, &carry) || self.phase_steps > 2 * timeout {
+                    self.enter(Phase::Lower(placing));
                 }
                 if self.dropped(v) {
                     self.enter(Phase::Regrasp);
                 }
                 (target, yaw, close)
             }
-            Phase::Lower => {
-                let (goal_xy, yaw) = self.placement(v);
-                let (release_z, eef_floor) = match self.task {
-                    TaskKind::Can => (0.905, 0.9),
-                    _ => (square::TABLE_TOP + 0.04, square::TABLE_TOP + 0.02),
-                };
+            Phase::Lower(placing) => {
+                let (goal_xy, yaw) = placing.placement(v, &self.carry());
+                let (release_z, eef_floor) = placing.release_heights();
                 let mut target = [goal_xy[0], goal_xy[1], eef_floor];
-                if self.task == TaskKind::Square {
-                    // Above the peg top, go down only while the nut is centred over the peg.
-                    let off = (v.obj[0] - square::PEG_POS[0]).hypot(v.obj[1] - square::PEG_POS[1]);
-                    let above_peg =
-                        v.obj[2] - square::NUT_HALF_THICKNESS > square::PEG_POS[2] + square::PEG_HALF[2] - 0.005;
-                    if above_peg && off > 0.0025 {
-                        target[2] = v.eef[2];
-                    }
+                if placing.hold_height_while_lowering(v) {
+                    target[2] = v.eef[2];
                 }
-                let obj_low = match self.task {
-                    TaskKind::Can => v.eef[2] < release_z,
-                    _ => v.obj[2] < release_z,
-                };
-                if obj_low || self.phase_steps > timeout {
+                if placing.lowered(v, release_z) || self.phase_steps > timeout {
                     self.enter(Phase::Release);
                 }
                 (target, yaw, close)
@@ -429,51 +457,110 @@ impl Operator {
                 if self.phase_steps >= 6 {
                     self.enter(Phase::Retreat);
                 }
-                (target, math::yaw_of(&v.rot), open)
+                (target, v.eef_yaw(), open)
             }
             Phase::Retreat => {
                 let target = [v.eef[0], v.eef[1], (v.eef[2] + 0.1).min(self.carry_z.max(1.0) + 0.1)];
-                (target, math::yaw_of(&v.rot), open)
+                (target, v.eef_yaw(), open)
             }
         }
     }
 
-    /// Where the gripper should go so the object ends over its goal, and the gripper yaw.
-    fn placement(&self, v: &View) -> (Vec3, f64) {
-        match self.task {
-            TaskKind::Can => {
-                let c = can_drop_point();
-                // Carry the can so that its centre (not the gripper) ends over the target.
-                let shift = math::sub(c, v.obj);
-                ([v.eef[0] + shift[0], v.eef[1] + shift[1], 0.0], self.grasp_yaw)
-            }
-            TaskKind::Square => {
-                let shift = math::sub(square::PEG_POS, v.obj);
-                // Turn the nut's square onto the peg's: the smallest turn to a multiple of π/2.
-                let residual = math::wrap_angle(v.obj_yaw - self.place_yaw);
-                let yaw = math::yaw_of(&v.rot) - residual;
-                ([v.eef[0] + shift[0], v.eef[1] + shift[1], 0.0], yaw)
-            }
-            TaskKind::Lift => (v.eef, self.grasp_yaw),
-        }
-    }
-
-    fn aligned(&self, v: &View, goal_xy: Vec3) -> bool {
-        match self.task {
-            TaskKind::Can => {
-                let c = can_drop_point();
-                (v.obj[0] - c[0]).hypot(v.obj[1] - c[1]) < 0.02
-            }
-            TaskKind::Square => {
-                let residual = math::wrap_angle(v.obj_yaw - self.place_yaw);
-                (v.obj[0] - square::PEG_POS[0]).hypot(v.obj[1] - square::PEG_POS[1]) < 0.003 && residual.abs() < 0.04
-            }
-            TaskKind::Lift => (v.eef[0] - goal_xy[0]).hypot(v.eef[1] - goal_xy[1]) < 0.01,
-        }
+    fn carry(&self) -> Carry {
+        Carry { grasp_yaw: self.grasp_yaw, place_yaw: self.place_yaw }
     }
 
     /// The object fell out of the gripper while carrying.
     fn dropped(&self, v: &View) -> bool {
-        math::norm(math::sub(self.grasp_point(v), v.eef)) > 0.08
+        math::norm(math::sub(self.script.grasp_point(v), v.eef)) > 0.08
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Profile, TaskId};
+    use crate::episode::Outcome;
+    use crate::sim;
+
+    /// FNV-1a over the bits of every action: any change in a draw or an action changes it.
+    fn fingerprint(actions: &[f32]) -> u64 {
+        actions
+            .iter()
+            .flat_map(|a| a.to_bits().to_le_bytes())
+            .fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    }
+
+    /// Episodes `episode_seed(17, i)` of every task and profile: length, success, fingerprint of
+    /// the actions. Recorded before the task-specific decisions moved into `tasks::*` behind
+    /// [`super::Script`]; the indices cover regrasps after a failed grasp (lift 7, 21), drops
+    /// while carrying (can worse 13, square worse 5) and a failed episode (square worse 0).
+    /// The numbers depend on MuJoCo's and libm's floating point: a new MuJoCo version or
+    /// platform may change them without any change here (then re-record, after checking the
+    /// lengths and outcomes still look like the operators').
+    const GOLDEN: [(TaskId, Profile, u64, usize, bool, u64); 45] = [
+        (TaskId::Lift, Profile::Better, 0, 40, true, 0x230d477689a96734),
+        (TaskId::Lift, Profile::Better, 5, 34, true, 0x73474f31daec0ad2),
+        (TaskId::Lift, Profile::Better, 7, 38, true, 0xfba6a43e961e9fc4),
+        (TaskId::Lift, Profile::Better, 13, 38, true, 0xf73777ddf786181f),
+        (TaskId::Lift, Profile::Better, 21, 38, true, 0x8c8e26d1202a5f82),
+        (TaskId::Lift, Profile::Okay, 0, 42, true, 0xa9e11d1f6eeac4c3),
+        (TaskId::Lift, Profile::Okay, 5, 36, true, 0x67a5c48138dca544),
+        (TaskId::Lift, Profile::Okay, 7, 78, true, 0x3beb3aa55e49c7c5),
+        (TaskId::Lift, Profile::Okay, 13, 45, true, 0x2289cb468539a2b4),
+        (TaskId::Lift, Profile::Okay, 21, 39, true, 0xa949b882b2c4f04d),
+        (TaskId::Lift, Profile::Worse, 0, 57, true, 0x9d53b0e236d47300),
+        (TaskId::Lift, Profile::Worse, 5, 61, true, 0xe853ede24f0f92d2),
+        (TaskId::Lift, Profile::Worse, 7, 119, true, 0xa9b0f252a70ed047),
+        (TaskId::Lift, Profile::Worse, 13, 122, true, 0xc6665033c1e71415),
+        (TaskId::Lift, Profile::Worse, 21, 118, true, 0xa94e0b35aae6455d),
+        (TaskId::Can, Profile::Better, 0, 133, true, 0x08759738a2699626),
+        (TaskId::Can, Profile::Better, 5, 110, true, 0xddb8d9bcec979505),
+        (TaskId::Can, Profile::Better, 7, 138, true, 0xb1dae79e2693ef4b),
+        (TaskId::Can, Profile::Better, 13, 154, true, 0x3b3cd3256c711140),
+        (TaskId::Can, Profile::Better, 21, 133, true, 0xeb3e107a3af61859),
+        (TaskId::Can, Profile::Okay, 0, 143, true, 0x9c08658007fc3d8c),
+        (TaskId::Can, Profile::Okay, 5, 123, true, 0x9bfe7499ee8ef51a),
+        (TaskId::Can, Profile::Okay, 7, 224, true, 0xcba0d0f142f0e498),
+        (TaskId::Can, Profile::Okay, 13, 162, true, 0xe3a5c404cd7af751),
+        (TaskId::Can, Profile::Okay, 21, 141, true, 0x488a35e83743d5c9),
+        (TaskId::Can, Profile::Worse, 0, 191, true, 0xb2ebf465697482c5),
+        (TaskId::Can, Profile::Worse, 5, 188, true, 0x3f749252df2b81be),
+        (TaskId::Can, Profile::Worse, 7, 329, true, 0x0875ae183eda6a24),
+        (TaskId::Can, Profile::Worse, 13, 297, true, 0x9d25b9920b73ee80),
+        (TaskId::Can, Profile::Worse, 21, 296, true, 0x023d5debd8b946b5),
+        (TaskId::Square, Profile::Better, 0, 129, true, 0x5172104660fe773c),
+        (TaskId::Square, Profile::Better, 5, 124, true, 0xff36b1c59ace57d7),
+        (TaskId::Square, Profile::Better, 7, 112, true, 0x163a0b8737dc08e8),
+        (TaskId::Square, Profile::Better, 13, 104, true, 0xcaa553f226b617c8),
+        (TaskId::Square, Profile::Better, 21, 115, true, 0xaeb50a04cfb0750e),
+        (TaskId::Square, Profile::Okay, 0, 128, true, 0xb674a62d91daabc1),
+        (TaskId::Square, Profile::Okay, 5, 142, true, 0x14a583b1f6fb2582),
+        (TaskId::Square, Profile::Okay, 7, 145, true, 0xba67727af5ae5853),
+        (TaskId::Square, Profile::Okay, 13, 146, true, 0x24aa8230e888658d),
+        (TaskId::Square, Profile::Okay, 21, 147, true, 0x6b82d12d39b9140a),
+        (TaskId::Square, Profile::Worse, 0, 400, false, 0xce3ff7778a0892e6),
+        (TaskId::Square, Profile::Worse, 5, 350, true, 0xf6ec53dce4e311ec),
+        (TaskId::Square, Profile::Worse, 7, 258, true, 0x76b902a85e808c2a),
+        (TaskId::Square, Profile::Worse, 13, 229, true, 0x3540de059840a5b4),
+        (TaskId::Square, Profile::Worse, 21, 213, true, 0x89957510a2652e81),
+    ];
+
+    #[test]
+    fn scripted_demos_are_deterministic_per_seed() {
+        let mut failures = Vec::new();
+        for task in TaskId::ALL {
+            let mut env = sim::make_env(task).unwrap();
+            for &(_, profile, i, length, success, hash) in GOLDEN.iter().filter(|g| g.0 == task) {
+                let e = sim::run_demo(&mut env, task, profile, sim::episode_seed(17, i), i);
+                let got = (e.len(), e.outcome == Outcome::Success, fingerprint(&e.actions));
+                if got != (length, success, hash) {
+                    failures.push(format!(
+                        "{task} {profile} {i}: got ({}, {}, {:#018x}), want ({length}, {success}, {hash:#018x})",
+                        got.0, got.1, got.2
+                    ));
+                }
+            }
+        }
+        assert!(failures.is_empty(), "scripted episodes changed:\n{}", failures.join("\n"));
     }
 }

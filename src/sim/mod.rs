@@ -4,7 +4,10 @@
 //! like human operators of varying skill ([`demo`]), and parallel, deterministic collection of
 //! demonstrations. Only [`mj`] touches the MuJoCo binding.
 //!
-//! Entry points for the pipeline: [`make_env`], [`compile`], [`collect_demos`].
+//! A task is a [`TaskId`] everywhere below the command line: its name is parsed once, at the
+//! edge, and each `TaskId` maps to its scene and success check ([`env::Task`]) and its scripted
+//! operator's decisions ([`demo::Script`]), both in its module of [`tasks`]. Entry points for the
+//! pipeline: [`make_env`], [`compile`], [`run_demo`], [`collect_demos`].
 
 pub mod cli;
 pub mod demo;
@@ -21,7 +24,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use rayon::prelude::*;
 
-pub use demo::Profile;
+pub use demo::{Profile, UnknownProfile};
 pub use env::{CameraError, CompiledTask, SimEnv};
 
 use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Outcome, Source};
@@ -57,6 +60,24 @@ impl TaskId {
             TaskId::Square => "Fit the square nut over the square peg; 1 Panda, horizon 400",
         }
     }
+
+    /// The task's scene, randomisation, observation and success check.
+    fn definition(self) -> Box<dyn env::Task> {
+        match self {
+            TaskId::Lift => Box::new(tasks::lift::Lift::default()),
+            TaskId::Can => Box::new(tasks::can::Can::default()),
+            TaskId::Square => Box::new(tasks::square::Square::default()),
+        }
+    }
+
+    /// The task's scripted-operator decisions, for [`demo::Operator`].
+    pub fn script(self) -> &'static dyn demo::Script {
+        match self {
+            TaskId::Lift => &tasks::lift::LiftScript,
+            TaskId::Can => &tasks::can::CanScript,
+            TaskId::Square => &tasks::square::SquareScript,
+        }
+    }
 }
 
 impl std::fmt::Display for TaskId {
@@ -88,24 +109,33 @@ impl TryFrom<crate::config::Task> for TaskId {
     }
 }
 
-/// The tasks this module provides, with a one-line description each.
-pub const TASKS: [(&str, &str); 3] = [
-    ("lift", "Lift a ~4 cm cube until its centre is 4 cm above the table; 1 Panda, horizon 400"),
-    ("can", "Move a can from bin 1 into its compartment of bin 2; 1 Panda, horizon 400"),
-    ("square", "Fit the square nut over the square peg; 1 Panda, horizon 400"),
-];
-
 /// Errors of the simulation entry points.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     #[error("unknown task `{name}` (known: {known})")]
     UnknownTask { name: String, known: String },
-    #[error("task `{0:?}` is not simulated in this version (simulated: lift, can, square)")]
+    #[error(
+        "task `{}` is not simulated in this version (simulated: {})",
+        experiment_name(*.0),
+        TaskId::ALL.map(TaskId::name).join(", ")
+    )]
     NotSimulated(crate::config::Task),
     #[error(transparent)]
     MuJoCo(#[from] mj::MjError),
     #[error(transparent)]
     Camera(#[from] env::CameraError),
+}
+
+/// The name of a task in experiment files (`config::Task`'s serde name).
+fn experiment_name(task: crate::config::Task) -> &'static str {
+    use crate::config::Task;
+    match task {
+        Task::Lift => "lift",
+        Task::Can => "can",
+        Task::Square => "square",
+        Task::Transport => "transport",
+        Task::ToolHang => "tool_hang",
+    }
 }
 
 /// Camera images to record with each observation (none by default: low-dim runs render
@@ -133,36 +163,25 @@ impl Cameras {
     }
 }
 
-fn new_task(name: &str) -> Result<Box<dyn env::Task>, SimError> {
-    Ok(match name {
-        "lift" => Box::new(tasks::lift::Lift::default()),
-        "can" => Box::new(tasks::can::Can::default()),
-        "square" => Box::new(tasks::square::Square::default()),
-        _ => {
-            return Err(SimError::UnknownTask { name: name.to_string(), known: TASKS.map(|(n, _)| n).join(", ") });
-        }
-    })
-}
-
 /// The full scene MJCF of a task.
-pub fn scene_mjcf(task: &str) -> Result<String, SimError> {
-    Ok(env::scene_xml(new_task(task)?.as_ref()))
+pub fn scene_mjcf(task: TaskId) -> String {
+    env::scene_xml(task.definition().as_ref())
 }
 
 /// Compiles a task's scene once per process and shares it (cheap to clone).
-pub fn compile(task: &str) -> Result<CompiledTask, SimError> {
-    static CACHE: OnceLock<Mutex<BTreeMap<String, CompiledTask>>> = OnceLock::new();
+pub fn compile(task: TaskId) -> Result<CompiledTask, SimError> {
+    static CACHE: OnceLock<Mutex<BTreeMap<TaskId, CompiledTask>>> = OnceLock::new();
     let cache = CACHE.get_or_init(Default::default);
-    if let Some(found) = cache.lock().expect("cache lock").get(task) {
+    if let Some(found) = cache.lock().expect("cache lock").get(&task) {
         return Ok(found.clone());
     }
-    let compiled = CompiledTask::compile(new_task(task)?)?;
-    cache.lock().expect("cache lock").insert(task.to_string(), compiled.clone());
+    let compiled = CompiledTask::compile(task.definition())?;
+    cache.lock().expect("cache lock").insert(task, compiled.clone());
     Ok(compiled)
 }
 
 /// A fresh environment of a task (its own simulation state over the shared scene).
-pub fn make_env(task: &str) -> Result<SimEnv, SimError> {
+pub fn make_env(task: TaskId) -> Result<SimEnv, SimError> {
     Ok(SimEnv::new(&compile(task)?))
 }
 
@@ -173,12 +192,13 @@ pub fn episode_seed(seed: u64, index: u64) -> u64 {
     r.next_u64()
 }
 
-/// Runs one scripted demonstration: reset with `seed`, act until success or the horizon.
-pub fn run_demo(env: &mut SimEnv, task: &str, profile: Profile, seed: u64, episode_id: u64) -> Episode {
+/// Runs one scripted demonstration of `task` in `env` (an environment of that task): reset
+/// with `seed`, act until success or the horizon.
+pub fn run_demo(env: &mut SimEnv, task: TaskId, profile: Profile, seed: u64, episode_id: u64) -> Episode {
     let mut operator = demo::Operator::new(task, profile, seed);
     let mut observation = env.reset(seed);
     let meta = EpisodeMeta {
-        task: task.to_string(),
+        task: task.name().to_string(),
         source: Source::Human,
         seed,
         episode_id,
@@ -206,7 +226,7 @@ pub fn run_demo(env: &mut SimEnv, task: &str, profile: Profile, seed: u64, episo
 /// `i` uses [`episode_seed`]`(seed, i)`, so the result is identical for any `jobs`.
 /// `on_done` is called once per finished episode (progress reporting).
 pub fn collect_demos_with(
-    task: &str,
+    task: TaskId,
     n: usize,
     seed: u64,
     profile: Profile,
@@ -236,6 +256,57 @@ pub fn collect_demos_with(
 }
 
 /// [`collect_demos_with`] without progress reporting.
-pub fn collect_demos(task: &str, n: usize, seed: u64, profile: Profile, jobs: usize) -> Result<Vec<Episode>, SimError> {
+pub fn collect_demos(
+    task: TaskId,
+    n: usize,
+    seed: u64,
+    profile: Profile,
+    jobs: usize,
+) -> Result<Vec<Episode>, SimError> {
     collect_demos_with(task, n, seed, profile, jobs, &Cameras::default(), &|_| {})
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{DemoProfile, Task};
+
+    /// The serde name of a config enum value (what an experiment file says).
+    fn serde_name(value: &impl serde::Serialize) -> String {
+        serde_json::to_value(value).unwrap().as_str().unwrap().to_string()
+    }
+
+    #[test]
+    fn task_ids_parse_from_their_names_and_convert_from_the_config() {
+        for task in TaskId::ALL {
+            assert_eq!(task.name().parse::<TaskId>().unwrap(), task);
+            assert_eq!(task.to_string(), task.name());
+        }
+        let err = "stack".parse::<TaskId>().unwrap_err().to_string();
+        assert_eq!(err, "unknown task `stack` (known: lift, can, square)");
+        for task in [Task::Lift, Task::Can, Task::Square] {
+            assert_eq!(TaskId::try_from(task).unwrap().name(), serde_name(&task));
+        }
+        for task in [Task::Transport, Task::ToolHang] {
+            let err = TaskId::try_from(task).unwrap_err().to_string();
+            assert_eq!(
+                err,
+                format!("task `{}` is not simulated in this version (simulated: lift, can, square)", serde_name(&task))
+            );
+        }
+    }
+
+    #[test]
+    fn profiles_parse_from_their_names_and_convert_from_the_config() {
+        for profile in Profile::ALL {
+            assert_eq!(profile.name().parse::<Profile>().unwrap(), profile);
+        }
+        assert_eq!(
+            "great".parse::<Profile>().unwrap_err().to_string(),
+            "unknown profile `great` (better, okay, worse)"
+        );
+        for profile in [DemoProfile::Better, DemoProfile::Okay, DemoProfile::Worse] {
+            assert_eq!(Profile::from(profile).name(), serde_name(&profile));
+        }
+    }
 }

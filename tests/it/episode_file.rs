@@ -1,7 +1,7 @@
 //! Episode files: MCAP round trip of real simulated episodes, atomic writes, clear errors.
 
 use pacl::episode_file::{EpisodeFileError, read_dir, read_episode, write_episode};
-use pacl::sim::{self, Profile};
+use pacl::sim::{self, Profile, TaskId};
 
 fn tempdir(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("pacl-it-{name}-{}", std::process::id()));
@@ -13,7 +13,7 @@ fn tempdir(name: &str) -> std::path::PathBuf {
 #[test]
 fn episodes_round_trip_through_mcap_bit_for_bit() {
     let dir = tempdir("roundtrip");
-    let episodes = sim::collect_demos("lift", 2, 5, Profile::Worse, 1).unwrap();
+    let episodes = sim::collect_demos(TaskId::Lift, 2, 5, Profile::Worse, 1).unwrap();
     for (i, episode) in episodes.iter().enumerate() {
         write_episode(&dir.join(format!("ep{i}.mcap")), episode).unwrap();
     }
@@ -28,7 +28,7 @@ fn episodes_round_trip_through_mcap_bit_for_bit() {
 #[test]
 fn truncated_and_foreign_files_fail_naming_the_file() {
     let dir = tempdir("bad");
-    let episode = sim::collect_demos("lift", 1, 1, Profile::Okay, 1).unwrap().remove(0);
+    let episode = sim::collect_demos(TaskId::Lift, 1, 1, Profile::Okay, 1).unwrap().remove(0);
     let good = dir.join("good.mcap");
     write_episode(&good, &episode).unwrap();
     let bytes = std::fs::read(&good).unwrap();

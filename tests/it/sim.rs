@@ -8,11 +8,11 @@ use pacl::sim::mj::Obj;
 use pacl::sim::panda::{self, JOINT_LIMITS};
 use pacl::sim::rng::Rng;
 use pacl::sim::tasks::{can, lift, square};
-use pacl::sim::{self as sim, Profile};
+use pacl::sim::{self as sim, Profile, TaskId};
 
 #[test]
 fn panda_tcp_matches_the_joint_table_in_every_task() {
-    for task in ["lift", "can", "square"] {
+    for task in TaskId::ALL {
         let compiled = sim::compile(task).unwrap();
         let mut env = sim::SimEnv::new(&compiled);
         env.reset(0);
@@ -38,18 +38,18 @@ fn panda_tcp_matches_the_joint_table_in_every_task() {
 
 #[test]
 fn panda_names_and_limits_are_in_the_scene() {
-    let compiled = sim::compile("lift").unwrap();
+    let compiled = sim::compile(TaskId::Lift).unwrap();
     let model = &compiled.model;
     model.id(Obj::Body, "robot0_base").unwrap();
     model.id(Obj::Site, "robot0_ee").unwrap();
     for j in 1..=7 {
         model.id(Obj::Joint, &format!("robot0_joint{j}")).unwrap();
     }
-    let xml = sim::scene_mjcf("lift").unwrap();
+    let xml = sim::scene_mjcf(TaskId::Lift);
     assert!(xml.contains("range=\"-3.0718 -0.0698\""), "joint 4 limits");
     assert!(xml.contains("ctrlrange=\"-12 12\""), "wrist torque limits");
     // The home pose points the gripper down, above the table centre.
-    let mut env = sim::make_env("lift").unwrap();
+    let mut env = sim::make_env(TaskId::Lift).unwrap();
     let obs = env.reset(0);
     let eef = &obs.low_dim["robot0_eef_pos"];
     assert!(eef[2] > 0.9 && eef[2] < 1.1 && eef[0].abs() < 0.2, "home TCP {eef:?}");
@@ -82,7 +82,7 @@ fn drive_to(env: &mut sim::SimEnv, target: math::Vec3, target_rot: &math::Mat3, 
 
 #[test]
 fn controller_reaches_a_target_pose() {
-    let mut env = sim::make_env("lift").unwrap();
+    let mut env = sim::make_env(TaskId::Lift).unwrap();
     env.reset(5);
     let ids = env.controller(0).ids.clone();
     let start = env.sim().site_pos(ids.ee_site);
@@ -97,7 +97,7 @@ fn controller_reaches_a_target_pose() {
 
 #[test]
 fn zero_action_holds_the_pose_and_one_action_moves_about_its_scale() {
-    let mut env = sim::make_env("lift").unwrap();
+    let mut env = sim::make_env(TaskId::Lift).unwrap();
     let obs = env.reset(1);
     let p0 = obs.low_dim["robot0_eef_pos"].clone();
     let mut obs = obs;
@@ -145,10 +145,10 @@ fn success_checks_on_constructed_states() {
 #[test]
 fn success_checks_read_the_simulated_state() {
     // Put the object where the check must pass, and where it must not, in the real scenes.
-    let cases: [(&str, &str, [f64; 3], [f64; 3]); 3] = [
-        ("lift", "cube_joint", [0.0, 0.0, 0.9], [0.0, 0.0, 0.822]),
+    let cases: [(TaskId, &str, [f64; 3], [f64; 3]); 3] = [
+        (TaskId::Lift, "cube_joint", [0.0, 0.0, 0.9], [0.0, 0.0, 0.822]),
         (
-            "can",
+            TaskId::Can,
             "Can_joint",
             {
                 let c = can::target_center();
@@ -156,7 +156,7 @@ fn success_checks_read_the_simulated_state() {
             },
             [0.1, -0.25, 0.871],
         ),
-        ("square", "SquareNut_joint", [square::PEG_POS[0], square::PEG_POS[1], 0.83], [-0.11, 0.15, 0.83]),
+        (TaskId::Square, "SquareNut_joint", [square::PEG_POS[0], square::PEG_POS[1], 0.83], [-0.11, 0.15, 0.83]),
     ];
     for (task, joint, good, bad) in cases {
         let compiled = sim::compile(task).unwrap();
@@ -174,53 +174,53 @@ fn success_checks_read_the_simulated_state() {
 
 #[test]
 fn reset_is_a_function_of_the_seed() {
-    let mut a = sim::make_env("square").unwrap();
-    let mut b = sim::make_env("square").unwrap();
+    let mut a = sim::make_env(TaskId::Square).unwrap();
+    let mut b = sim::make_env(TaskId::Square).unwrap();
     assert_eq!(a.reset(42), b.reset(42));
     assert_ne!(a.reset(42).low_dim["object"], b.reset(43).low_dim["object"]);
     // Lift's cube size is redrawn each episode: the rest height follows it.
-    let mut lift_env = sim::make_env("lift").unwrap();
+    let mut lift_env = sim::make_env(TaskId::Lift).unwrap();
     let heights: Vec<f32> = (0..6).map(|s| lift_env.reset(s).low_dim["object"][2]).collect();
     assert!(heights.iter().any(|&h| (h - heights[0]).abs() > 1e-4), "cube heights {heights:?}");
 }
 
 #[test]
 fn parallel_collection_is_bit_identical_for_any_worker_count() {
-    let one = sim::collect_demos("lift", 4, 9, Profile::Okay, 1).unwrap();
-    let three = sim::collect_demos("lift", 4, 9, Profile::Okay, 3).unwrap();
+    let one = sim::collect_demos(TaskId::Lift, 4, 9, Profile::Okay, 1).unwrap();
+    let three = sim::collect_demos(TaskId::Lift, 4, 9, Profile::Okay, 3).unwrap();
     assert_eq!(one, three);
     assert!(one.windows(2).all(|w| w[0].meta.seed != w[1].meta.seed));
 }
 
-fn assert_demos_succeed(task: &str, n: usize) {
+fn assert_demos_succeed(task: TaskId, n: usize) {
     let episodes = sim::collect_demos(task, n, 2024, Profile::Okay, 0).unwrap();
     let ok = episodes.iter().filter(|e| e.outcome == Outcome::Success).count();
     let lengths: Vec<usize> = episodes.iter().map(|e| e.len()).collect();
     assert_eq!(ok, n, "{task}: {ok}/{n} scripted episodes succeeded, lengths {lengths:?}");
     for e in &episodes {
-        assert_eq!(e.obs_dims["object"], if task == "lift" { 10 } else { 14 });
+        assert_eq!(e.obs_dims["object"], if task == TaskId::Lift { 10 } else { 14 });
         assert!(e.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
     }
 }
 
 #[test]
 fn lift_demonstrations_succeed() {
-    assert_demos_succeed("lift", 3);
+    assert_demos_succeed(TaskId::Lift, 3);
 }
 
 #[test]
 fn can_demonstrations_succeed() {
-    assert_demos_succeed("can", 3);
+    assert_demos_succeed(TaskId::Can, 3);
 }
 
 #[test]
 fn square_demonstrations_succeed() {
-    assert_demos_succeed("square", 3);
+    assert_demos_succeed(TaskId::Square, 3);
 }
 
 #[test]
 fn cameras_need_the_render_feature_or_render_images() {
-    let env = sim::make_env("lift").unwrap();
+    let env = sim::make_env(TaskId::Lift).unwrap();
     let result = env.with_cameras(&["agentview", "robot0_eye_in_hand"], 84, 84);
     if cfg!(feature = "render") {
         let mut env = result.unwrap();
@@ -239,9 +239,9 @@ fn cameras_need_the_render_feature_or_render_images() {
 
 #[test]
 fn unknown_cameras_and_tasks_are_refused_by_name() {
-    assert!(sim::make_env("stack").err().unwrap().to_string().contains("unknown task `stack`"));
+    assert!("stack".parse::<TaskId>().unwrap_err().to_string().contains("unknown task `stack`"));
     if cfg!(feature = "render") {
-        let err = sim::make_env("lift").unwrap().with_cameras(&["sideview"], 84, 84).err().unwrap();
+        let err = sim::make_env(TaskId::Lift).unwrap().with_cameras(&["sideview"], 84, 84).err().unwrap();
         assert!(err.to_string().contains("sideview"), "{err}");
     }
 }

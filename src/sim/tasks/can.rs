@@ -5,11 +5,16 @@
 //! must be below 0.9 m. The can starts anywhere in bin 1 (0.05 m from the walls, its radius kept
 //! inside) with a random yaw. Success: inside the compartment and released (robosuite's
 //! reach-reward proxy). Object observation (14-D): `Can_pos`, `Can_quat`,
-//! `Can_to_robot0_eef_pos`, `Can_to_robot0_eef_quat`.
+//! `Can_to_robot0_eef_pos`, `Can_to_robot0_eef_quat`. The scripted operator ([`CanScript`])
+//! grips the can on its axis, rises until it clears the bin walls, carries it over the near side
+//! of its compartment and lets it go just above the floor.
+
+use std::f64::consts::PI;
 
 use super::{FreeObject, object_in_gripper_obs, random_yaw, released};
+use crate::sim::demo::{Carry, Placing, Script, View, nearest_symmetric};
 use crate::sim::env::{ArmState, Task};
-use crate::sim::math::Vec3;
+use crate::sim::math::{self, Vec3};
 use crate::sim::mj::{MjError, Model, Sim};
 use crate::sim::panda::ArmMount;
 use crate::sim::rng::Rng;
@@ -133,5 +138,92 @@ impl Task for Can {
 
     fn success(&self, sim: &Sim, arms: &[ArmState]) -> bool {
         can_success(self.can.pos(sim), arms)
+    }
+}
+
+/// Where operators drop the can: inside its compartment, clear of the dividers by a can radius
+/// and a margin, on the side nearer the robot (the far corner is at the arm's reach).
+pub fn drop_point() -> Vec3 {
+    let (x0, _, y0, _) = target_region();
+    let margin = CAN_RADIUS + 0.03;
+    [x0 + margin, y0 + margin + 0.01, 0.0]
+}
+
+/// The scripted operator's decisions for Can.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CanScript;
+
+impl Script for CanScript {
+    fn grasp_point(&self, v: &View) -> Vec3 {
+        v.obj
+    }
+
+    /// A can is round: any yaw grips it; operators keep the gripper square to the table's axes.
+    fn grasp_yaw(&self, v: &View) -> f64 {
+        nearest_symmetric(0.0, PI, v.eef_yaw())
+    }
+
+    fn grasp_depth(&self) -> f64 {
+        0.01
+    }
+
+    fn miss_height(&self) -> f64 {
+        0.075
+    }
+
+    /// Higher than over the other objects: the can's top is 5 cm above its centre.
+    fn approach_clearance(&self) -> f64 {
+        0.11
+    }
+
+    fn centring_tolerance(&self) -> f64 {
+        0.004
+    }
+
+    /// A can held off its axis rolls out between flat pads: operators centre round objects.
+    fn offset_scale(&self) -> f64 {
+        0.4
+    }
+
+    fn lift_height(&self, _grasp_eef_z: f64) -> f64 {
+        1.02
+    }
+
+    fn placing(&self) -> Option<&dyn Placing> {
+        Some(self)
+    }
+}
+
+impl Placing for CanScript {
+    /// Any: the can is round.
+    fn place_yaw(&self, v: &View) -> f64 {
+        v.obj_yaw
+    }
+
+    /// Clear the bin walls (0.9 m) with the can's bottom before moving across.
+    fn hold_position_while_carrying(&self, v: &View) -> bool {
+        v.obj[2] - CAN_HALF_HEIGHT < 0.915
+    }
+
+    /// Carry the can so that its centre (not the gripper) ends over the drop point.
+    fn placement(&self, v: &View, carry: &Carry) -> (Vec3, f64) {
+        let shift = math::sub(drop_point(), v.obj);
+        ([v.eef[0] + shift[0], v.eef[1] + shift[1], 0.0], carry.grasp_yaw)
+    }
+
+    fn aligned(&self, v: &View, _carry: &Carry) -> bool {
+        let c = drop_point();
+        (v.obj[0] - c[0]).hypot(v.obj[1] - c[1]) < 0.02
+    }
+
+    /// The gripper down to the walls' height (0.9 m): the can's bottom is then a few centimetres
+    /// above bin 2's floor.
+    fn release_heights(&self) -> (f64, f64) {
+        (0.905, 0.9)
+    }
+
+    /// Judged by the gripper's height.
+    fn lowered(&self, v: &View, release_z: f64) -> bool {
+        v.eef[2] < release_z
     }
 }

@@ -2,9 +2,13 @@
 //! with its top at 0.8 m; the cube's half-extents are drawn from U[0.020, 0.022] m per axis and
 //! its centre from ±0.03 m around the table centre with a random yaw. Success: the cube's centre
 //! is more than 0.04 m above the table top. Object observation (10-D): `cube_pos` (3),
-//! `cube_quat` (4, xyzw), `gripper_to_cube_pos` = eef − cube (3).
+//! `cube_quat` (4, xyzw), `gripper_to_cube_pos` = eef − cube (3). The scripted operator
+//! ([`LiftScript`]) grips the cube across two faces and raises it 12 cm; there is nothing to place.
+
+use std::f64::consts::FRAC_PI_2;
 
 use super::{FreeObject, random_yaw};
+use crate::sim::demo::{Placing, Script, View, nearest_symmetric};
 use crate::sim::env::{ArmState, Task};
 use crate::sim::math::{self, Vec3};
 use crate::sim::mj::{MjError, Model, Obj, Sim};
@@ -79,5 +83,50 @@ impl Task for Lift {
 
     fn success(&self, sim: &Sim, _arms: &[ArmState]) -> bool {
         cube_lifted(self.cube.pos(sim)[2])
+    }
+}
+
+/// The scripted operator's decisions for Lift.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LiftScript;
+
+impl Script for LiftScript {
+    fn grasp_point(&self, v: &View) -> Vec3 {
+        v.obj
+    }
+
+    /// A cube grips alike every quarter turn.
+    fn grasp_yaw(&self, v: &View) -> f64 {
+        nearest_symmetric(v.obj_yaw, FRAC_PI_2, v.eef_yaw())
+    }
+
+    /// 3 mm below the cube's centre.
+    fn grasp_depth(&self) -> f64 {
+        -0.003
+    }
+
+    fn miss_height(&self) -> f64 {
+        0.045
+    }
+
+    fn approach_clearance(&self) -> f64 {
+        0.07
+    }
+
+    fn centring_tolerance(&self) -> f64 {
+        0.006
+    }
+
+    fn offset_scale(&self) -> f64 {
+        1.0
+    }
+
+    /// 12 cm above where the gripper closed: well past the success height (4 cm).
+    fn lift_height(&self, grasp_eef_z: f64) -> f64 {
+        grasp_eef_z + 0.12
+    }
+
+    fn placing(&self) -> Option<&dyn Placing> {
+        None
     }
 }

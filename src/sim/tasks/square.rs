@@ -4,11 +4,16 @@
 //! handle at +0.054 m along its x axis, placed at x ∈ [−0.115, −0.11], y ∈ [0.11, 0.225] with a
 //! random yaw. Success: nut centre within 0.03 m of the peg in x and y, below table + 0.05 m,
 //! and released (robosuite's reach-reward proxy). Object observation (14-D): `SquareNut_pos`,
-//! `SquareNut_quat`, `SquareNut_to_robot0_eef_pos`, `SquareNut_to_robot0_eef_quat`.
+//! `SquareNut_quat`, `SquareNut_to_robot0_eef_pos`, `SquareNut_to_robot0_eef_quat`. The scripted
+//! operator ([`SquareScript`]) takes the nut by its handle, turns its square onto the peg's while
+//! carrying, and lowers it over the peg only while centred.
+
+use std::f64::consts::{FRAC_PI_2, PI};
 
 use super::{FreeObject, object_in_gripper_obs, random_yaw, released};
+use crate::sim::demo::{Carry, Placing, Script, View, nearest_symmetric};
 use crate::sim::env::{ArmState, Task};
-use crate::sim::math::Vec3;
+use crate::sim::math::{self, Vec3};
 use crate::sim::mj::{MjError, Model, Sim};
 use crate::sim::panda::ArmMount;
 use crate::sim::rng::Rng;
@@ -96,5 +101,99 @@ impl Task for Square {
 
     fn success(&self, sim: &Sim, arms: &[ArmState]) -> bool {
         nut_success(self.nut.pos(sim), arms)
+    }
+}
+
+/// The nut yaw at which to fit the nut: its square matches the peg's at every multiple of π/2;
+/// operators avoid the ones with the handle pointing away from the robot (out of the arm's reach
+/// beyond the peg) and take the smallest turn among the rest.
+pub fn place_yaw(nut_yaw: f64) -> f64 {
+    let base = nearest_symmetric(0.0, FRAC_PI_2, nut_yaw);
+    (-2..=2)
+        .map(|k| base + k as f64 * FRAC_PI_2)
+        .filter(|yaw| yaw.cos() < 0.5)
+        .min_by(|a, b| (a - nut_yaw).abs().total_cmp(&(b - nut_yaw).abs()))
+        .expect("two of five candidates point the handle sideways or back")
+}
+
+/// The scripted operator's decisions for Square.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SquareScript;
+
+impl Script for SquareScript {
+    /// The handle, towards its outer end, clear of the ring.
+    fn grasp_point(&self, v: &View) -> Vec3 {
+        let (s, c) = v.obj_yaw.sin_cos();
+        let reach = HANDLE_OFFSET + 0.008;
+        math::add(v.obj, [c * reach, s * reach, 0.0])
+    }
+
+    /// The handle grips alike every half turn.
+    fn grasp_yaw(&self, v: &View) -> f64 {
+        nearest_symmetric(v.obj_yaw, PI, v.eef_yaw())
+    }
+
+    fn grasp_depth(&self) -> f64 {
+        0.01
+    }
+
+    fn miss_height(&self) -> f64 {
+        0.045
+    }
+
+    fn approach_clearance(&self) -> f64 {
+        0.07
+    }
+
+    fn centring_tolerance(&self) -> f64 {
+        0.006
+    }
+
+    fn offset_scale(&self) -> f64 {
+        1.0
+    }
+
+    /// The nut's underside then clears the peg's top (0.95 m).
+    fn lift_height(&self, _grasp_eef_z: f64) -> f64 {
+        1.02
+    }
+
+    fn placing(&self) -> Option<&dyn Placing> {
+        Some(self)
+    }
+}
+
+impl Placing for SquareScript {
+    fn place_yaw(&self, v: &View) -> f64 {
+        place_yaw(v.obj_yaw)
+    }
+
+    /// Move the nut's centre over the peg, and turn the nut's square onto the peg's by the
+    /// remaining turn to the place yaw.
+    fn placement(&self, v: &View, carry: &Carry) -> (Vec3, f64) {
+        let shift = math::sub(PEG_POS, v.obj);
+        let residual = math::wrap_angle(v.obj_yaw - carry.place_yaw);
+        let yaw = v.eef_yaw() - residual;
+        ([v.eef[0] + shift[0], v.eef[1] + shift[1], 0.0], yaw)
+    }
+
+    fn aligned(&self, v: &View, carry: &Carry) -> bool {
+        let residual = math::wrap_angle(v.obj_yaw - carry.place_yaw);
+        (v.obj[0] - PEG_POS[0]).hypot(v.obj[1] - PEG_POS[1]) < 0.003 && residual.abs() < 0.04
+    }
+
+    fn release_heights(&self) -> (f64, f64) {
+        (TABLE_TOP + 0.04, TABLE_TOP + 0.02)
+    }
+
+    /// Above the peg top, go down only while the nut is centred over the peg.
+    fn hold_height_while_lowering(&self, v: &View) -> bool {
+        let off = (v.obj[0] - PEG_POS[0]).hypot(v.obj[1] - PEG_POS[1]);
+        let above_peg = v.obj[2] - NUT_HALF_THICKNESS > PEG_POS[2] + PEG_HALF[2] - 0.005;
+        above_peg && off > 0.0025
+    }
+
+    fn lowered(&self, v: &View, release_z: f64) -> bool {
+        v.obj[2] < release_z
     }
 }
