@@ -49,7 +49,7 @@ pub struct DemosArgs {
 }
 
 fn parse_profile(s: &str) -> Result<Profile, String> {
-    Profile::parse(s).ok_or_else(|| format!("unknown profile `{s}` (better, okay, worse)"))
+    s.parse::<Profile>().map_err(|e| e.to_string())
 }
 
 pub fn run(args: &DemosArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
@@ -75,15 +75,8 @@ pub fn run(args: &DemosArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
         bar.inc(1);
     };
     let cameras = sim::Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
-    let episodes = sim::collect_demos_with(
-        args.task.name(),
-        args.episodes,
-        args.seed,
-        args.profile,
-        args.jobs,
-        &cameras,
-        &on_done,
-    )?;
+    let episodes =
+        sim::collect_demos_with(args.task, args.episodes, args.seed, args.profile, args.jobs, &cameras, &on_done)?;
     bar.finish();
     if let Some(e) = write_error.into_inner().expect("lock") {
         return Err(e.into());

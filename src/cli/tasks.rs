@@ -44,9 +44,9 @@ pub fn run(args: &TasksArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
                 writeln!(printer, "{:<8} {}", task.name(), task.description())?;
             }
         }
-        Some(TasksCommand::Show { task, mjcf: true }) => printer.write_str(&sim::scene_mjcf(task.name())?)?,
+        Some(TasksCommand::Show { task, mjcf: true }) => printer.write_str(&sim::scene_mjcf(*task))?,
         Some(TasksCommand::Show { task, mjcf: false }) => {
-            let mut env = sim::make_env(task.name())?;
+            let mut env = sim::make_env(*task)?;
             let obs = env.reset(0);
             writeln!(printer, "task        {task}")?;
             writeln!(

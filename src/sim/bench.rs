@@ -44,13 +44,13 @@ pub fn bench_sim(task: TaskId, steps: usize) -> anyhow::Result<BenchResult> {
     if steps == 0 {
         bail!("--steps must be positive");
     }
-    let mut env = super::make_env(task.name())?;
+    let mut env = super::make_env(task)?;
     let start = Instant::now();
     let cpu_start = thread_cpu_seconds();
     let mut done_steps = 0;
     let mut episode = 0u64;
     while done_steps < steps {
-        let mut op = demo::Operator::new(task.name(), Profile::Okay, episode);
+        let mut op = demo::Operator::new(task, Profile::Okay, episode);
         let mut obs = env.reset(episode);
         loop {
             let action = op.act(&obs);
