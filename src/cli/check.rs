@@ -44,6 +44,7 @@ pub fn run(args: &CheckArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
         return Ok(ExitStatus::Success);
     }
     let n = args.files.len();
-    eprint!("{rendered}{bad} of {n} experiment file{} invalid\n", if n == 1 { " is" } else { "s are" });
+    eprint!("{rendered}");
+    eprintln!("{bad} of {n} experiment file{} invalid", if n == 1 { " is" } else { "s are" });
     Ok(ExitStatus::Invalid)
 }

@@ -156,10 +156,10 @@ impl Source {
             if let Some(table) = item.as_table_like() {
                 for (k, child) in table.iter() {
                     let child_path = path.clone().key(k);
-                    if let Some((key, _)) = table.get_key_value(k) {
-                        if contains(key.span()) {
-                            return Some(child_path);
-                        }
+                    if let Some((key, _)) = table.get_key_value(k)
+                        && contains(key.span())
+                    {
+                        return Some(child_path);
                     }
                     if let Some(found) = search(child, offset, &child_path) {
                         return Some(found);

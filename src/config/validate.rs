@@ -73,31 +73,28 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
 
     // Data composition against what is collected.
     let data = &exp.data;
-    if let Count::Exactly(n) = data.use_human {
-        if n > data.human.get() {
-            push(Problem {
-                path: "data.use_human",
-                message: format!(
-                    "`use_human = {n}` exceeds the {} demonstrations collected (`data.human`)",
-                    data.human
-                ),
-                note: Some("use at most `data.human`, or \"all\"".into()),
-            });
-        }
+    if let Count::Exactly(n) = data.use_human
+        && n > data.human.get()
+    {
+        push(Problem {
+            path: "data.use_human",
+            message: format!("`use_human = {n}` exceeds the {} demonstrations collected (`data.human`)", data.human),
+            note: Some("use at most `data.human`, or \"all\"".into()),
+        });
     }
     for (path, count) in [("data.use_success", data.use_success), ("data.use_failure", data.use_failure)] {
-        if let Count::Exactly(n) = count {
-            if n > data.rollouts.get() {
-                push(Problem {
-                    path,
-                    message: format!(
-                        "`{} = {n}` exceeds the {} rollouts collected (`data.rollouts`)",
-                        &path[5..],
-                        data.rollouts
-                    ),
-                    note: Some("use at most `data.rollouts`, or \"all\"".into()),
-                });
-            }
+        if let Count::Exactly(n) = count
+            && n > data.rollouts.get()
+        {
+            push(Problem {
+                path,
+                message: format!(
+                    "`{} = {n}` exceeds the {} rollouts collected (`data.rollouts`)",
+                    &path[5..],
+                    data.rollouts
+                ),
+                note: Some("use at most `data.rollouts`, or \"all\"".into()),
+            });
         }
     }
     if let (Count::Exactly(s), Count::Exactly(f)) = (data.use_success, data.use_failure) {

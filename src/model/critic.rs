@@ -283,14 +283,14 @@ pub fn critic_losses(
     target: &CriticTarget,
     opts: &CriticOptions,
     batch: &CriticBatch,
-    mut rng: Option<&mut Rng>,
+    rng: Option<&mut Rng>,
 ) -> LossTerms {
     let device = batch.actions.device();
     let slots = opts.action_slots();
     let b = batch.reward.len();
     let actions = Critic::q_actions(batch.actions.clone(), slots);
 
-    let z = critic.encoder.forward(&batch.obs, rng.as_deref_mut()); // [B, Z]
+    let z = critic.encoder.forward(&batch.obs, rng); // [B, Z]
     let z_bar = target.encoder.forward(&batch.obs, None).detach(); // [B, Z]
 
     // L_V = E[L_τ(min_j Q̄_j(z̄, A) − V(z))]

@@ -285,10 +285,10 @@ pub fn spatial_softmax(features: Tensor<4>) -> Tensor<2> {
     };
     let (xs, ys) = (lin(w), lin(h));
     let mut pos = Vec::with_capacity(h * w * 2);
-    for yi in 0..h {
-        for xi in 0..w {
-            pos.push(xs[xi]);
-            pos.push(ys[yi]);
+    for &y in &ys {
+        for &x in &xs {
+            pos.push(x);
+            pos.push(y);
         }
     }
     let pos = super::tensor_from_vec(pos, [h * w, 2], &device); // [HW, 2]
@@ -408,7 +408,7 @@ mod tests {
     fn spatial_softmax_finds_the_peak() {
         let device = Device::flex();
         let mut data = vec![0.0f32; 5 * 5];
-        data[0 * 5 + 4] = 50.0; // top-right corner: x = 1, y = -1
+        data[4] = 50.0; // row 0, column 4: the top-right corner, x = 1, y = -1
         let f = super::super::tensor_from_vec(data, [1, 1, 5, 5], &device);
         let kp = super::super::tensor_to_vec(spatial_softmax(f));
         assert!((kp[0] - 1.0).abs() < 1e-4 && (kp[1] + 1.0).abs() < 1e-4, "{kp:?}");

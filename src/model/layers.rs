@@ -172,7 +172,7 @@ pub struct GroupNormCl {
 
 impl GroupNormCl {
     pub fn new(groups: usize, channels: usize, device: &Device) -> Self {
-        assert!(channels % groups == 0, "{channels} channels do not split into {groups} groups");
+        assert!(channels.is_multiple_of(groups), "{channels} channels do not split into {groups} groups");
         Self {
             gamma: Initializer::Ones.init_with([channels], None, None, device),
             beta: Initializer::Zeros.init_with([channels], None, None, device),

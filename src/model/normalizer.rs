@@ -16,7 +16,10 @@ pub struct MinMaxNormalizer {
 impl MinMaxNormalizer {
     /// Fits on rows of width `dim` (`data.len()` a multiple of `dim`).
     pub fn fit(data: &[f32], dim: usize) -> Self {
-        assert!(dim > 0 && data.len() % dim == 0 && !data.is_empty(), "normaliser fit needs whole, non-empty rows");
+        assert!(
+            dim > 0 && data.len().is_multiple_of(dim) && !data.is_empty(),
+            "normaliser fit needs whole, non-empty rows"
+        );
         let mut lo = vec![f32::INFINITY; dim];
         let mut hi = vec![f32::NEG_INFINITY; dim];
         for row in data.chunks_exact(dim) {

@@ -155,7 +155,10 @@ impl DiffusionPolicy {
     ) -> Tensor<3> {
         let b = obs.batch_size();
         let total = noise.dims()[0];
-        assert!(b > 0 && total % b == 0, "noise rows ({total}) must be a multiple of the observation rows ({b})");
+        assert!(
+            b > 0 && total.is_multiple_of(b),
+            "noise rows ({total}) must be a multiple of the observation rows ({b})"
+        );
         let n = total / b;
         let conditions = condition.map(|c| vec![c; b]);
         let cond = self.global_condition(obs, conditions.as_deref(), None); // [B, F]
@@ -164,6 +167,10 @@ impl DiffusionPolicy {
     }
 
     /// Samples `n` chunks per observation row: `[B·N, H_p, D_a]`, row `b·N + i`.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the sampler's knobs, each used once; a struct would only rename them"
+    )]
     pub fn sample(
         &self,
         obs: &ObsInput,

@@ -272,6 +272,7 @@ type StepLosses = (f64, Option<[f64; 3]>);
 impl PaclExecutor {
     /// Runs `epochs` passes over `refs` in shuffled batches of `batch`, calling `step` for each;
     /// reports progress and appends one line of mean losses per epoch to `metrics`.
+    #[allow(clippy::too_many_arguments, reason = "the loop's inputs from three stages; each is used once")]
     fn train_epochs(
         &self,
         what: &str,
@@ -432,6 +433,7 @@ impl PaclExecutor {
         Ok(DiffusionChunkPolicy::new(loaded.trainer, loaded.normalizers, ddim_steps, &self.device))
     }
 
+    #[allow(clippy::too_many_arguments, reason = "what deploy and evaluate differ in; each is used once")]
     fn rollouts(
         &self,
         exp: &Experiment,
@@ -496,7 +498,7 @@ impl PaclExecutor {
         let refs = data.step_refs(|_| true);
         let epochs = exp.critic.epochs.get();
         let batch = exp.critic.batch_size.get() as usize;
-        let mut rng = Rng::new(exp.seed ^ 0xC217_1C);
+        let mut rng = Rng::new(exp.seed ^ 0x00C2_171C);
         let ad = self.device.clone().autodiff();
         let timeout_is_terminal = exp.critic.timeout_is_terminal;
         self.train_epochs(

@@ -117,13 +117,17 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
 const SUCCESS_COLOR: RGBColor = RGBColor(31, 119, 180);
 const FAILURE_COLOR: RGBColor = RGBColor(214, 39, 40);
 
+/// The files a figure function wrote, and the Pearson r of the successful and of the failed
+/// series (`None` for fewer than two points or no spread).
+pub type FilesAndCorrelations = (Vec<PathBuf>, Option<f64>, Option<f64>);
+
 /// Q against V per chunk, successful rollouts and failed rollouts in two colours, each series
 /// labelled with its Pearson r. Returns the files written and the two coefficients.
 pub fn q_against_v(
     stem: &Path,
     success: &[(f64, f64)],
     failure: &[(f64, f64)],
-) -> Result<(Vec<PathBuf>, Option<f64>, Option<f64>), FigureError> {
+) -> Result<FilesAndCorrelations, FigureError> {
     if success.is_empty() && failure.is_empty() {
         return Err(FigureError::Empty("q_against_v".into()));
     }

@@ -349,10 +349,10 @@ impl Operator {
         let sigma = self.skill.noise * if near { 0.4 } else { 1.0 };
         let theta: f64 = 0.25;
         let drive = sigma * (2.0 * theta - theta * theta).sqrt();
-        for k in 0..6 {
-            self.noise[k] = (1.0 - theta) * self.noise[k] + drive * self.rng.normal();
+        for (k, noise) in self.noise.iter_mut().enumerate() {
+            *noise = (1.0 - theta) * *noise + drive * self.rng.normal();
             let scale = if k < 3 { 1.0 } else { 0.3 };
-            action[k] += scale * self.noise[k];
+            action[k] += scale * *noise;
         }
         action.iter().map(|&x| x.clamp(-1.0, 1.0) as f32).collect()
     }

@@ -140,8 +140,7 @@ impl Osc {
 
         // [6, 7]: rows 0..3 translation, 3..6 rotation, columns the arm's dofs.
         let mut jac = [[0.0f64; 7]; 6];
-        for k in 0..7 {
-            let c = ids.dof[k];
+        for (k, &c) in ids.dof.iter().enumerate() {
             for r in 0..3 {
                 jac[r][k] = jacp[r * nv + c];
                 jac[r + 3][k] = jacr[r * nv + c];

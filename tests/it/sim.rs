@@ -22,8 +22,8 @@ fn panda_tcp_matches_the_joint_table_in_every_task() {
         for _ in 0..20 {
             let q: [f64; 7] = std::array::from_fn(|k| rng.uniform(JOINT_LIMITS[k].0, JOINT_LIMITS[k].1));
             let s = env.sim_mut();
-            for k in 0..7 {
-                s.qpos_mut()[ids.qpos[k]] = q[k];
+            for (&adr, &angle) in ids.qpos.iter().zip(&q) {
+                s.qpos_mut()[adr] = angle;
             }
             s.forward();
             let (want_pos, want_rot) = panda::reference_tcp(mount, &q);

@@ -8,16 +8,18 @@ use std::path::Path;
 use pacl::config::{Overrides, load_str};
 use proptest::prelude::*;
 
-/// Grid axes and how to write their i-th value.
-const GRID_AXES: [(&str, fn(usize) -> String); 4] = [
+/// A sweep axis and how to write its i-th value.
+type Axis = (&'static str, fn(usize) -> String);
+
+/// Grid axes.
+const GRID_AXES: [Axis; 4] = [
     ("inference.candidates", |i| (i + 1).to_string()),
     ("critic.variant", |i| format!("\"{}\"", ["one-step", "predictive-one-step", "chunk", "pacl"][i])),
     ("critic.expectile", |i| format!("0.{}", 5 + i)),
     ("eval.episodes", |i| (10 + i).to_string()),
 ];
 /// Zip axes (in lockstep).
-const ZIP_AXES: [(&str, fn(usize) -> String); 2] =
-    [("eval.seed", |i| (7 * i).to_string()), ("critic.gamma", |i| format!("0.9{i}"))];
+const ZIP_AXES: [Axis; 2] = [("eval.seed", |i| (7 * i).to_string()), ("critic.gamma", |i| format!("0.9{i}"))];
 
 fn list(f: fn(usize) -> String, n: usize) -> String {
     format!("[{}]", (0..n).map(f).collect::<Vec<_>>().join(", "))
@@ -38,8 +40,8 @@ fn file_text(grid: &[usize], zip: usize, seeds: usize, reversed: bool) -> String
     };
     let seeds: Vec<String> = (0..seeds).map(|s| (s * 3).to_string()).collect();
     let mut head =
-        vec!["name = \"prop\"".to_string(), "task = \"square\"".into(), format!("seeds = [{}]", seeds.join(", "))];
-    let mut critic = vec!["[critic]".to_string(), "epochs = 3".into(), "batch_size = 8".into()];
+        ["name = \"prop\"".to_string(), "task = \"square\"".into(), format!("seeds = [{}]", seeds.join(", "))];
+    let mut critic = ["[critic]".to_string(), "epochs = 3".into(), "batch_size = 8".into()];
     if reversed {
         grid_lines.reverse();
         zip_lines.reverse();
