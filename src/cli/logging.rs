@@ -51,8 +51,13 @@ pub fn init(verbose: u8, quiet: bool) {
         (false, _) => "trace",
     };
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(format!("pacl={level},warn")));
-    let stderr =
-        tracing_subscriber::fmt::layer().with_writer(io::stderr).with_target(false).without_time().with_filter(filter);
+    // Colour only for a person at a terminal: a log redirected to a file or a pipe stays plain.
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(io::stderr)
+        .with_ansi(io::IsTerminal::is_terminal(&io::stderr()))
+        .with_target(false)
+        .without_time()
+        .with_filter(filter);
     let file = LOG_FILE.get_or_init(LogFile::default).clone();
     let file_level = if verbose >= 2 { "pacl=trace,warn" } else { "pacl=debug,warn" };
     let to_file = tracing_subscriber::fmt::layer()

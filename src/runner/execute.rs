@@ -207,11 +207,14 @@ pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: u
                 .iter()
                 .all(|(k, key)| matches!(outcome_of(*k, key), Some(Outcome::Ran | Outcome::Cached)))
         });
-        for n in blocked {
+        for &n in &blocked {
             *results[n].lock().expect("lock") =
                 Some(NodeResult { outcome: Outcome::Skipped, seconds: 0.0, compute_seconds: None, error: None });
         }
-        tracing::info!("{kind}: {} to run", ready.len());
+        match blocked.len() {
+            0 => tracing::info!("{kind}: {} to run", ready.len()),
+            skipped => tracing::info!("{kind}: {} to run, {skipped} skipped (an input failed)", ready.len()),
+        }
         pool.install(|| {
             ready.par_iter().for_each(|&n| {
                 let result = run_node(plan, store, executor, n);
