@@ -115,14 +115,17 @@ fn input<'a>(ctx: &'a StageContext, kind: StageKind) -> Result<&'a Path, StageEr
     ctx.input(kind).ok_or_else(|| fail(format!("{} needs the output of {kind}", ctx.stage.kind)))
 }
 
-fn write_episodes(dir: &Path, episodes: &[Episode]) -> Result<(), StageError> {
+/// Writes a collection's episodes and its summary, which records `seeds`, every episode seed
+/// the collection used (see [`CollectionSummary::seeds`]).
+fn write_episodes(dir: &Path, episodes: &[Episode], seeds: Vec<u64>) -> Result<CollectionSummary, StageError> {
     let files = dir.join("episodes");
     std::fs::create_dir_all(&files)?;
     for episode in episodes {
         episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
     }
-    CollectionSummary::of(episodes).write(dir)?;
-    Ok(())
+    let summary = CollectionSummary::of(episodes, seeds);
+    summary.write(dir)?;
+    Ok(summary)
 }
 
 fn read_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
@@ -236,6 +239,21 @@ fn compose(exp: &Experiment, human: Vec<Episode>, rollouts: Vec<Episode>) -> Vec
         .collect()
 }
 
+/// Refuses evaluation seeds that collection stage `kind` already used (`collected`, from its
+/// output `dir`): the evaluation's initial states must be new, unseen by the data the policy and
+/// the critic learned from.
+fn refuse_seen_seeds(eval: &[u64], kind: StageKind, dir: &Path, collected: &[u64]) -> Result<(), StageError> {
+    let seen: BTreeSet<u64> = collected.iter().copied().collect();
+    match eval.iter().enumerate().find(|(_, s)| seen.contains(s)) {
+        Some((i, seed)) => Err(fail(format!(
+            "evaluation episode {i} has seed {seed}, which the {kind} stage already used to collect data \
+             (recorded in {}): evaluation initial states must be new; choose another eval.seed",
+            dir.join(outputs::SUMMARY_FILE).display()
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn shuffled(refs: &[StepRef], rng: &mut Rng) -> Vec<StepRef> {
     let mut out = refs.to_vec();
     for i in (1..out.len()).rev() {
@@ -329,8 +347,10 @@ impl PaclExecutor {
     fn demos(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let wanted = exp.data.human.get() as usize;
-        let episodes = if let Some(source) = &exp.data.source {
+        let (episodes, seeds) = if let Some(source) = &exp.data.source {
             let mut eps = episode_file::read_dir(Path::new(source))?;
+            // Every initial state of the recording counts as seen, also of episodes not kept.
+            let seeds = eps.iter().map(|e| e.meta.seed).collect();
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
             if eps.len() < wanted {
                 return Err(fail(format!(
@@ -339,7 +359,7 @@ impl PaclExecutor {
                 )));
             }
             eps.truncate(wanted);
-            eps
+            (eps, seeds)
         } else {
             // D_h holds successful demonstrations only (as robomimic's human datasets do):
             // collect until `wanted` succeeded, in index order, so the set is deterministic.
@@ -386,9 +406,11 @@ impl PaclExecutor {
             }
             bar.finish_and_clear();
             tracing::info!(kept = kept.len(), attempts, "demonstrations collected");
-            kept
+            // Every attempt's initial state, the dropped failures' included.
+            (kept, (0..next).map(|i| sim::episode_seed(exp.data.seed, i)).collect())
         };
-        write_episodes(ctx.output_dir, &episodes)
+        write_episodes(ctx.output_dir, &episodes, seeds)?;
+        Ok(())
     }
 
     fn pretrain(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -480,9 +502,9 @@ impl PaclExecutor {
         let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.seed ^ DEPLOY_DOMAIN, i)).collect();
         let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
         let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy")?;
-        let summary = CollectionSummary::of(&episodes);
+        let summary = write_episodes(ctx.output_dir, &episodes, seeds)?;
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
-        write_episodes(ctx.output_dir, &episodes)
+        Ok(())
     }
 
     fn critic(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -688,6 +710,14 @@ impl PaclExecutor {
     fn evaluate(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let started = Instant::now();
+        let n = exp.eval.episodes.get() as u64;
+        let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.eval.seed ^ EVAL_DOMAIN, i)).collect();
+        // Evaluation initial states must be new: checked first, before anything is loaded.
+        let mut collected = vec![(StageKind::Demos, input(ctx, StageKind::Demos)?)];
+        collected.extend(ctx.input(StageKind::Deploy).map(|dir| (StageKind::Deploy, dir)));
+        for (kind, dir) in collected {
+            refuse_seen_seeds(&seeds, kind, dir, &CollectionSummary::read(dir)?.seeds)?;
+        }
         let policy_dir = ctx.input(StageKind::Posttrain).map_or_else(|| input(ctx, StageKind::Pretrain), Ok)?;
         let policy = self.load_chunk_policy(policy_dir, exp.inference.ddim_steps.get() as usize)?;
         let candidates = exp.inference.candidates.get() as usize;
@@ -695,18 +725,6 @@ impl PaclExecutor {
             Some(dir) if candidates > 1 => Some(self.load_scorer(dir)?),
             _ => None,
         };
-        let n = exp.eval.episodes.get() as u64;
-        let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.eval.seed ^ EVAL_DOMAIN, i)).collect();
-        // Evaluation initial states must be new: no demonstration or rollout seed may recur.
-        let mut seen: BTreeSet<u64> = BTreeSet::new();
-        for kind in [StageKind::Demos, StageKind::Deploy] {
-            if let Some(dir) = ctx.input(kind) {
-                seen.extend(read_episodes(dir)?.iter().map(|e| e.meta.seed));
-            }
-        }
-        if let Some(seed) = seeds.iter().find(|s| seen.contains(s)) {
-            return Err(fail(format!("evaluation seed {seed} was already used to collect data")));
-        }
         let producer = format!(
             "{}:{}",
             if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
@@ -714,7 +732,7 @@ impl PaclExecutor {
         );
         let (episodes, decision) =
             self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
-        let summary = CollectionSummary::of(&episodes);
+        let summary = CollectionSummary::of(&episodes, seeds);
         let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
         let metrics = EvalMetrics {
             episodes: ci.trials,
@@ -745,5 +763,66 @@ impl PaclExecutor {
         }
         metrics.write(ctx.output_dir)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ExperimentFile;
+    use crate::runner::stages_of;
+
+    fn temp_dir(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("pacl-pipeline-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn an_evaluation_seed_that_a_collection_used_is_refused_by_name() {
+        let dir = Path::new("/store/deploy/0123");
+        let err = refuse_seen_seeds(&[5, 9, 42], StageKind::Deploy, dir, &[1, 42, 7]).unwrap_err().to_string();
+        assert!(err.contains("evaluation episode 2 has seed 42"), "{err}");
+        assert!(err.contains("the deploy stage"), "{err}");
+        assert!(err.contains("/store/deploy/0123/summary.json"), "{err}");
+        assert!(refuse_seen_seeds(&[5, 9], StageKind::Deploy, dir, &[1, 42, 7]).is_ok());
+    }
+
+    #[test]
+    fn evaluate_refuses_seeds_that_the_demos_stage_recorded() {
+        // data.seed chosen so that the demonstrator's seed domain is the evaluation's: the i-th
+        // demonstration attempt starts where the i-th evaluation episode would.
+        let eval_seed = 100_000u64;
+        let toml = format!(
+            "name = \"t\"\ntask = \"lift\"\n[data]\nhuman = 1\nseed = {}\n[eval]\nepisodes = 3\nseed = {eval_seed}\n\
+             [actor]\nmethod = \"dp\"\n[inference]\ncandidates = 1",
+            eval_seed ^ EVAL_DOMAIN
+        );
+        let exp = Experiment::resolve(&toml::from_str::<ExperimentFile>(&toml).unwrap(), 0);
+        let stages = stages_of(&exp);
+        let of = |kind| stages.iter().find(|s| s.kind == kind).unwrap();
+        let executor = PaclExecutor { progress: false, ..PaclExecutor::new(1) };
+        let root = temp_dir("seeds");
+        let (demos, evaluate) = (root.join("demos"), root.join("evaluate"));
+        std::fs::create_dir_all(&demos).unwrap();
+        std::fs::create_dir_all(&evaluate).unwrap();
+        let none = BTreeMap::new();
+        let ctx = StageContext { experiment: &exp, stage: of(StageKind::Demos), output_dir: &demos, inputs: &none };
+        executor.run(StageKind::Demos, &ctx).unwrap();
+        let recorded = CollectionSummary::read(&demos).unwrap().seeds;
+        assert!(!recorded.is_empty() && recorded[0] == sim::episode_seed(exp.data.seed, 0), "{recorded:?}");
+
+        // Evaluate takes the demos stage as an input and refuses before it loads any policy
+        // (there is none here: the pretrain input is missing).
+        assert!(of(StageKind::Evaluate).inputs.contains_key(&StageKind::Demos));
+        let inputs = BTreeMap::from([(StageKind::Demos, demos.clone())]);
+        let ctx =
+            StageContext { experiment: &exp, stage: of(StageKind::Evaluate), output_dir: &evaluate, inputs: &inputs };
+        let err = executor.run(StageKind::Evaluate, &ctx).unwrap_err().to_string();
+        let first = sim::episode_seed(eval_seed ^ EVAL_DOMAIN, 0);
+        assert!(err.contains(&format!("evaluation episode 0 has seed {first}")), "{err}");
+        assert!(err.contains("the demos stage"), "{err}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -31,14 +31,20 @@ pub struct CollectionSummary {
     pub episodes: usize,
     pub successes: usize,
     pub mean_length: f64,
+    /// Every episode seed the collection used, in order: also those of attempts it dropped
+    /// (failed demonstrations), since their initial states were seen all the same. Evaluation
+    /// refuses to reuse any of them. Required: a summary without it (an older store) is an error.
+    pub seeds: Vec<u64>,
 }
 
 impl CollectionSummary {
-    pub fn of(episodes: &[Episode]) -> CollectionSummary {
+    /// The summary of `episodes`, collected from the initial states of `seeds`.
+    pub fn of(episodes: &[Episode], seeds: Vec<u64>) -> CollectionSummary {
         CollectionSummary {
             episodes: episodes.len(),
             successes: episodes.iter().filter(|e| e.outcome == Outcome::Success).count(),
             mean_length: episodes.iter().map(|e| e.len() as f64).sum::<f64>() / episodes.len().max(1) as f64,
+            seeds,
         }
     }
 

@@ -202,7 +202,14 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Evaluate,
         runs_when: When::Always,
         reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
-        inputs: &[(S::Pretrain, When::Always), (S::Posttrain, When::Posttrains), (S::Critic, When::RanksCandidates)],
+        // Demos and deploy for the seeds they used: evaluation refuses to reuse one.
+        inputs: &[
+            (S::Demos, When::Always),
+            (S::Pretrain, When::Always),
+            (S::Deploy, When::UsesRollouts),
+            (S::Posttrain, When::Posttrains),
+            (S::Critic, When::RanksCandidates),
+        ],
     },
 ];
 
@@ -284,6 +291,15 @@ mod tests {
         let dp: Vec<StageKind> =
             stages_of(&exp("[actor]\nmethod = \"dp\"\n[inference]\ncandidates = 1")).iter().map(|s| s.kind).collect();
         assert_eq!(dp, [S::Demos, S::Pretrain, S::Evaluate]);
+    }
+
+    #[test]
+    fn evaluate_reads_the_seeds_of_every_collection_the_run_has() {
+        let inputs = |e: &Experiment| stages_of(e).into_iter().find(|s| s.kind == S::Evaluate).unwrap().inputs;
+        let pacl = inputs(&exp(""));
+        assert!(pacl.contains_key(&S::Demos) && pacl.contains_key(&S::Deploy), "{pacl:?}");
+        let dp = inputs(&exp("[actor]\nmethod = \"dp\"\n[inference]\ncandidates = 1"));
+        assert!(dp.contains_key(&S::Demos) && !dp.contains_key(&S::Deploy), "dp deploys nothing: {dp:?}");
     }
 
     #[test]
