@@ -254,6 +254,42 @@ fn refuse_seen_seeds(eval: &[u64], kind: StageKind, dir: &Path, collected: &[u64
     }
 }
 
+/// The condition of every step in `refs`, looked up in the label stage's output (read from
+/// `dir`) by episode identity. An episode or step the labels lack is an error naming the
+/// episode and the file: it would otherwise train, silently, as the null condition.
+fn step_conditions(
+    labels: &Labels,
+    dir: &Path,
+    data: &ChunkDataset,
+    refs: &[StepRef],
+) -> Result<Vec<Condition>, StageError> {
+    let by_episode: BTreeMap<(bool, u64, u64), &EpisodeLabels> =
+        labels.episodes.iter().map(|l| ((l.source == Source::Human, l.seed, l.episode_id), l)).collect();
+    let file = || dir.join(outputs::LABELS_FILE).display().to_string();
+    refs.iter()
+        .map(|r| {
+            let span = &data.episodes[r.episode as usize];
+            let source = match span.source {
+                Source::Human => "human",
+                Source::Rollout => "rollout",
+            };
+            let which = || format!("{source} episode {} (seed {})", span.episode_id, span.seed);
+            let episode = by_episode
+                .get(&(span.source == Source::Human, span.seed, span.episode_id))
+                .ok_or_else(|| fail(format!("{} has no labels for {}", file(), which())))?;
+            episode.condition.get(r.t as usize).copied().ok_or_else(|| {
+                fail(format!(
+                    "{} labels {} steps of {}, post-training needs step {}",
+                    file(),
+                    episode.condition.len(),
+                    which(),
+                    r.t
+                ))
+            })
+        })
+        .collect()
+}
+
 fn shuffled(refs: &[StepRef], rng: &mut Rng) -> Vec<StepRef> {
     let mut out = refs.to_vec();
     for i in (1..out.len()).rev() {
@@ -626,8 +662,8 @@ impl PaclExecutor {
             Some(dir) => read_episodes(dir)?,
             None => Vec::new(),
         };
-        let labels: Option<Labels> = match ctx.input(StageKind::Label) {
-            Some(dir) => Some(Labels::read(dir)?),
+        let labels: Option<(Labels, &Path)> = match ctx.input(StageKind::Label) {
+            Some(dir) => Some((Labels::read(dir)?, dir)),
             None => None,
         };
         let episodes = match exp.actor.method {
@@ -646,21 +682,10 @@ impl PaclExecutor {
         };
         let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let refs = data.step_refs(|_| true);
-        // Conditions per step, in dataset order, looked up by episode identity.
-        let conditions: Option<Vec<Condition>> = labels.as_ref().map(|labels| {
-            let by_episode: BTreeMap<(bool, u64, u64), &EpisodeLabels> =
-                labels.episodes.iter().map(|l| ((l.source == Source::Human, l.seed, l.episode_id), l)).collect();
-            refs.iter()
-                .map(|r| {
-                    let span = &data.episodes[r.episode as usize];
-                    by_episode
-                        .get(&(span.source == Source::Human, span.seed, span.episode_id))
-                        .and_then(|l| l.condition.get(r.t as usize))
-                        .copied()
-                        .unwrap_or(Condition::Null)
-                })
-                .collect()
-        });
+        let conditions: Option<Vec<Condition>> = match &labels {
+            Some((labels, dir)) => Some(step_conditions(labels, dir, &data, &refs)?),
+            None => None,
+        };
         let pretrain = input(ctx, StageKind::Pretrain)?;
         let loaded = load_policy(&pretrain.join("policy"), &self.device, None)?;
         let norms = loaded.normalizers;
@@ -770,6 +795,7 @@ impl PaclExecutor {
 mod tests {
     use super::*;
     use crate::config::ExperimentFile;
+    use crate::dataset::EpisodeSpan;
     use crate::runner::stages_of;
 
     fn temp_dir(name: &str) -> std::path::PathBuf {
@@ -824,5 +850,59 @@ mod tests {
         assert!(err.contains(&format!("evaluation episode 0 has seed {first}")), "{err}");
         assert!(err.contains("the demos stage"), "{err}");
         std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    fn labels_for(episodes: Vec<EpisodeLabels>) -> Labels {
+        Labels { strategy: "q".into(), lower: None, upper: None, counts: BTreeMap::new(), episodes }
+    }
+
+    fn episode_labels(source: Source, seed: u64, episode_id: u64, condition: Vec<Condition>) -> EpisodeLabels {
+        EpisodeLabels { source, outcome: Outcome::Success, seed, episode_id, q: Vec::new(), v: Vec::new(), condition }
+    }
+
+    /// A dataset of a 2-step demonstration (seed 4, id 0) and a 3-step rollout (seed 7, id 3).
+    fn two_episodes() -> ChunkDataset {
+        let span = |start, len, source, seed, episode_id| EpisodeSpan {
+            start,
+            len,
+            source,
+            outcome: Outcome::Success,
+            terminal_reward: 1.0,
+            seed,
+            episode_id,
+        };
+        ChunkDataset {
+            obs_keys: Vec::new(),
+            state_dim: 1,
+            action_dim: 1,
+            states: vec![0.0; 5],
+            actions: vec![0.0; 5],
+            episodes: vec![span(0, 2, Source::Human, 4, 0), span(2, 3, Source::Rollout, 7, 3)],
+        }
+    }
+
+    #[test]
+    fn a_step_without_a_label_is_an_error_naming_the_episode_and_the_file() {
+        use Condition::{Bad, Good, Null};
+        let data = two_episodes();
+        let refs = data.step_refs(|_| true);
+        let dir = Path::new("/store/label/abcd");
+        let human = episode_labels(Source::Human, 4, 0, vec![Good, Good]);
+        let full = labels_for(vec![human.clone(), episode_labels(Source::Rollout, 7, 3, vec![Bad, Null, Good])]);
+        assert_eq!(step_conditions(&full, dir, &data, &refs).unwrap(), [Good, Good, Bad, Null, Good]);
+
+        let missing = labels_for(vec![human.clone()]);
+        let err = step_conditions(&missing, dir, &data, &refs).unwrap_err().to_string();
+        assert!(err.contains("rollout episode 3 (seed 7)"), "{err}");
+        assert!(err.contains("/store/label/abcd/labels.json"), "{err}");
+
+        // The same seed and id under another source is another episode.
+        let other_source = labels_for(vec![human.clone(), episode_labels(Source::Human, 7, 3, vec![Bad, Null, Good])]);
+        assert!(step_conditions(&other_source, dir, &data, &refs).is_err());
+
+        let short = labels_for(vec![human, episode_labels(Source::Rollout, 7, 3, vec![Bad, Null])]);
+        let err = step_conditions(&short, dir, &data, &refs).unwrap_err().to_string();
+        assert!(err.contains("labels 2 steps of rollout episode 3 (seed 7)") && err.contains("step 2"), "{err}");
+        assert!(err.contains("labels.json"), "{err}");
     }
 }
