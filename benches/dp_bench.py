@@ -124,20 +124,23 @@ def mlp(dims):
 
 
 class Critic(nn.Module):
-    """Encoder (40->256->64, projection to a 64-D latent) and twin Q over 8 x 7 actions."""
+    """Encoder (40->256->64, projection to a 64-D latent) and twin Q over 8 x 7 actions, each
+    with its mask channel (zeros plus mask, as the Rust critic's `q_input`)."""
 
     def __init__(self):
         super().__init__()
         self.encoder = nn.Sequential(nn.Linear(40, 256), nn.Mish(), nn.Linear(256, 64), nn.Linear(64, 64))
         self.value = mlp([64, 256, 256, 1])
-        self.q1 = mlp([64 + 56, 256, 256, 1])
-        self.q2 = mlp([64 + 56, 256, 256, 1])
+        self.q1 = mlp([64 + 8 * 8, 256, 256, 1])
+        self.q2 = mlp([64 + 8 * 8, 256, 256, 1])
         self.horizon_embedding = nn.Embedding(9, 16)
         self.dynamics = mlp([64 + 8 * 8 + 16, 256, 256, 64])
 
     def score(self, obs, chunks):
         z = self.encoder(obs)
-        x = torch.cat([z, chunks.flatten(1)], dim=1)
+        # Sampled candidates are real actions throughout: mask 1.
+        valid = torch.ones(*chunks.shape[:2], 1, device=chunks.device)
+        x = torch.cat([z, torch.cat([chunks * valid, valid], dim=2).flatten(1)], dim=1)
         return torch.minimum(self.q1(x), self.q2(x)).squeeze(1)
 
 

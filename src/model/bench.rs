@@ -154,7 +154,7 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
         let obs12 = obs1.repeat_interleave(12);
         let chunks: Tensor<3> = tensor_from_vec(rng.normals(12 * 8 * 7), [12, 8, 7], &device);
         let ms = median_ms(args.warmup, args.iters, &device, || {
-            let _ = tensor_to_vec(critic.score(&obs12, chunks.clone(), copts.action_slots()));
+            let _ = tensor_to_vec(critic.score(&obs12, chunks.clone(), None, copts.action_slots()));
         });
         push("critic_score_n12", ms, cparams, None);
     }

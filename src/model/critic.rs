@@ -2,7 +2,9 @@
 //! its own observation encoder `z = f_ξ(o)`, a value head `V_ψ(z)`, twin Q heads `Q_φj(z, A)`
 //! over the action chunk (or over one action), an EMA target copy of encoder and Q heads, the
 //! expectile value loss, the chunk TD target with `K_t` truncation and terminals, and the latent
-//! dynamics predictor `F_η(z, Ã^{(h)}, h)` with prefix masking and a horizon embedding.
+//! dynamics predictor `F_η(z, Ã^{(h)}, h)` with prefix masking and a horizon embedding. Both Q
+//! and `F_η` see actions as zeros plus a mask channel ([`zeros_plus_mask`]): Q's mask hides the
+//! padding past an episode's end, `F_η`'s the actions after the first `h`.
 //!
 //! The four variants of the paper's "critic design" table come from one code path: the variant
 //! only chooses how many actions Q sees (`H_a` or 1), the TD horizon (chunk or one step) and
@@ -113,6 +115,13 @@ pub fn td_target(reward: Tensor<1>, done: Tensor<1>, discount: Tensor<1>, next_v
     reward + (done.neg().add_scalar(1.0)) * discount * next_value
 }
 
+/// Actions `[B, slots, D_a]` and flags `[B, slots, 1]` (1 kept, 0 masked) →
+/// `[B, slots, D_a + 1]`: each action times its flag, then the flag, so that a masked action
+/// cannot be confused with a zero action (SPEC "The predictive action-chunk critic").
+pub fn zeros_plus_mask(actions: Tensor<3>, keep: Tensor<3>) -> Tensor<3> {
+    Tensor::cat(vec![actions * keep.clone(), keep], 2)
+}
+
 /// `f_ξ`: observation encoder and a projection to the latent `z`.
 #[derive(Module, Debug)]
 pub struct CriticEncoder {
@@ -134,7 +143,7 @@ impl CriticEncoder {
     }
 }
 
-/// The twin Q heads over `[z, flatten(A)]`.
+/// The twin Q heads over `[z, flatten(A)]`, `A` as [`Critic::q_input`] builds it.
 #[derive(Module, Debug)]
 pub struct TwinQ {
     q1: Mlp,
@@ -142,7 +151,7 @@ pub struct TwinQ {
 }
 
 impl TwinQ {
-    // z: [B, Z], actions: [B, slots, D_a] -> ([B], [B])
+    // z: [B, Z], actions: [B, slots, D_a + 1] (zeros plus mask) -> ([B], [B])
     pub fn forward(&self, z: Tensor<2>, actions: Tensor<3>) -> (Tensor<1>, Tensor<1>) {
         let [b, s, d] = actions.dims();
         let x = Tensor::cat(vec![z, actions.reshape([b, s * d])], 1);
@@ -173,7 +182,7 @@ impl Dynamics {
         let [b, s, _] = actions.dims();
         let mask: Vec<f32> = h.iter().flat_map(|&hb| (0..s).map(move |j| if j < hb { 1.0 } else { 0.0 })).collect();
         let mask = tensor_from_vec(mask, [b, s, 1], &actions.device());
-        Tensor::cat(vec![actions * mask.clone(), mask], 2)
+        zeros_plus_mask(actions, mask)
     }
 
     // z: [B, Z], actions: [B, slots, D_a], h: [B] -> Δẑ [B, Z]
@@ -207,7 +216,8 @@ pub struct CriticTarget {
 impl Critic {
     pub fn new(opts: &CriticOptions, device: &Device) -> Self {
         let (z, hd, s) = (opts.latent_dim, opts.hidden_dim, opts.action_slots());
-        let q_in = z + s * opts.action_dim;
+        // Each action with its mask channel (`q_input`).
+        let q_in = z + s * (opts.action_dim + 1);
         Self {
             encoder: CriticEncoder::new(opts, device),
             value: Mlp::new(&[z, hd, hd, 1], device),
@@ -229,11 +239,29 @@ impl Critic {
         if actions.dims()[1] == slots { actions } else { actions.narrow(1, 0, slots) }
     }
 
-    /// `min_j Q_j(z, A)` for chunks `[M, ≥slots, D_a]` of `obs` rows `[M]` (a one-step critic
-    /// ranks a chunk by its first action).
-    pub fn score(&self, obs: &ObsInput, actions: Tensor<3>, slots: usize) -> Tensor<1> {
+    /// Q's input: the actions it sees ([`Critic::q_actions`]) as zeros plus a mask channel,
+    /// the mask being `valid` (1 for a real action, 0 for the padding past an episode's end, as
+    /// `ChunkDataset::push_action_chunk` flags it; `None`: all real, as for sampled candidates).
+    /// `actions` `[B, ≥slots, D_a]`, `valid` `[B, ≥slots]` → `[B, slots, D_a + 1]`. Without the
+    /// mask, Q would score the repeated last action that pads a chunk near the end as if the
+    /// robot executed it.
+    pub fn q_input(actions: Tensor<3>, valid: Option<Tensor<2>>, slots: usize) -> Tensor<3> {
+        let actions = Self::q_actions(actions, slots);
+        let b = actions.dims()[0];
+        let valid = match valid {
+            Some(v) if v.dims()[1] == slots => v,
+            Some(v) => v.narrow(1, 0, slots),
+            None => Tensor::ones([b, slots], &actions.device()),
+        };
+        zeros_plus_mask(actions, valid.reshape([b, slots, 1]))
+    }
+
+    /// `min_j Q_j(z, A)` for chunks `[M, ≥slots, D_a]` of `obs` rows `[M]`, with their
+    /// validity flags `[M, ≥slots]` (see [`Critic::q_input`]; a one-step critic ranks a chunk by
+    /// its first action).
+    pub fn score(&self, obs: &ObsInput, actions: Tensor<3>, valid: Option<Tensor<2>>, slots: usize) -> Tensor<1> {
         let z = self.encoder.forward(obs, None);
-        self.q.min(z, Self::q_actions(actions, slots))
+        self.q.min(z, Self::q_input(actions, valid, slots))
     }
 
     /// `V(f_ξ(o))`: `[B]`.
@@ -251,6 +279,9 @@ pub struct CriticBatch {
     pub obs: ObsInput,
     /// `A_t` `[B, slots, D_a]` (or longer: only the first `slots` are used).
     pub actions: Tensor<3>,
+    /// `[B, slots]` (or longer, as `actions`): 1 for a real action of the episode, 0 for the
+    /// padding past its end, which Q sees as zeros plus mask 0.
+    pub action_valid: Tensor<2>,
     pub reward: Vec<f32>,
     pub k: Vec<usize>,
     pub done: Vec<f32>,
@@ -289,12 +320,13 @@ pub fn critic_losses(
     let slots = opts.action_slots();
     let b = batch.reward.len();
     let actions = Critic::q_actions(batch.actions.clone(), slots);
+    let q_input = Critic::q_input(actions.clone(), Some(batch.action_valid.clone()), slots);
 
     let z = critic.encoder.forward(&batch.obs, rng); // [B, Z]
     let z_bar = target.encoder.forward(&batch.obs, None).detach(); // [B, Z]
 
     // L_V = E[L_τ(min_j Q̄_j(z̄, A) − V(z))]
-    let q_bar = target.q.min(z_bar.clone(), actions.clone()).detach();
+    let q_bar = target.q.min(z_bar.clone(), q_input.clone()).detach();
     let v = critic.value.forward(z.clone()).reshape([b]);
     let loss_v = expectile_loss(q_bar - v, opts.expectile);
 
@@ -309,7 +341,7 @@ pub fn critic_losses(
         v_next,
     )
     .detach();
-    let (q1, q2) = critic.q.forward(z.clone(), actions.clone());
+    let (q1, q2) = critic.q.forward(z.clone(), q_input);
     let loss_q = (q1 - y.clone()).square().mean() + (q2 - y).square().mean();
 
     // L_dyn = E‖F_η(z, Ã^{(h)}, h) − sg(f_ξ̄(o_{t+h}) − f_ξ̄(o_t))‖²
@@ -442,6 +474,27 @@ mod tests {
         assert_ne!(h2, h3);
     }
 
+    #[test]
+    fn q_sees_padding_as_zeros_with_mask_zero() {
+        let device = Device::flex();
+        device.seed(6);
+        let critic = Critic::new(&tiny_opts(CriticVariant::Pacl), &device);
+        // A chunk at an episode's end: two real actions, then two padded ones [B = 1, 4, 2].
+        let real = [0.3, -0.2, 0.5, 0.1];
+        let chunk = |pad: f32| tensor_from_vec([&real[..], &[pad; 4]].concat(), [1, 4, 2], &device);
+        let valid = || Some(tensor_from_vec(vec![1.0, 1.0, 0.0, 0.0], [1, 4], &device));
+        let input = v(Critic::q_input(chunk(0.5), valid(), 4).reshape([12]));
+        assert_eq!(input, [0.3, -0.2, 1.0, 0.5, 0.1, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let o = obs(vec![0.1, 0.2, 0.3], &device);
+        let score = |pad: f32| v(critic.score(&o, chunk(pad), valid(), 4))[0];
+        assert_eq!(score(0.5), score(-7.0), "the padding's values must not matter");
+        // A real zero action and a padded step differ through the mask channel.
+        let zeros = || tensor_from_vec(vec![0.0; 8], [1, 4, 2], &device);
+        assert_ne!(v(critic.score(&o, zeros(), None, 4)), v(critic.score(&o, zeros(), valid(), 4)));
+        // A one-step critic sees the first action, which is always real.
+        assert_eq!(v(Critic::q_input(chunk(0.5), valid(), 1).reshape([3])), [0.3, -0.2, 1.0]);
+    }
+
     fn obs(rows: Vec<f32>, device: &Device) -> ObsInput {
         let b = rows.len() / 3;
         ObsInput::lowdim(tensor_from_vec(rows, [b, 1, 3], device))
@@ -456,6 +509,7 @@ mod tests {
         let batch = CriticBatch {
             obs: obs(vec![0.1, 0.2, 0.3, -0.5, 0.0, 0.5], &device),
             actions: tensor_from_vec(vec![0.1; 16], [2, 4, 2], &device),
+            action_valid: Tensor::ones([2, 4], &device),
             reward: vec![0.0, 1.0],
             k: vec![4, 2],
             done: vec![0.0, 1.0],
@@ -490,7 +544,8 @@ mod tests {
             assert_eq!(opts.action_slots(), slots);
             let critic = Critic::new(&opts, &device);
             assert_eq!(critic.dynamics.is_some(), dynamics);
-            let scores = critic.score(&obs(vec![0.1, 0.2, 0.3], &device), Tensor::zeros([1, 4, 2], &device), slots);
+            let scores =
+                critic.score(&obs(vec![0.1, 0.2, 0.3], &device), Tensor::zeros([1, 4, 2], &device), None, slots);
             assert_eq!(scores.dims(), [1]);
             let mut rng = Rng::new(0);
             assert!((1..=opts.chunk).contains(&opts.sample_h(3, &mut rng)));
@@ -532,6 +587,11 @@ mod tests {
             }],
         };
         let one_hot = |i: usize| (0..T).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
+        // The chunks' validity flags: those of the last two steps run past the end.
+        let (mut actions, mut valid) = (Vec::new(), Vec::new());
+        for t in 0..T {
+            chain.push_action_chunk(StepRef { episode: 0, t: t as u32 }, 3, 0, &mut actions, &mut valid);
+        }
         let mut rng = Rng::new(3);
         for step in 0..steps {
             let tr: Vec<ChunkTarget> = (0..T)
@@ -546,6 +606,7 @@ mod tests {
             let batch = CriticBatch {
                 obs: rows((0..T).collect()),
                 actions: Tensor::zeros([T, 3, 1], &ad),
+                action_valid: tensor_from_vec(valid.clone(), [T, 3], &ad),
                 reward: tr.iter().map(|x| x.reward).collect(),
                 k: tr.iter().map(|x| x.steps).collect(),
                 done: tr.iter().map(|x| if x.done { 1.0 } else { 0.0 }).collect(),

@@ -67,8 +67,10 @@ pub fn policy_batch(
 }
 
 /// A critic training batch (SPEC "The predictive action-chunk critic"): `o_t`, the executed
-/// chunk `A_t` `[B, slots, D_a]`, `R_t`, `K_t`, `d_t`, `o_{t+K_t}` and, for the variants with
-/// dynamics, `o_{t+h}` with `h ~ U{1..K_t}` (`h = 1` for predictive-one-step).
+/// chunk `A_t` `[B, slots, D_a]` with its validity flags `[B, slots]` (0 for the padding past
+/// the episode's end, which Q sees as zeros plus mask 0), `R_t`, `K_t`, `d_t`, `o_{t+K_t}` and,
+/// for the variants with dynamics, `o_{t+h}` with `h ~ U{1..K_t}` (`h = 1` for
+/// predictive-one-step).
 pub fn critic_batch(
     data: &ChunkDataset,
     refs: &[StepRef],
@@ -102,6 +104,7 @@ pub fn critic_batch(
     CriticBatch {
         obs: lowdim(refs),
         actions: tensor_from_vec(actions, [b, slots, data.action_dim], device),
+        action_valid: tensor_from_vec(mask, [b, slots], device),
         reward,
         k,
         done,
@@ -112,7 +115,8 @@ pub fn critic_batch(
 }
 
 /// `min_j Q_j(z_t, A_t)` and `V(z_t)` for every step in `refs`, in batches on an inference
-/// device: the label stage's values.
+/// device: the label stage's values. The padding of chunks near an episode's end is masked as
+/// in training.
 pub fn critic_values(
     critic: &Critic,
     opts: &CriticOptions,
@@ -135,7 +139,8 @@ pub fn critic_values(
             data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
         }
         let actions = tensor_from_vec(norms[ACTION].normalize(&actions), [b, slots, data.action_dim], device);
-        q.extend(tensor_to_vec(critic.score(&obs, actions, slots)));
+        let valid = tensor_from_vec(mask, [b, slots], device);
+        q.extend(tensor_to_vec(critic.score(&obs, actions, Some(valid), slots)));
         v.extend(tensor_to_vec(critic.state_value(&obs)));
     }
     (q, v)
@@ -255,7 +260,8 @@ impl ChunkScorer for CriticChunkScorer {
         // [B·N, H_a, D_a]
         let actions =
             tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
-        tensor_to_vec(self.critic.score(&obs, actions, self.opts.action_slots()))
+        // Sampled candidates are real actions throughout: no mask.
+        tensor_to_vec(self.critic.score(&obs, actions, None, self.opts.action_slots()))
     }
 }
 
@@ -271,6 +277,50 @@ mod tests {
         assert!((cosine_lr(1e-4, 50, 100) - 5e-5).abs() < 1e-12);
         assert!(cosine_lr(1e-4, 100, 100).abs() < 1e-18);
         assert!(cosine_lr(1e-4, 200, 100).abs() < 1e-18);
+    }
+
+    #[test]
+    fn a_chunk_at_the_episode_end_gives_q_zeros_plus_mask_0_for_its_padding() {
+        use crate::dataset::EpisodeSpan;
+        use crate::episode::{Outcome, Source};
+        let device = Device::flex();
+        device.seed(9);
+        let mut opts = CriticOptions::new(CriticVariant::Pacl, EncoderOptions::lowdim(2, 3, 16, 8), 2, 4);
+        opts.hidden_dim = 16;
+        let len = 5;
+        let data = ChunkDataset {
+            obs_keys: Vec::new(),
+            state_dim: 3,
+            action_dim: 2,
+            states: (0..len * 3).map(|i| i as f32 * 0.1).collect(),
+            actions: (0..len * 2).map(|i| (i as f32 * 0.7).sin()).collect(),
+            episodes: vec![EpisodeSpan {
+                start: 0,
+                len,
+                source: Source::Rollout,
+                outcome: Outcome::Success,
+                terminal_reward: 1.0,
+                seed: 0,
+                episode_id: 0,
+            }],
+        };
+        let norms = fit_normalizers(&data);
+        // t = 3 of T = 5 with H_a = 4: actions 3 and 4 are real, the last two pad.
+        let end = StepRef { episode: 0, t: 3 };
+        let batch = critic_batch(&data, &[end], &opts, &norms, true, &mut Rng::new(0), &device);
+        assert_eq!(tensor_to_vec(batch.action_valid.clone()), [1.0, 1.0, 0.0, 0.0]);
+        let input = tensor_to_vec(Critic::q_input(batch.actions.clone(), Some(batch.action_valid.clone()), 4));
+        assert_eq!(input[6..], [0.0; 6], "padded steps: zeros plus mask 0");
+        assert_eq!([input[2], input[5]], [1.0, 1.0], "real steps: mask 1");
+        // The label stage's Q of that chunk is the Q of the chunk with any other padding.
+        let critic = Critic::new(&opts, &device);
+        let (q, _) = critic_values(&critic, &opts, &data, &[end], &norms, &device);
+        let obs = ObsInput::lowdim(tensor_from_vec(obs_windows(&data, &[end], 2, &norms[STATE]), [1, 2, 3], &device));
+        let mut actions = norms[ACTION].normalize(&data.actions[6..10]);
+        actions.extend([5.0, -3.0, 0.25, 8.0]);
+        let valid = tensor_from_vec(vec![1.0, 1.0, 0.0, 0.0], [1, 4], &device);
+        let other = tensor_to_vec(critic.score(&obs, tensor_from_vec(actions, [1, 4, 2], &device), Some(valid), 4));
+        assert!((q[0] - other[0]).abs() < 1e-6, "{} vs {}", q[0], other[0]);
     }
 
     #[test]
