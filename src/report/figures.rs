@@ -220,6 +220,11 @@ pub struct RateBar {
 }
 
 /// Success rates (percent) as bars with their 95% interval as error bars.
+///
+/// Bar `i` is centred on `x = i` of a continuous axis over `[−0.5, n − 0.5]`, so the axis has
+/// exactly `n` slots (plotters' segmented integer axis over `0..n` has `n + 1`, which left an
+/// empty slot at the right), and the axis's `n` key points are the integers, where the labels go.
+/// The grid is the ten-percent lines only, no minor lines.
 pub fn success_rates(stem: &Path, title: &str, bars: &[RateBar]) -> Result<Vec<PathBuf>, FigureError> {
     if bars.is_empty() {
         return Err(FigureError::Empty("success_rates".into()));
@@ -232,39 +237,34 @@ pub fn success_rates(stem: &Path, title: &str, bars: &[RateBar]) -> Result<Vec<P
             .margin(12)
             .x_label_area_size(60)
             .y_label_area_size(55)
-            .build_cartesian_2d((0..n).into_segmented(), 0.0..100.0)
+            .build_cartesian_2d(-0.5..n as f64 - 0.5, 0.0..100.0)
             .map_err(err)?;
         chart
             .configure_mesh()
             .disable_x_mesh()
             .y_desc("success rate (%)")
+            .y_labels(11)
+            .y_max_light_lines(0)
+            .y_label_formatter(&|y| format!("{y:.0}"))
             .x_labels(n)
-            .x_label_formatter(&|x| match x {
-                SegmentValue::CenterOf(i) => bars.get(*i).map(|b| b.label.clone()).unwrap_or_default(),
-                _ => String::new(),
+            .x_label_formatter(&|&x| {
+                // At most n key points over a width of n: the step is 1, the points the centres.
+                let i = x.round();
+                let label = (i >= 0.0 && (x - i).abs() < 1e-6).then(|| bars.get(i as usize)).flatten();
+                label.map(|b| b.label.clone()).unwrap_or_default()
             })
             .draw()
             .map_err(err)?;
         chart
             .draw_series(bars.iter().enumerate().map(|(i, b)| {
-                let mut bar = Rectangle::new(
-                    [(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), 100.0 * b.rate)],
-                    SUCCESS_COLOR.mix(0.7).filled(),
-                );
-                bar.set_margin(0, 0, 12, 12);
-                bar
+                let x = i as f64;
+                Rectangle::new([(x - 0.35, 0.0), (x + 0.35, 100.0 * b.rate)], SUCCESS_COLOR.mix(0.7).filled())
             }))
             .map_err(err)?;
         chart
             .draw_series(bars.iter().enumerate().map(|(i, b)| {
-                ErrorBar::new_vertical(
-                    SegmentValue::CenterOf(i),
-                    100.0 * b.low,
-                    100.0 * b.rate,
-                    100.0 * b.high,
-                    BLACK.stroke_width(2),
-                    12,
-                )
+                let x = i as f64;
+                ErrorBar::new_vertical(x, 100.0 * b.low, 100.0 * b.rate, 100.0 * b.high, BLACK.stroke_width(2), 12)
             }))
             .map_err(err)?;
         root.present().map_err(err)
@@ -279,23 +279,38 @@ pub struct RankedCandidate {
     pub q: f64,
 }
 
+/// Width of the candidate figure's legend panel, right of the plot.
+const RANKING_LEGEND_WIDTH: u32 = 240;
+/// Height of one candidate's line in that legend.
+const RANKING_ROW: u32 = 20;
+
 /// The critic's ranking of N candidate chunks at one state: each end-effector path coloured by
-/// its Q (blue low, red high), the best one drawn thick.
+/// its Q (blue low, red high), the best one drawn thick. Every candidate carries its rank at the
+/// end of its path, and the legend beside the plot gives each rank's Q, best first; the figure
+/// grows taller when N needs more rows than fit.
 pub fn candidate_ranking(stem: &Path, candidates: &[RankedCandidate]) -> Result<Vec<PathBuf>, FigureError> {
     if candidates.iter().all(|c| c.path.is_empty()) {
         return Err(FigureError::Empty("candidate_ranking".into()));
     }
     let points = || candidates.iter().flat_map(|c| c.path.iter());
     let (xb, yb) = (bounds(points().map(|p| p.0)), bounds(points().map(|p| p.1)));
+    // Room on the right for the rank labels at the paths' ends.
+    let xb = (xb.0, xb.1 + 0.06 * (xb.1 - xb.0));
     let (qlo, qhi) = candidates.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), c| (l.min(c.q), h.max(c.q)));
-    let best = candidates.iter().enumerate().max_by(|a, b| a.1.q.total_cmp(&b.1.q)).map(|(i, _)| i);
     let color = move |q: f64| {
         let s = if qhi > qlo { (q - qlo) / (qhi - qlo) } else { 1.0 };
         RGBColor((40.0 + 200.0 * s) as u8, 60, (240.0 - 200.0 * s) as u8)
     };
-    both_backends!(stem, (640, 560), |root| {
+    // Candidate indices by rank: the highest Q first (rank 1, the one executed).
+    let mut ranked: Vec<usize> = (0..candidates.len()).collect();
+    ranked.sort_by(|&a, &b| candidates[b].q.total_cmp(&candidates[a].q));
+    let best = ranked[0];
+    let height = 560.max(90 + RANKING_ROW * candidates.len() as u32);
+    let width = 640 + RANKING_LEGEND_WIDTH;
+    both_backends!(stem, (width, height), |root| {
         root.fill(&WHITE).map_err(err)?;
-        let mut chart = ChartBuilder::on(&root)
+        let (plot, legend) = root.split_horizontally(width - RANKING_LEGEND_WIDTH);
+        let mut chart = ChartBuilder::on(&plot)
             .caption(format!("{} candidate chunks ranked by the critic", candidates.len()), ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
@@ -303,25 +318,34 @@ pub fn candidate_ranking(stem: &Path, candidates: &[RankedCandidate]) -> Result<
             .build_cartesian_2d(xb.0..xb.1, yb.0..yb.1)
             .map_err(err)?;
         chart.configure_mesh().x_desc("end-effector x (m)").y_desc("end-effector y (m)").draw().map_err(err)?;
-        let mut order: Vec<usize> = (0..candidates.len()).collect();
-        order.sort_by(|&a, &b| candidates[a].q.total_cmp(&candidates[b].q));
-        for i in order {
+        // The lowest Q first, so the best paths are drawn on top.
+        for &i in ranked.iter().rev() {
             let c = &candidates[i];
-            let width = if Some(i) == best { 4 } else { 1 };
-            let series = chart
-                .draw_series(LineSeries::new(c.path.iter().copied(), color(c.q).stroke_width(width)))
-                .map_err(err)?;
-            if Some(i) == best {
-                let col = color(c.q);
-                series
-                    .label(format!("best, Q = {:.3}", c.q))
-                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], col.stroke_width(4)));
-            }
+            let width = if i == best { 4 } else { 1 };
+            chart.draw_series(LineSeries::new(c.path.iter().copied(), color(c.q).stroke_width(width))).map_err(err)?;
         }
+        chart
+            .draw_series(ranked.iter().enumerate().filter_map(|(rank, &i)| {
+                let end = *candidates[i].path.last()?;
+                // Just beyond the path's end, up and to the right of it.
+                let font = ("sans-serif", 13).into_font().color(&color(candidates[i].q));
+                Some(EmptyElement::at(end) + Text::new(format!("{}", rank + 1), (5, -14), font))
+            }))
+            .map_err(err)?;
         if let Some(start) = candidates.iter().find_map(|c| c.path.first().copied()) {
             chart.draw_series([Circle::new(start, 5, BLACK.filled())]).map_err(err)?;
         }
-        chart.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(err)?;
+        let text = ("sans-serif", 15).into_font();
+        legend.draw(&Text::new("rank: min_j Q_j", (10, 40), text.clone())).map_err(err)?;
+        for (rank, &i) in ranked.iter().enumerate() {
+            let c = &candidates[i];
+            let y = 70 + RANKING_ROW as i32 * rank as i32;
+            let stroke = if i == best { 4 } else { 2 };
+            legend.draw(&PathElement::new([(10, y), (34, y)], color(c.q).stroke_width(stroke))).map_err(err)?;
+            let chosen = if i == best { "  (chosen)" } else { "" };
+            let line = format!("{:>2}: Q = {:.3}{chosen}", rank + 1, c.q);
+            legend.draw(&Text::new(line, (42, y - 8), text.clone())).map_err(err)?;
+        }
         root.present().map_err(err)
     })
 }
@@ -377,7 +401,31 @@ mod tests {
             .collect();
         let files = candidate_ranking(&dir.join("rank"), &candidates).unwrap();
         assert_figure(&files);
-        assert!(std::fs::read_to_string(&files[0]).unwrap().contains("best, Q = 1.000"));
+        let svg = std::fs::read_to_string(&files[0]).unwrap();
+        for (rank, q) in ["1.000", "0.800", "0.600", "0.400", "0.200", "0.000"].iter().enumerate() {
+            let line = format!("{:>2}: Q = {q}", rank + 1);
+            assert!(svg.contains(&line), "every candidate's Q is in the legend: {line}");
+        }
+        assert!(svg.contains("Q = 1.000  (chosen)"), "the best is marked");
+    }
+
+    #[test]
+    fn success_rates_label_every_bar_and_only_bars() {
+        let dir = tmpdir("rates");
+        for n in [1usize, 3, 8] {
+            let bars: Vec<RateBar> = (0..n)
+                .map(|i| {
+                    let rate = 0.2 + 0.7 * i as f64 / n as f64;
+                    RateBar { label: format!("method{i}"), rate, low: rate - 0.1, high: (rate + 0.1).min(1.0) }
+                })
+                .collect();
+            let files = success_rates(&dir.join(format!("rates{n}")), "success", &bars).unwrap();
+            assert_figure(&files);
+            let svg = std::fs::read_to_string(&files[0]).unwrap();
+            for bar in &bars {
+                assert_eq!(svg.matches(bar.label.as_str()).count(), 1, "{n} bars: {} once", bar.label);
+            }
+        }
     }
 
     #[test]
