@@ -58,8 +58,8 @@ pub struct BenchModelArgs {
     /// Untimed runs before timing.
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
-    /// Data-parallel shards of the training step's batch (0: the backend's default, one per
-    /// worker thread on a CPU and 1 on a GPU; 1: the whole batch in one pass).
+    /// Data-parallel shards of the training step's batch (0: the backend's fixed count, as
+    /// `pacl run` trains, 4 on a CPU and 1 on a GPU; 1: the whole batch in one pass).
     #[arg(long, default_value_t = 0)]
     pub shards: usize,
     /// Only these figures (comma separated names); all by default.

@@ -5,6 +5,10 @@
 use super::ModelError;
 use burn::tensor::Device;
 
+/// Training shards on a CPU backend. On the 2-core machine 4 shards train as fast as 2 (two
+/// run at a time, see docs/models.md); more cores than shards still share the shards' GEMMs.
+pub const CPU_TRAIN_SHARDS: usize = 4;
+
 /// Which burn backend runs the models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -26,12 +30,14 @@ impl BackendKind {
         }
     }
 
-    /// Data-parallel shards of a training batch on this backend (`TrainOptions::shards`): one per
-    /// worker thread (0) on the CPU backends, where one pass leaves cores idle; the whole batch
-    /// on a GPU, which has no idle cores to fill.
+    /// Data-parallel shards of a training batch on this backend (`TrainOptions::shards`):
+    /// [`CPU_TRAIN_SHARDS`] on the CPU backends, where one pass leaves cores idle; the whole batch
+    /// on a GPU, which has no idle cores to fill. A constant per backend, never the machine's or
+    /// the worker pool's width: the shard count changes the order of float additions, and a
+    /// stage's output must not depend on `--jobs` or on the number of cores.
     pub fn train_shards(self) -> usize {
         match self {
-            BackendKind::Flex | BackendKind::Tch => 0,
+            BackendKind::Flex | BackendKind::Tch => CPU_TRAIN_SHARDS,
             BackendKind::TchCuda | BackendKind::Cuda => 1,
         }
     }

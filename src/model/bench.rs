@@ -19,7 +19,6 @@ use super::diffusion::{NoiseSchedule, normal_tensor};
 use super::encoder::{EncoderOptions, ObsInput};
 use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use super::rng::Rng;
-use super::shard::shard_count;
 use super::trainer::adamw;
 use super::{tensor_from_vec, tensor_to_vec};
 
@@ -36,8 +35,8 @@ pub struct BenchOptions {
     pub iters: usize,
     /// Untimed runs before timing.
     pub warmup: usize,
-    /// Data-parallel shards of the training step's batch (0: the backend's default, one per
-    /// worker thread on a CPU and 1 on a GPU; 1: the whole batch in one pass).
+    /// Data-parallel shards of the training step's batch (0: the backend's fixed count, as
+    /// `pacl run` trains, 4 on a CPU and 1 on a GPU; 1: the whole batch in one pass).
     pub shards: usize,
     /// Only the figures of these names; every figure when empty.
     pub only: Vec<String>,
@@ -123,8 +122,8 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
         let actions =
             tensor_from_vec(rng.normals(b * 16 * 7).iter().map(|v| v.clamp(-1.0, 1.0)).collect(), [b, 16, 7], &ad);
         let batch = PolicyBatch { obs: ObsInput::lowdim(obs), actions, conditions: None, action_mask: None };
-        // 0: the backend's default, as `pacl run` uses it (one per worker thread on a CPU).
-        let shards = shard_count(if args.shards == 0 { kind.train_shards() } else { args.shards });
+        // 0: the backend's fixed count, as `pacl run` uses it.
+        let shards = if args.shards == 0 { kind.train_shards() } else { args.shards };
         let mut optim = adamw(1e-6);
         let ms = median_ms(args.warmup, args.iters, &device, || {
             let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);

@@ -134,6 +134,14 @@ fn save_module<M: Module>(module: M, path: PathBuf) -> Result<(), CheckpointErro
     module.save_file(&path).map_err(record(&path))
 }
 
+/// burn lists the optimiser's tensors in the order of a randomly seeded hash map; a record read
+/// back lists them by name, so the round trip writes the same bytes for the same state on every
+/// run (stage outputs are compared byte for byte, tests/it/determinism.rs).
+fn save_optimizer(optim: &burn::optim::ModuleOptimizer, path: &Path) -> Result<(), CheckpointError> {
+    let bytes = optim.to_record().into_bytes().map_err(record(path))?;
+    burn::optim::OptimizerRecord::from_bytes(bytes).map_err(record(path))?.save(path).map_err(record(path))
+}
+
 fn load_module<M: Module>(module: M, path: PathBuf) -> Result<M, CheckpointError> {
     module.try_load_file(&path).map_err(|source| CheckpointError::Weights { path, source })
 }
@@ -162,8 +170,7 @@ pub fn save_policy(
     write_dir(dir, |tmp| {
         save_module(trainer.model.valid(), tmp.join("model.bpk"))?;
         save_module(trainer.ema.model.clone(), tmp.join("ema.bpk"))?;
-        let path = tmp.join("optim.bpk");
-        trainer.optim.save(&path).map_err(record(&path))?;
+        save_optimizer(&trainer.optim, &tmp.join("optim.bpk"))?;
         write_manifest(
             tmp,
             &Manifest {
@@ -211,8 +218,7 @@ pub fn save_critic(
     write_dir(dir, |tmp| {
         save_module(trainer.model.valid(), tmp.join("model.bpk"))?;
         save_module(trainer.target.valid(), tmp.join("target.bpk"))?;
-        let path = tmp.join("optim.bpk");
-        trainer.optim.save(&path).map_err(record(&path))?;
+        save_optimizer(&trainer.optim, &tmp.join("optim.bpk"))?;
         write_manifest(
             tmp,
             &Manifest {

@@ -1,7 +1,7 @@
 //! The learning side of PACL, in burn: the Diffusion Policy (observation encoders, conditional
 //! 1-D U-Net, DDPM training, DDIM sampling, EMA, normaliser), its data-parallel training step and
 //! its trainer, the condition adapter, the predictive action-chunk critic and its four variants,
-//! quality labelling, checkpoints, and the model benchmark. Choosing among candidate chunks is
+//! quality labelling, seeded initialisation, checkpoints, and the model benchmark. Choosing among candidate chunks is
 //! the rollout engine's (`crate::rollout`), which scores them through the critic.
 //!
 //! This module knows nothing of files formats of episodes or of simulators: it takes batches of
@@ -17,6 +17,7 @@ pub mod critic;
 pub mod diffusion;
 pub mod ema;
 pub mod encoder;
+pub mod init;
 pub mod labels;
 pub mod layers;
 pub mod normalizer;
@@ -28,6 +29,7 @@ pub mod unet;
 
 pub use backend::BackendKind;
 pub use burn::tensor::{Device, Int, Tensor, TensorData};
+pub use init::seeded_init;
 
 /// Errors of the model layer.
 #[derive(Debug, thiserror::Error)]

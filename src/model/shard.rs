@@ -3,7 +3,9 @@
 //! model; the shards' gradients are summed before one optimiser step. Every random number of the
 //! step is drawn for the whole batch first and every shard divides by the whole batch's count,
 //! so the sharded step computes what one pass would (see `docs/models.md`, "The training step is
-//! data-parallel").
+//! data-parallel"). The shard count is a fixed setting (`TrainOptions::shards`), never the pool's
+//! width: it sets the order of the gradients' float additions, so the same count gives the same
+//! bits on any number of threads.
 //!
 //! The policy itself (`policy.rs`) knows one pass over one batch; the trainers (`trainer.rs`,
 //! `pipeline::learn`'s two-rate step) call the sharded backward defined here.
@@ -92,12 +94,6 @@ pub fn shard_ranges(rows: usize, shards: usize) -> Vec<(usize, usize)> {
             range
         })
         .collect()
-}
-
-/// The data-parallel shard count in effect for a configured one: `shards`, or for 0 one per
-/// worker thread of rayon's pool (the pool the CPU backend runs on).
-pub fn shard_count(shards: usize) -> usize {
-    if shards == 0 { rayon::current_num_threads().max(1) } else { shards }
 }
 
 /// Sums per-shard gradients of `module`'s parameters.

@@ -14,7 +14,6 @@ use super::ema::{Ema, EmaSchedule};
 use super::encoder::ObsInput;
 use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use super::rng::Rng;
-use super::shard::shard_count;
 
 /// Options of policy training.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -23,7 +22,8 @@ pub struct TrainOptions {
     pub weight_decay: f32,
     pub ema: EmaSchedule,
     /// Data-parallel shards of each training batch (see [`DiffusionPolicy::backward_sharded`]);
-    /// 0: one per worker thread ([`shard_count`]).
+    /// 0 and 1 are one pass. A fixed number, so that the result does not depend on the thread
+    /// count (the pipeline uses its backend's `BackendKind::train_shards`).
     #[serde(default)]
     pub shards: usize,
 }
@@ -31,7 +31,7 @@ pub struct TrainOptions {
 impl Default for TrainOptions {
     fn default() -> Self {
         // Chi et al.: AdamW lr 1e-4, betas (0.95, 0.999), eps 1e-8, weight decay 1e-6.
-        Self { lr: 1e-4, weight_decay: 1e-6, ema: EmaSchedule::default(), shards: 0 }
+        Self { lr: 1e-4, weight_decay: 1e-6, ema: EmaSchedule::default(), shards: 1 }
     }
 }
 
@@ -70,7 +70,7 @@ impl PolicyTrainer {
 
     /// One optimiser step; returns the loss. `lr` overrides the configured rate (for schedules).
     pub fn step(&mut self, batch: &PolicyBatch, lr: Option<f64>, rng: &mut Rng) -> f32 {
-        let (value, grads) = self.model.grads(batch, &self.schedule, rng, shard_count(self.train.shards));
+        let (value, grads) = self.model.grads(batch, &self.schedule, rng, self.train.shards);
         let model = self.model.clone();
         self.model = self.optim.step(lr.unwrap_or(self.train.lr), model, grads);
         self.ema.update(&self.model);

@@ -15,7 +15,7 @@ use crate::model::encoder::ObsInput;
 use crate::model::normalizer::MinMaxNormalizer;
 use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use crate::model::rng::Rng;
-use crate::model::shard::{shard_count, sum_grads};
+use crate::model::shard::sum_grads;
 use crate::model::trainer::{PolicyTrainer, adamw};
 use crate::model::{Device, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
@@ -161,9 +161,8 @@ impl TwoRateStep {
         encoder_lr: f64,
         rng: &mut Rng,
     ) -> f32 {
-        let shards = shard_count(trainer.train.shards);
         let (value, parts) =
-            trainer.model.backward_sharded(batch, &trainer.schedule, rng, shards, |model, mut grads| {
+            trainer.model.backward_sharded(batch, &trainer.schedule, rng, trainer.train.shards, |model, mut grads| {
                 let encoder = GradientsParams::from_module(&mut grads, &model.encoder);
                 (encoder, GradientsParams::from_grads(grads, model))
             });

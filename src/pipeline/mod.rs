@@ -27,15 +27,15 @@ use crate::config::{Conditioning, Count, CriticVariant, Experiment, Method};
 use crate::dataset::{ChunkDataset, DataPart, StepRef};
 use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
 use crate::episode_file;
-use crate::model::Device;
 use crate::model::adapter::Condition;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
-use crate::model::critic::{self as critic_model, CriticOptions, CriticTrainer};
+use crate::model::critic::{self as critic_model, Critic, CriticOptions, CriticTrainer};
 use crate::model::encoder::EncoderOptions;
 use crate::model::labels::{self, ChunkScore, ChunkSource};
-use crate::model::policy::PolicyOptions;
+use crate::model::policy::{DiffusionPolicy, PolicyOptions};
 use crate::model::rng::Rng;
 use crate::model::trainer::{PolicyTrainer, TrainOptions};
+use crate::model::{BackendKind, Device, seeded_init};
 use crate::rollout::{self, RolloutSpec};
 use crate::runner::store::write_json;
 use crate::runner::{StageContext, StageError, StageExecutor, StageKind};
@@ -64,8 +64,8 @@ pub struct PaclExecutor {
     pub device: Device,
     /// Show progress bars (off in tests and when stderr is not a terminal).
     pub progress: bool,
-    /// Data-parallel shards of each policy training batch (`TrainOptions::shards`; 0: one per
-    /// worker thread, the CPU backends' default).
+    /// Data-parallel shards of each policy training batch (`TrainOptions::shards`): a fixed
+    /// number per backend (`BackendKind::train_shards`), so that outputs do not depend on `jobs`.
     pub train_shards: usize,
 }
 
@@ -76,11 +76,12 @@ impl PaclExecutor {
             jobs,
             device: Device::flex(),
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-            train_shards: 0,
+            train_shards: BackendKind::Flex.train_shards(),
         }
     }
 
-    /// The same executor training and running its models on `device`.
+    /// The same executor training and running its models on `device` (set the shards of its
+    /// backend with [`with_train_shards`](Self::with_train_shards)).
     pub fn with_device(self, device: Device) -> Self {
         PaclExecutor { device, ..self }
     }
@@ -341,12 +342,14 @@ impl PaclExecutor {
             eps.truncate(wanted);
             eps
         } else {
-            // D_h holds successful demonstrations only (as robomimic's human datasets do):
-            // collect until `wanted` succeeded, in index order, so the set is deterministic.
+            // D_h holds successful demonstrations only (as robomimic's human datasets do): the
+            // first `wanted` successes in index order among at most `max_attempts` episodes, so
+            // that the set, and whether there are enough, do not depend on `jobs` (the batch
+            // size only decides how many episodes past the last kept one are run in vain).
             let bar = progress_bar(self.progress, wanted as u64, "demos");
             let mut kept = Vec::new();
             let mut next = 0u64;
-            let mut attempts = 0usize;
+            let max_attempts = 4 * wanted as u64 + 16;
             let task = sim::TaskId::try_from(exp.task)?;
             let compiled = sim::compile(task)?;
             let profile = sim::Profile::from(exp.data.profile);
@@ -354,12 +357,12 @@ impl PaclExecutor {
                 .num_threads(self.jobs)
                 .build()
                 .map_err(|e| StageError::Other(Box::new(e)))?;
-            while kept.len() < wanted {
-                let batch = (wanted - kept.len()).max(self.jobs);
+            while kept.len() < wanted && next < max_attempts {
+                let batch = ((wanted - kept.len()).max(self.jobs) as u64).min(max_attempts - next);
                 let eps: Vec<Episode> = {
                     use rayon::prelude::*;
                     pool.install(|| {
-                        (next..next + batch as u64)
+                        (next..next + batch)
                             .into_par_iter()
                             .map_init(
                                 || sim::SimEnv::new(&compiled),
@@ -368,24 +371,23 @@ impl PaclExecutor {
                             .collect()
                     })
                 };
-                next += batch as u64;
-                attempts += eps.len();
+                next += batch;
                 for e in eps {
                     if e.outcome == Outcome::Success && kept.len() < wanted {
                         kept.push(e);
                         bar.inc(1);
                     }
                 }
-                if attempts > 4 * wanted + 16 {
-                    return Err(fail(format!(
-                        "the {:?} demonstrator succeeded only {} times in {attempts} episodes",
-                        exp.data.profile,
-                        kept.len()
-                    )));
-                }
             }
             bar.finish_and_clear();
-            tracing::info!(kept = kept.len(), attempts, "demonstrations collected");
+            if kept.len() < wanted {
+                return Err(fail(format!(
+                    "the {:?} demonstrator succeeded only {} times in {next} episodes",
+                    exp.data.profile,
+                    kept.len()
+                )));
+            }
+            tracing::info!(kept = kept.len(), attempts = next, "demonstrations collected");
             kept
         };
         write_episodes(ctx.output_dir, &episodes)
@@ -403,14 +405,14 @@ impl PaclExecutor {
             shards: self.train_shards,
             ..Default::default()
         };
-        self.device.seed(exp.seed);
-        let mut trainer = PolicyTrainer::new(opts, train, &self.device);
+        let ad = self.device.clone().autodiff();
+        let model = seeded_init(&self.device, exp.seed, || DiffusionPolicy::new(&opts, &ad));
+        let mut trainer = PolicyTrainer::from_model(opts, train, model);
         let refs = data.step_refs(|_| true);
         let epochs = exp.pretrain.epochs.get();
         let batch = exp.pretrain.batch_size.get() as usize;
         let total = epochs as u64 * refs.len().div_ceil(batch) as u64;
         let mut rng = Rng::new(exp.seed ^ 0x5052_4554);
-        let ad = self.device.clone().autodiff();
         self.train_epochs(
             "pretrain",
             epochs,
@@ -493,13 +495,13 @@ impl PaclExecutor {
         let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let norms = fit_normalizers(&data);
         let opts = critic_options(exp, data.state_dim, data.action_dim);
-        self.device.seed(exp.seed ^ 0xC217);
-        let mut trainer = CriticTrainer::new(opts, &self.device);
+        let ad = self.device.clone().autodiff();
+        let model = seeded_init(&self.device, exp.seed ^ 0xC217, || Critic::new(&opts, &ad));
+        let mut trainer = CriticTrainer::from_model(opts, model);
         let refs = data.step_refs(|_| true);
         let epochs = exp.critic.epochs.get();
         let batch = exp.critic.batch_size.get() as usize;
         let mut rng = Rng::new(exp.seed ^ 0x00C2_171C);
-        let ad = self.device.clone().autodiff();
         let timeout_is_terminal = exp.critic.timeout_is_terminal;
         self.train_epochs(
             "critic",
@@ -646,7 +648,11 @@ impl PaclExecutor {
         let model = loaded.trainer.ema.model;
         let model = if conditions.is_some() {
             opts.adapter_embed_dim = Some(ADAPTER_EMBED);
-            model.with_adapter(ADAPTER_EMBED, opts.encoder.feature_dim(), &self.device)
+            // The adapter's embedding is the only freshly drawn parameter.
+            let feature_dim = opts.encoder.feature_dim();
+            seeded_init(&self.device, exp.seed ^ 0x9057, || {
+                model.with_adapter(ADAPTER_EMBED, feature_dim, &self.device)
+            })
         } else {
             model
         };
@@ -656,7 +662,6 @@ impl PaclExecutor {
             shards: self.train_shards,
             ..Default::default()
         };
-        self.device.seed(exp.seed ^ 0x9057);
         let mut trainer = PolicyTrainer::from_model(opts, train, model);
         let mut two_rate = TwoRateStep::new(exp.pretrain.weight_decay as f32);
         let epochs = exp.actor.epochs.get();

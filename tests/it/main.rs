@@ -2,6 +2,7 @@
 
 mod cache;
 mod cli;
+mod determinism;
 mod episode_file;
 mod experiments;
 mod invalid;
