@@ -1,6 +1,8 @@
 //! The pipeline's stages and the ONE table that says, for each stage, which configuration fields
-//! it reads and which stages feed it. A stage's key is the hash of exactly those fields plus its
-//! inputs' keys, so two runs that agree on them share the stage's output.
+//! it reads, which stages feed it and which version of its code it is. A stage's key is the hash
+//! of exactly those fields, its inputs' keys and its version, so two runs that agree on them
+//! share the stage's output, and a change of code that changes the output (a bumped version)
+//! computes it afresh.
 
 use std::collections::BTreeMap;
 
@@ -8,7 +10,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{Experiment, stable_hash};
 
-/// Bump when the meaning of a stage's output changes, so every cached output is recomputed.
+/// Bump when the layout of every stage's output changes (the store's format), so every cached
+/// output is recomputed. A change of one stage's code bumps that stage's
+/// [`StageSpec::version`] instead.
 pub const STAGE_FORMAT_VERSION: u32 = 1;
 
 /// A stage of a run, in pipeline order (SPEC.md "Pipeline stages").
@@ -57,6 +61,11 @@ impl StageKind {
     /// This stage's row of [`STAGES`].
     pub fn spec(self) -> &'static StageSpec {
         &STAGES[self as usize]
+    }
+
+    /// The version of this stage's code ([`StageSpec::version`]).
+    pub fn version(self) -> u32 {
+        self.spec().version
     }
 }
 
@@ -109,6 +118,13 @@ impl When {
 #[derive(Debug)]
 pub struct StageSpec {
     pub kind: StageKind,
+    /// The version of the stage's code; part of its key. Bump it in the same commit as any change
+    /// that makes the stage write something else from the same reads and inputs (a fix, another
+    /// initialisation, a simulator or encoder change it runs), so no run reuses an output of the
+    /// old code; outputs that only follow from a changed input need no bump, their input's key
+    /// changed. `versions_and_keys_are_pinned` fails until the pin is updated too, so every
+    /// change is deliberate (docs/pipeline.md, "Stage keys and versions").
+    pub version: u32,
     /// When a run has this stage.
     pub runs_when: When,
     /// The configuration fields the stage reads (dotted paths of [`Experiment`]; a section name
@@ -125,6 +141,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
+        version: 1,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -142,18 +159,21 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Pretrain,
+        version: 2,
         runs_when: When::Always,
         reads: &["task", "policy", "pretrain", "seed"],
         inputs: &[(S::Demos, When::Always)],
     },
     StageSpec {
         kind: S::Deploy,
+        version: 1,
         runs_when: When::UsesRollouts,
         reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
         inputs: &[(S::Pretrain, When::Always)],
     },
     StageSpec {
         kind: S::Critic,
+        version: 2,
         runs_when: When::UsesCritic,
         reads: &[
             "critic",
@@ -171,12 +191,14 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Label,
+        version: 1,
         runs_when: When::Labels,
         reads: &["actor.conditioning", "actor.percentiles", "data.use_human", "data.use_success", "data.use_failure"],
         inputs: &[(S::Demos, When::Always), (S::Deploy, When::Always), (S::Critic, When::QLabels)],
     },
     StageSpec {
         kind: S::Posttrain,
+        version: 2,
         runs_when: When::Posttrains,
         reads: &[
             "actor.method",
@@ -200,6 +222,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Evaluate,
+        version: 1,
         runs_when: When::Always,
         reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
         inputs: &[(S::Pretrain, When::Always), (S::Posttrain, When::Posttrains), (S::Critic, When::RanksCandidates)],
@@ -218,6 +241,9 @@ pub struct StageInstance {
     pub reads: BTreeMap<String, serde_json::Value>,
     /// Its input stages' keys.
     pub inputs: BTreeMap<StageKind, StageKey>,
+    /// The version of the stage's code that computes it ([`StageSpec::version`]).
+    #[serde(default)]
+    pub version: u32,
 }
 
 /// The stages a run has, in pipeline order, with their keys.
@@ -242,10 +268,10 @@ pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
             .collect();
         let key = stable_hash(
             &format!("stage/{}/v{STAGE_FORMAT_VERSION}", spec.kind),
-            &serde_json::json!({ "reads": reads, "inputs": inputs }),
+            &serde_json::json!({ "reads": reads, "inputs": inputs, "version": spec.version }),
         );
         keys.insert(spec.kind, key.clone());
-        out.push(StageInstance { kind: spec.kind, key, reads, inputs });
+        out.push(StageInstance { kind: spec.kind, key, reads, inputs, version: spec.version });
     }
     out
 }
@@ -284,6 +310,41 @@ mod tests {
         let dp: Vec<StageKind> =
             stages_of(&exp("[actor]\nmethod = \"dp\"\n[inference]\ncandidates = 1")).iter().map(|s| s.kind).collect();
         assert_eq!(dp, [S::Demos, S::Pretrain, S::Evaluate]);
+    }
+
+    /// Changing a version, or what enters a key, recomputes cached outputs: it must be
+    /// deliberate, so both are pinned here (update the pins in the commit that bumps).
+    #[test]
+    fn versions_and_keys_are_pinned() {
+        let versions: Vec<(StageKind, u32)> = StageKind::ALL.iter().map(|k| (*k, k.version())).collect();
+        assert_eq!(
+            versions,
+            [
+                (S::Demos, 1),
+                // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
+                (S::Pretrain, 2),
+                (S::Deploy, 1),
+                (S::Critic, 2),
+                (S::Label, 1),
+                (S::Posttrain, 2),
+                (S::Evaluate, 1),
+            ]
+        );
+        // The keys of the default Square configuration.
+        let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
+        let pinned = [
+            (S::Demos, "bd9344b960be85b9"),
+            (S::Pretrain, "da966abe4b1a99ba"),
+            (S::Deploy, "f1b32a4761be2bef"),
+            (S::Critic, "e9fb2db56e947952"),
+            (S::Label, "4da1777ab6f0f6cd"),
+            (S::Posttrain, "d1d520fd6df5e927"),
+            (S::Evaluate, "c741a9c6e9277af1"),
+        ];
+        assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
+        for stage in stages_of(&exp("")) {
+            assert_eq!(stage.version, stage.kind.version());
+        }
     }
 
     #[test]
