@@ -41,7 +41,7 @@ pub fn seeded_init<M: Module>(device: &Device, seed: u64, build: impl FnOnce() -
 }
 
 /// Keeps the ids' stream apart from other streams drawn from the same seed.
-const PARAM_ID_DOMAIN: u64 = 0x1D5_0F_9A7A;
+const PARAM_ID_DOMAIN: u64 = 0x0001_D50F_9A7A;
 
 /// Gives every parameter it maps the next id of its stream.
 struct Renumber(Rng);
