@@ -1,6 +1,7 @@
 //! Experiment configuration: the schema (`sections`, `raw`), loading with located errors (`load`,
 //! `diagnostic`), layered overrides with their provenance (`layer`), sweep expansion (`sweep`) and
-//! the semantic checks (`validate`) that produce one resolved [`Experiment`] per run.
+//! the semantic checks (`validate`) and this build's limits (`supported`) that produce one resolved
+//! [`Experiment`] per run.
 //!
 //! `raw::ExperimentFile` is what the TOML says, checked for form by serde; [`Experiment`] is a
 //! run's validated configuration with every default and implied choice filled in.
@@ -12,6 +13,7 @@ pub mod layer;
 pub mod load;
 pub mod raw;
 pub mod sections;
+pub mod supported;
 pub mod sweep;
 pub mod validate;
 

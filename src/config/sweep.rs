@@ -1,7 +1,8 @@
 //! Sweep expansion: the `[sweep]` grid and zip axes and the `seeds` list are checked against the
 //! schema, then the layered file is expanded into its points × seeds; each point is resolved into
-//! an [`Experiment`] and checked by `validate`, and two runs that resolve to the same
-//! configuration are an error. A problem with a swept value points at the axis value that set it.
+//! an [`Experiment`] and checked by `validate` (what it means) and `supported` (whether this build
+//! can run it), and two runs that resolve to the same configuration are an error. A problem with a
+//! swept value points at the axis value that set it.
 
 use std::collections::BTreeMap;
 
@@ -13,7 +14,7 @@ use super::fields;
 use super::layer::{Layers, OverrideKey};
 use super::load::Run;
 use super::raw::ExperimentFile;
-use super::validate;
+use super::{supported, validate};
 
 type Diagnostics = Vec<Diagnostic>;
 
@@ -204,7 +205,8 @@ pub(super) fn expand(file: &ExperimentFile, axes: &[Axis], layers: &Layers) -> R
         };
         for &seed in &file.seeds {
             let experiment = Experiment::resolve(&point_file, seed);
-            for problem in validate::check(&experiment) {
+            // First what the run means, then whether this build can run it.
+            for problem in validate::check(&experiment).into_iter().chain(supported::check(&experiment)) {
                 let location =
                     located.get(problem.path).cloned().unwrap_or_else(|| layers.locate(&KeyPath::dotted(problem.path)));
                 let mut d = Diagnostic::new(problem.message, location).with_key(problem.path);

@@ -1,6 +1,7 @@
 //! Semantic checks of one resolved run: the rules that relate fields to each other or bound a
 //! number beyond its type (percentile order, `ddim_steps ≤ diffusion_steps`, the data
-//! composition against what is collected, a method against its conditioning, the robot section).
+//! composition against what is collected and against what the method trains on, a method against
+//! its conditioning, the robot section). What is meaningful but not built is `config::supported`'s.
 //! Each problem names the field to blame; `config::load` turns that into a file location.
 
 use super::experiment::Experiment;
@@ -111,6 +112,22 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 "post-training would see no data: `use_human`, `use_success` and `use_failure` are all 0",
             ));
         }
+    }
+    // A method that post-trains on part of `D` sees nothing when that part is left out.
+    let none = |count: Count| count == Count::Exactly(0);
+    match exp.actor.method {
+        Method::DpPosttrain if none(data.use_human) => push(Problem {
+            path: "data.use_human",
+            message: "post-training would see no data: method `dp-posttrain` trains on `D_h` only, but `use_human = 0`"
+                .into(),
+            note: Some("`dp` is the pretrained policy without post-training".into()),
+        }),
+        Method::SelfImitation if none(data.use_human) && none(data.use_success) => push(problem(
+            "data.use_success",
+            "post-training would see no data: method `self-imitation` trains on `D_h ∪ D_s`, but `use_human` and \
+             `use_success` are 0",
+        )),
+        _ => {}
     }
     if data.source.as_deref().is_some_and(|s| s.trim().is_empty()) {
         push(problem("data.source", "`data.source` is empty; remove it to use the scripted demonstrator"));
@@ -238,7 +255,7 @@ fn last(path: &str) -> &str {
     path.rsplit('.').next().unwrap_or(path)
 }
 
-fn enum_name(value: &impl serde::Serialize) -> String {
+pub(super) fn enum_name(value: &impl serde::Serialize) -> String {
     serde_json::to_value(value).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
 }
 
@@ -279,5 +296,18 @@ mod tests {
         assert_eq!(paths("[critic]\nexpectile = 1.0"), ["critic.expectile"]);
         assert_eq!(paths("[policy]\nn_groups = 7"), ["policy.n_groups"]);
         assert_eq!(paths("[actor]\nmethod = \"idql\"\n[inference]\ncandidates = 1"), ["inference.candidates"]);
+        assert_eq!(paths("[actor]\nmethod = \"dp-posttrain\"\n[data]\nuse_human = 0"), ["data.use_human"]);
+        assert_eq!(
+            paths("[actor]\nmethod = \"dp-posttrain\"\n[data]\nuse_success = 0\nuse_failure = 0"),
+            Vec::<&str>::new()
+        );
+        assert_eq!(
+            paths("[actor]\nmethod = \"self-imitation\"\n[data]\nuse_human = 0\nuse_success = 0"),
+            ["data.use_success"]
+        );
+        assert_eq!(
+            paths("[actor]\nmethod = \"self-imitation\"\n[data]\nuse_human = 0\nuse_failure = 0"),
+            Vec::<&str>::new()
+        );
     }
 }

@@ -296,6 +296,17 @@ mod tests {
         }
     }
 
+    /// `pacl check` refuses the tasks that `config::supported::simulated` says are not simulated;
+    /// it must say so for exactly the tasks this conversion refuses.
+    #[test]
+    fn the_configs_list_of_simulated_tasks_is_this_conversion() {
+        // Every task an experiment file can name, from the schema.
+        for name in &crate::config::fields::get("task").unwrap().allowed {
+            let task: Task = serde_json::from_value(serde_json::Value::String(name.clone())).unwrap();
+            assert_eq!(crate::config::supported::simulated(task), TaskId::try_from(task).is_ok(), "{name}");
+        }
+    }
+
     #[test]
     fn profiles_parse_from_their_names_and_convert_from_the_config() {
         for profile in Profile::ALL {

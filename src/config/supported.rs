@@ -1,0 +1,136 @@
+//! What this build can run. A configuration can be meaningful (`config::validate` accepts it) and
+//! still ask for something that is not built: a task with no simulated scene, camera
+//! observations, a post-training method without its learning machinery, the robot backend. Each is
+//! refused here, by name, so that `pacl check` (and `pacl run`, which loads the same way) never
+//! accepts a run that would fail at one of its stages for a reason known before it starts.
+//! `docs/methods.md` ("What check refuses") lists the refusals and why.
+//!
+//! Each fact is an exhaustive `match`, so that a new enum value forces a decision here; the parts
+//! of the crate that would fail agree with these lists (`sim::TaskId::try_from` is tested against
+//! [`simulated`]).
+
+use super::experiment::Experiment;
+use super::sections::{Backend, Method, Task};
+use super::validate::Problem;
+
+/// Whether `task` has a simulated scene and scripted demonstrator in this build
+/// (`sim::TaskId::try_from` succeeds exactly for these).
+pub fn simulated(task: Task) -> bool {
+    match task {
+        Task::Lift | Task::Can | Task::Square => true,
+        Task::Transport | Task::ToolHang => false,
+    }
+}
+
+/// Whether the post-training `method` is implemented (the `posttrain` stage knows its data, loss
+/// and selection).
+pub fn implemented(method: Method) -> bool {
+    match method {
+        Method::Dp | Method::DpPosttrain | Method::Sub | Method::SelfImitation | Method::Pacl => true,
+        Method::Ssdf | Method::Dql | Method::Idql | Method::Rise => false,
+    }
+}
+
+/// The experiment-file names of every value of the enum field `field` that passes `keep`,
+/// comma-separated, in the schema's order (read off the schema, so no value is forgotten).
+fn names<T: serde::de::DeserializeOwned>(field: &str, keep: impl Fn(T) -> bool) -> String {
+    let allowed = &super::fields::get(field).expect("an enum field of the schema").allowed;
+    allowed
+        .iter()
+        .filter(|name| {
+            keep(serde_json::from_value(serde_json::Value::String(name.to_string())).expect("an allowed value"))
+        })
+        .map(String::as_str)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Everything `exp` asks for that this build cannot run, each blamed on the field that asks.
+pub fn check(exp: &Experiment) -> Vec<Problem> {
+    let mut out = Vec::new();
+    if !simulated(exp.task) {
+        out.push(Problem {
+            path: "task",
+            message: format!(
+                "task `{}` is not simulated in this build (simulated: {})",
+                super::validate::enum_name(&exp.task),
+                names("task", simulated)
+            ),
+            note: Some(format!("not built yet: {}", names("task", |t| !simulated(t)))),
+        });
+    }
+    if exp.backend == Backend::Robot {
+        out.push(Problem {
+            path: "backend",
+            message: "`backend = \"robot\"` has no environment behind it in this build".into(),
+            note: Some("the real-robot backend is not built yet; use `backend = \"sim\"`".into()),
+        });
+    }
+    if !exp.policy.cameras.is_empty() {
+        out.push(Problem {
+            path: "policy.cameras",
+            message: format!(
+                "camera observations are not wired into the pipeline yet (`cameras = {:?}`)",
+                exp.policy.cameras
+            ),
+            note: Some(
+                "the policy and the critic train on the low-dimensional `obs_keys` only; use `cameras = []`".into(),
+            ),
+        });
+    }
+    let method = exp.actor.method;
+    if !implemented(method) {
+        out.push(Problem {
+            path: "actor.method",
+            message: format!("method `{}` is not implemented in this build", super::validate::enum_name(&method)),
+            note: Some(format!("implemented: {}", names("actor.method", implemented))),
+        });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::raw::ExperimentFile;
+
+    fn paths(toml: &str) -> Vec<&'static str> {
+        let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\n{toml}")).unwrap();
+        check(&Experiment::resolve(&file, 0)).into_iter().map(|p| p.path).collect()
+    }
+
+    #[test]
+    fn the_built_configurations_pass() {
+        for task in ["lift", "can", "square"] {
+            assert_eq!(paths(&format!("task = \"{task}\"")), Vec::<&str>::new());
+        }
+        for method in ["dp", "dp-posttrain", "sub", "self-imitation", "pacl"] {
+            assert_eq!(paths(&format!("task = \"lift\"\n[actor]\nmethod = \"{method}\"")), Vec::<&str>::new());
+        }
+    }
+
+    #[test]
+    fn each_refusal_blames_its_field() {
+        assert_eq!(paths("task = \"transport\""), ["task"]);
+        assert_eq!(paths("task = \"tool_hang\""), ["task"]);
+        assert_eq!(paths("task = \"lift\"\nbackend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\""), ["backend"]);
+        assert_eq!(paths("task = \"lift\"\n[policy]\ncameras = [\"agentview\"]"), ["policy.cameras"]);
+        for method in ["ssdf", "dql", "idql", "rise"] {
+            assert_eq!(paths(&format!("task = \"lift\"\n[actor]\nmethod = \"{method}\"")), ["actor.method"]);
+        }
+    }
+
+    #[test]
+    fn messages_name_what_is_built() {
+        let file: ExperimentFile =
+            toml::from_str("name = \"t\"\ntask = \"transport\"\n[actor]\nmethod = \"rise\"").unwrap();
+        let problems = check(&Experiment::resolve(&file, 0));
+        assert_eq!(
+            problems[0].message,
+            "task `transport` is not simulated in this build (simulated: lift, can, square)"
+        );
+        assert_eq!(problems[0].note.as_deref(), Some("not built yet: transport, tool_hang"));
+        assert_eq!(problems[1].message, "method `rise` is not implemented in this build");
+        assert_eq!(problems[1].note.as_deref(), Some("implemented: dp, dp-posttrain, sub, self-imitation, pacl"));
+    }
+}
