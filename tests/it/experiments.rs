@@ -1,13 +1,77 @@
-//! Every shipped experiment is valid, at paper scale and with its profiles, and mirrors its table.
+//! Every shipped experiment: it mirrors its table of the paper, `check` and `run --dry-run` accept
+//! it, the profiles that ask for what is not built are refused by name, and its `smoke` profile
+//! runs end to end with every run evaluated.
 
-use pacl::config::{self, Overrides};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use crate::experiment_files;
+use pacl::config::{self, ExperimentFile, Overrides};
+
+use crate::{experiment_files, pacl, root, scratch};
+
+const WAIT_CAMERAS: &str = "camera observations are not wired into the pipeline yet";
+const WAIT_TRANSPORT: &str = "task `transport` is not simulated in this build";
+const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
+const WAIT_BASELINES: [&str; 4] = [
+    "method `ssdf` is not implemented in this build",
+    "method `dql` is not implemented in this build",
+    "method `idql` is not implemented in this build",
+    "method `rise` is not implemented in this build",
+];
+
+/// The profiles of the shipped experiments that ask for something this build does not have, and
+/// what `check` must name for each. Every other profile must be accepted.
+fn refused() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
+    let mut out = BTreeMap::new();
+    let all = |extra: &[&'static str]| {
+        let mut v = vec![WAIT_CAMERAS];
+        v.extend_from_slice(extra);
+        v
+    };
+    for name in ["main_results", "component_ablation"] {
+        out.insert((name, "visual"), vec![WAIT_CAMERAS]);
+        out.insert((name, "transport"), vec![WAIT_TRANSPORT]);
+        out.insert((name, "tool_hang"), vec![WAIT_TOOL_HANG]);
+    }
+    out.insert(("main_results", "baselines"), WAIT_BASELINES.to_vec());
+    let mut full = all(&[WAIT_TRANSPORT, WAIT_TOOL_HANG]);
+    full.extend(WAIT_BASELINES);
+    out.insert(("main_results", "full"), full);
+    out.insert(("main_results", "full-can"), all(&WAIT_BASELINES));
+    out.insert(("component_ablation", "full"), all(&[WAIT_TRANSPORT, WAIT_TOOL_HANG]));
+    out.insert(("component_ablation", "full-can"), all(&[]));
+    for name in ["critic_ablation", "data_composition"] {
+        out.insert((name, "visual"), vec![WAIT_CAMERAS]);
+        out.insert((name, "transport"), vec![WAIT_TRANSPORT]);
+        out.insert((name, "full"), all(&[WAIT_TRANSPORT]));
+    }
+    for name in ["conditioning_ablation", "square_ablation"] {
+        out.insert((name, "visual"), vec![WAIT_CAMERAS]);
+        out.insert((name, "full"), all(&[]));
+    }
+    out
+}
+
+fn stem(path: &Path) -> String {
+    path.file_stem().unwrap().to_string_lossy().into_owned()
+}
+
+fn experiment(name: &str) -> PathBuf {
+    root().join("experiments").join(format!("{name}.toml"))
+}
+
+fn relative(path: &Path) -> String {
+    path.strip_prefix(root()).unwrap().display().to_string()
+}
+
+fn profile(name: &str) -> Overrides {
+    Overrides { profile: Some(name.to_string()), ..Default::default() }
+}
 
 #[test]
 fn all_seven_experiments_ship() {
-    let names: Vec<String> =
-        experiment_files().iter().map(|p| p.file_stem().unwrap().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = experiment_files().iter().map(|p| stem(p)).collect();
     for expected in [
         "component_ablation",
         "conditioning_ablation",
@@ -21,42 +85,141 @@ fn all_seven_experiments_ship() {
     }
 }
 
+/// By default every shipped experiment asks only for what is built; each profile is either
+/// accepted or listed in [`refused`] (so a new profile must be one or the other).
 #[test]
-fn every_experiment_and_profile_passes_check() {
+fn every_experiment_and_every_profile_not_refused_passes_check() {
+    let refused = refused();
     for file in experiment_files() {
+        let name = stem(&file);
         let expanded = config::load(&file, &Overrides::default())
             .unwrap_or_else(|e| panic!("{} is invalid:\n{}", file.display(), e.rendered));
         assert!(!expanded.runs.is_empty());
         assert!(expanded.profiles.iter().any(|p| p == "smoke"), "{} has no smoke profile", file.display());
-        for profile in &expanded.profiles {
-            let overrides = Overrides { profile: Some(profile.clone()), ..Default::default() };
-            config::load(&file, &overrides)
-                .unwrap_or_else(|e| panic!("{} --profile {profile} is invalid:\n{}", file.display(), e.rendered));
+        for profile_name in &expanded.profiles {
+            let result = config::load(&file, &profile(profile_name));
+            match refused.get(&(name.as_str(), profile_name.as_str())) {
+                None => {
+                    result.unwrap_or_else(|e| {
+                        panic!("{} --profile {profile_name} is invalid:\n{}", file.display(), e.rendered)
+                    });
+                }
+                Some(_) => assert!(result.is_err(), "{} --profile {profile_name} is accepted", file.display()),
+            }
         }
     }
+    for (name, profile_name) in refused.keys() {
+        let expanded = config::load(&experiment(name), &Overrides::default()).unwrap();
+        assert!(expanded.profiles.iter().any(|p| p == profile_name), "{name} has no profile {profile_name}");
+    }
+}
+
+/// `pacl check` refuses each profile that waits for something, with exit status 2, naming every
+/// missing thing at its place in the file.
+#[test]
+fn cli_check_refuses_what_is_not_built_by_name() {
+    for ((name, profile_name), wanted) in refused() {
+        let file = relative(&experiment(name));
+        let out = pacl().args(["check", &file, "--profile", profile_name]).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name} --profile {profile_name}:\n{stderr}");
+        for message in &wanted {
+            assert!(stderr.contains(message), "{name} --profile {profile_name} does not say {message:?}:\n{stderr}");
+        }
+        let errors = stderr.lines().filter(|l| l.starts_with("error: ")).count();
+        assert_eq!(errors, wanted.len(), "{name} --profile {profile_name}: one error per missing thing:\n{stderr}");
+        assert!(stderr.contains(&format!("{file}:")), "{name} --profile {profile_name}: not located:\n{stderr}");
+    }
+    // `run` loads the same way: it refuses before writing anything.
+    let out_dir = scratch("experiments-refused-run");
+    let out = pacl()
+        .args(["run", "experiments/main_results.toml", "--profile", "baselines", "--dry-run", "--out"])
+        .arg(relative(&out_dir))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains(WAIT_BASELINES[0]));
+    assert_eq!(std::fs::read_dir(&out_dir).unwrap().count(), 0, "nothing is written");
+}
+
+/// The number of runs a profile's sweep makes, counted from the file (a refused profile does not
+/// load): seeds × the product of the grid axes × the zip length, the profile's axes replacing the
+/// file's of the same name.
+fn paper_runs(name: &str, profile_name: &str) -> usize {
+    let file: ExperimentFile = toml::from_str(&std::fs::read_to_string(experiment(name)).unwrap()).unwrap();
+    let profile = &file.profiles[profile_name];
+    let (mut grid, mut zip) = (file.sweep.grid.clone(), file.sweep.zip.clone());
+    if let Some(sweep) = &profile.sweep {
+        grid.extend(sweep.grid.clone());
+        zip.extend(sweep.zip.clone());
+    }
+    let seeds = profile.seeds.as_ref().unwrap_or(&file.seeds).len();
+    seeds * grid.values().map(Vec::len).product::<usize>() * zip.values().map(Vec::len).max().unwrap_or(1)
 }
 
 #[test]
 fn experiments_have_the_papers_run_counts() {
-    let count = |name: &str, profile: Option<&str>| {
-        let overrides = Overrides { profile: profile.map(str::to_string), ..Default::default() };
-        config::load(&crate::root().join("experiments").join(format!("{name}.toml")), &overrides).unwrap().runs.len()
+    let count = |name: &str, profile_name: Option<&str>| {
+        let overrides = profile_name.map_or_else(Overrides::default, profile);
+        config::load(&experiment(name), &overrides).unwrap().runs.len()
     };
+    // The paper's tables, with what is not built yet.
+    assert_eq!(paper_runs("square_ablation", "full"), 16);
+    assert_eq!(paper_runs("critic_ablation", "full"), 16);
+    assert_eq!(paper_runs("conditioning_ablation", "full"), 4);
+    assert_eq!(paper_runs("component_ablation", "full"), 9);
+    assert_eq!(paper_runs("component_ablation", "full-can"), 3);
+    assert_eq!(paper_runs("main_results", "full"), 24);
+    assert_eq!(paper_runs("main_results", "full-can"), 8);
+    assert_eq!(paper_runs("main_results", "baselines"), 8);
+    assert_eq!(paper_runs("data_composition", "full"), 12);
+    // What this build runs of them.
     assert_eq!(count("square_ablation", None), 16);
     assert_eq!(count("critic_ablation", None), 16);
     assert_eq!(count("conditioning_ablation", None), 4);
-    assert_eq!(count("component_ablation", None), 9);
+    assert_eq!(count("component_ablation", None), 3);
     assert_eq!(count("component_ablation", Some("can")), 3);
-    assert_eq!(count("main_results", None), 24);
-    assert_eq!(count("main_results", Some("can")), 8);
-    assert_eq!(count("data_composition", None), 12);
+    assert_eq!(count("main_results", None), 4);
+    assert_eq!(count("main_results", Some("can")), 4);
+    assert_eq!(count("data_composition", None), 6);
     assert_eq!(count("quickstart", None), 2);
 }
 
 #[test]
-fn cli_check_accepts_every_experiment() {
-    let out = crate::pacl().arg("check").args(experiment_files()).output().unwrap();
+fn cli_check_and_dry_run_accept_every_experiment() {
+    let out = pacl().arg("check").args(experiment_files()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(stdout.lines().filter(|l| l.starts_with("ok: ")).count(), experiment_files().len());
+    let out_dir = relative(&scratch("experiments-dry-run"));
+    for file in experiment_files() {
+        let out = pacl().args(["run", &relative(&file), "--dry-run", "--out", &out_dir]).output().unwrap();
+        assert!(out.status.success(), "{} --dry-run:\n{}", file.display(), String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+/// The `smoke` profile of every shipped experiment, end to end: status 0 and every run evaluated.
+/// One output root for all of them, so that the stages they share (Square's demonstrations, the
+/// pretrained policy, its rollouts) run once.
+#[test]
+fn every_smoke_profile_runs_end_to_end() {
+    let out_dir = relative(&scratch("experiments-smoke"));
+    let started = Instant::now();
+    for file in experiment_files() {
+        let name = stem(&file);
+        let runs = config::load(&file, &profile("smoke")).unwrap().runs.len();
+        let t = Instant::now();
+        let out = pacl().args(["run", &relative(&file), "--profile", "smoke", "--out", &out_dir]).output().unwrap();
+        assert!(out.status.success(), "{name} --profile smoke:\n{}", String::from_utf8_lossy(&out.stderr));
+        let report =
+            pacl().args(["report", &format!("{out_dir}/{name}"), "--format", "json", "--no-figures"]).output().unwrap();
+        assert!(report.status.success(), "report {name}:\n{}", String::from_utf8_lossy(&report.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+        let evaluated = report["runs"].as_array().unwrap().iter().filter(|r| r["run_id"].is_string()).count();
+        assert_eq!(evaluated, runs, "{name}: every smoke run is evaluated");
+        // One seed per configuration in every smoke profile: as many pooled rows as runs.
+        assert_eq!(report["configurations"].as_array().unwrap().len(), runs, "{name}");
+        eprintln!("{name} --profile smoke: {runs} runs in {:.1} s", t.elapsed().as_secs_f64());
+    }
+    eprintln!("every smoke profile: {:.1} s", started.elapsed().as_secs_f64());
 }
