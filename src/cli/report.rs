@@ -1,5 +1,6 @@
-//! `pacl report DIR`: the stored runs' progress (`--format table`), or the evaluated runs' rows
-//! and the paper's layouts in markdown / CSV / JSON / LaTeX, and the analysis figures.
+//! `pacl report DIR`: the stored runs' progress (`--format table`), or the evaluated runs' rows,
+//! one row per configuration pooled over its seeds and the paper's layouts in markdown / CSV /
+//! JSON / LaTeX, and the analysis figures.
 
 use std::path::PathBuf;
 
@@ -19,8 +20,10 @@ pub struct ReportArgs {
     #[arg(value_name = "DIR")]
     pub dir: PathBuf,
     /// Output format: `table` shows every run's progress; the others list the evaluated runs
-    /// (task, method, critic, conditioning, N, composition, successes, rate, 95% interval), and
-    /// markdown / latex add the paper's layouts (methods × tasks, critic variants × N).
+    /// (task, method, critic, conditioning, N, composition, successes, rate, 95% interval, seed),
+    /// then each configuration pooled over its seeds (summed successes and episodes with their
+    /// interval, mean and standard deviation of the per-seed rates), and markdown / latex add the
+    /// paper's layouts of the pooled rows (methods × tasks, critic variants × N).
     #[arg(long, value_enum, default_value = "table")]
     pub format: ReportFormatArg,
     /// Where the figures go (PNG and SVG); default DIR/figures.
@@ -36,8 +39,9 @@ pub enum ReportFormatArg {
     /// Every stored run with its sweep values and finished stages.
     Table,
     Markdown,
+    /// Two tables, the runs and the configurations, separated by an empty line.
     Csv,
-    /// A list of row objects.
+    /// One object: `runs` (one row object per run) and `configurations` (one per configuration).
     Json,
     Latex,
 }
@@ -56,11 +60,7 @@ pub fn run(args: &ReportArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
     let runs = rep::stored_runs(&args.dir)?;
     let rows = rep::rows(&runs)?;
     if let Some(format) = format {
-        printer.write_str(&rep::table::render_rows(&rows, format))?;
-        if matches!(format, ReportFormat::Markdown | ReportFormat::Latex) && !rows.is_empty() {
-            writeln!(printer, "\nMethods × tasks:\n\n{}", rep::table::methods_by_tasks(&rows, format))?;
-            writeln!(printer, "Critic variants × N:\n\n{}", rep::table::variants_by_candidates(&rows, format))?;
-        }
+        printer.write_str(&rep::table::render_report(&rows, format))?;
     }
     if !args.no_figures && !rows.is_empty() {
         let dir = args.figures.clone().unwrap_or_else(|| args.dir.join("figures"));

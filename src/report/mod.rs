@@ -1,4 +1,5 @@
-//! `pacl report`: tables of evaluated runs (one row per run, the paper's layouts) and the
+//! `pacl report`: tables of evaluated runs (one row per run, one per configuration pooled over its
+//! seeds, the paper's layouts of the pooled rows) and the
 //! analysis figures, read from a run store written by `pacl run`; and the progress table of
 //! `--format table` (`progress`).
 //!
@@ -23,7 +24,7 @@ use crate::runner::StageKind;
 use crate::runner::store::{self, ReadError, RunRecord};
 
 pub use progress::ProgressRow;
-pub use table::{ReportFormat, ResultRow};
+pub use table::{PooledRow, ReportFormat, ResultRow};
 
 /// Why a report could not be made. A file that cannot be read is named, with the cause as the
 /// error's source.
@@ -112,6 +113,14 @@ fn kebab(value: impl serde::Serialize) -> String {
     serde_json::to_value(value).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
 }
 
+/// The configuration a run belongs to: the stable hash of its resolved configuration without
+/// `seed`, so that the runs of one sweep point over several seeds share it.
+pub fn config_id(experiment: &Experiment) -> String {
+    let mut json = experiment.to_json();
+    json.as_object_mut().expect("an experiment is a JSON object").remove("seed");
+    crate::config::stable_hash("config", &json)
+}
+
 /// One row per evaluated run (runs whose evaluation has not finished are left out).
 pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
     let mut out = Vec::new();
@@ -135,6 +144,8 @@ pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
             success_rate: m.success_rate,
             ci_low: m.ci_low,
             ci_high: m.ci_high,
+            seed: e.seed,
+            config: config_id(e),
         });
     }
     Ok(out)

@@ -118,7 +118,8 @@ fn run_then_rerun_then_report() {
     assert_eq!(report.lines().filter(|l| l.starts_with("quickstart ")).count(), 2, "{report}");
     assert!(report.contains("3/3") && report.contains("7/7"), "dp has 3 stages, pacl 7:\n{report}");
     let json = stdout_of(&["report", out_arg, "--format", "json"]);
-    let rows: Vec<serde_json::Value> = serde_json::from_str(&json).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let rows: Vec<serde_json::Value> = report["runs"].as_array().unwrap().clone();
     assert_eq!(rows.len(), 2, "{json}");
     let methods: Vec<&str> = rows.iter().map(|r| r["method"].as_str().unwrap()).collect();
     assert!(methods.contains(&"dp") && methods.contains(&"pacl"), "{json}");
@@ -220,6 +221,7 @@ fn killed_mid_stage_then_rerun_completes() {
     assert!(!mid_stage.exists(), "the stale temporary output was removed");
     assert_eq!(finished(&pretrain), 1);
     let json = stdout_of(&["report", out_arg, "--format", "json", "--no-figures"]);
-    let rows: Vec<serde_json::Value> = serde_json::from_str(&json).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let rows: Vec<serde_json::Value> = report["runs"].as_array().unwrap().clone();
     assert_eq!(rows.len(), 2, "both runs were evaluated after the rerun: {json}");
 }
