@@ -120,7 +120,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             path: "data.use_human",
             message: "post-training would see no data: method `dp-posttrain` trains on `D_h` only, but `use_human = 0`"
                 .into(),
-            note: Some("`dp` is the pretrained policy without post-training".into()),
+            note: Some("use `use_human` > 0, or `method = \"dp\"` for the pretrained policy itself".into()),
         }),
         Method::SelfImitation if none(data.use_human) && none(data.use_success) => push(problem(
             "data.use_success",
