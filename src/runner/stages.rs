@@ -143,7 +143,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
-        version: 3,
+        version: 4,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -168,7 +168,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Deploy,
-        version: 3,
+        version: 4,
         runs_when: When::UsesRollouts,
         reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
         inputs: &[(S::Pretrain, When::Always)],
@@ -228,7 +228,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Evaluate,
-        version: 2,
+        version: 3,
         runs_when: When::Always,
         reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
         // Demos and deploy for the seeds they used: evaluation refuses to reuse one.
@@ -369,34 +369,37 @@ mod tests {
             versions,
             [
                 // 2: summary.json records every episode seed that decided the set (issue 10);
-                // 3: the simulator's fidelity fixes (issue 11).
-                (S::Demos, 3),
+                // 3: the simulator's fidelity fixes (issue 11); 4: robosuite's tool centre point,
+                // gripper inertials and Lift cube (issue 11's parity follow-ups).
+                (S::Demos, 4),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
-                // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11).
-                (S::Deploy, 3),
+                // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
+                // 4: the parity follow-ups (issue 11).
+                (S::Deploy, 4),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
                 (S::Label, 1),
                 (S::Posttrain, 2),
-                // 2: the simulator's fidelity fixes (issue 11).
-                (S::Evaluate, 2),
+                // 2: the simulator's fidelity fixes (issue 11); 3: the parity follow-ups.
+                (S::Evaluate, 3),
             ]
         );
         // The keys of the default Square configuration (posttrain, and evaluate through it,
-        // moved when posttrain began to read `[dql]`: no output changed, so no version did).
+        // moved when posttrain began to read `[dql]`: no output changed, so no version did;
+        // every key moved with the simulator stages' versions in issue 11's parity follow-ups).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "548f96238f34edd7"),
-            (S::Pretrain, "e8dfc0644cda9fa7"),
-            (S::Deploy, "2efce90fb0f35580"),
-            (S::Critic, "14757e57a6bfdbe5"),
-            (S::Label, "c1ec0c1d09d5e8f8"),
+            (S::Demos, "c296e53c33930839"),
+            (S::Pretrain, "13246f9f7502af6c"),
+            (S::Deploy, "4e1743b3b74a839a"),
+            (S::Critic, "c5b505d002c1d0b4"),
+            (S::Label, "5515a82bb572c39d"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "4e65dc9df6abe106"),
-            (S::Evaluate, "f470bdc6784cb45c"),
+            (S::Posttrain, "bb6dc8e202276eb1"),
+            (S::Evaluate, "23dc5d65dd4ad0f1"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

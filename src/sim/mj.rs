@@ -115,22 +115,99 @@ pub struct Sim {
     data: MjData<Box<MjModel>>,
     /// Size parameters of every geom as compiled, to restore before each episode.
     compiled_geom_size: Vec<Vec3>,
+    /// Geom positions in their bodies as compiled, likewise.
+    compiled_geom_pos: Vec<Vec3>,
+    /// Mass, centre of mass, principal axes and diagonal inertia of every body as compiled,
+    /// likewise.
+    compiled_body_mass: Vec<f64>,
+    compiled_body_ipos: Vec<Vec3>,
+    compiled_body_iquat: Vec<Quat>,
+    compiled_body_inertia: Vec<Vec3>,
 }
 
 impl Sim {
     pub fn new(model: &Model) -> Self {
         let copy: MjModel = (*model.inner).clone();
         let compiled_geom_size = copy.geom_size().to_vec();
-        Self { data: MjData::new(Box::new(copy)), compiled_geom_size }
+        Self {
+            compiled_geom_size,
+            compiled_geom_pos: copy.geom_pos().to_vec(),
+            compiled_body_mass: copy.body_mass().to_vec(),
+            compiled_body_ipos: copy.body_ipos().to_vec(),
+            compiled_body_iquat: copy.body_iquat().to_vec(),
+            compiled_body_inertia: copy.body_inertia().to_vec(),
+            data: MjData::new(Box::new(copy)),
+        }
     }
 
     /// Resets every state variable (positions to the model's reference, velocities, warm
-    /// starts, time) and restores the compiled geom sizes.
+    /// starts, time) and restores the compiled geom sizes and body masses.
     pub fn reset(&mut self) {
         self.data.reset();
-        // SAFETY: only geom sizes change, to values of the same kind MuJoCo compiled.
+        // SAFETY: only geom sizes and body masses change, to values MuJoCo compiled.
         let model = unsafe { self.data.model_mut() };
         model.geom_size_mut().copy_from_slice(&self.compiled_geom_size);
+        model.geom_pos_mut().copy_from_slice(&self.compiled_geom_pos);
+        model.body_mass_mut().copy_from_slice(&self.compiled_body_mass);
+        model.body_ipos_mut().copy_from_slice(&self.compiled_body_ipos);
+        model.body_iquat_mut().copy_from_slice(&self.compiled_body_iquat);
+        model.body_inertia_mut().copy_from_slice(&self.compiled_body_inertia);
+    }
+
+    /// Sets a geom's position in its body (takes effect from the next pose computation). A task
+    /// that moves geoms per episode compiles them at their outermost, so the compiled bounding
+    /// volumes still cover them.
+    pub fn set_geom_pos(&mut self, geom: usize, pos: Vec3) {
+        // SAFETY: a geom position is plain data read by the kinematics.
+        let model = unsafe { self.data.model_mut() };
+        model.geom_pos_mut()[geom] = pos;
+    }
+
+    /// Sets a body's full inertial: mass (kg), centre of mass and principal axes (`[w, x, y, z]`)
+    /// in the body frame, and the principal moments (kg m²).
+    pub fn set_body_inertial(&mut self, body: usize, mass: f64, ipos: Vec3, iquat: Quat, inertia: Vec3) {
+        // SAFETY: a positive mass and inertia keep the mass matrix positive definite.
+        let model = unsafe { self.data.model_mut() };
+        model.body_mass_mut()[body] = mass;
+        model.body_ipos_mut()[body] = ipos;
+        model.body_iquat_mut()[body] = iquat;
+        model.body_inertia_mut()[body] = inertia;
+    }
+
+    /// A body's centre of mass in its frame, principal axes and moments in this state's model.
+    pub fn body_inertial(&self, body: usize) -> (Vec3, Quat, Vec3) {
+        let m = self.data.model();
+        (m.body_ipos()[body], m.body_iquat()[body], m.body_inertia()[body])
+    }
+
+    /// World position of a geom.
+    pub fn geom_pos(&self, geom: usize) -> Vec3 {
+        self.data.geom_xpos()[geom]
+    }
+
+    /// World orientation of a geom (row-major rotation matrix).
+    pub fn geom_mat(&self, geom: usize) -> Mat3 {
+        self.data.geom_xmat()[geom]
+    }
+
+    /// Sets a body's mass (kg) and diagonal inertia (kg m², in its compiled inertial frame),
+    /// effective from the next step; the body's other inertial parameters stay as compiled.
+    pub fn set_body_mass(&mut self, body: usize, mass: f64, inertia: Vec3) {
+        // SAFETY: a positive mass and inertia keep the mass matrix positive definite.
+        let model = unsafe { self.data.model_mut() };
+        model.body_mass_mut()[body] = mass;
+        model.body_inertia_mut()[body] = inertia;
+    }
+
+    /// A geom's size parameters in this state's model (as [`set_geom_size`](Self::set_geom_size)
+    /// left them).
+    pub fn geom_size(&self, geom: usize) -> Vec3 {
+        self.data.model().geom_size()[geom]
+    }
+
+    /// A body's mass (kg) in this state's model.
+    pub fn body_mass(&self, body: usize) -> f64 {
+        self.data.model().body_mass()[body]
     }
 
     /// Sets a geom's size parameters (takes effect from the next collision pass).
@@ -252,6 +329,12 @@ impl Sim {
             renderer.render().map_err(err)?;
             renderer.rgb_flat().map(<[u8]>::to_vec).ok_or_else(|| MjError::Render("no RGB buffer".into()))
         })
+    }
+
+    /// Whether any geom of `a` touches any geom of `b` now (robosuite's `check_contact`).
+    pub fn any_contact(&self, a: &[usize], b: &[usize]) -> bool {
+        let has = |set: &[usize], g: i32| set.iter().any(|&x| x as i32 == g);
+        self.data.contact().iter().any(|c| (has(a, c.geom1) && has(b, c.geom2)) || (has(a, c.geom2) && has(b, c.geom1)))
     }
 
     /// Whether geoms `a` and `b` are in contact now.

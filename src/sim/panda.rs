@@ -11,8 +11,10 @@
 use super::math::{self, Mat3, Quat, Vec3};
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
 
-/// URDF joint origins `(xyz, rpy)` of joints 1..7 and of the flange, each relative to the
-/// previous link; every joint axis is the local z axis.
+/// URDF joint origins `(xyz, rpy)` of joints 1..7 and of the hand mount, each relative to the
+/// previous link; every joint axis is the local z axis. The hand sits 0.1065 m beyond joint 7
+/// as robosuite's `right_hand` body does (`robots/panda/robot.xml`; the URDF's flange is at
+/// 0.107).
 pub const JOINT_ORIGINS: [(Vec3, Vec3); 8] = [
     ([0.0, 0.0, 0.333], [0.0, 0.0, 0.0]),
     ([0.0, 0.0, 0.0], [-FRAC_PI_2, 0.0, 0.0]),
@@ -21,7 +23,7 @@ pub const JOINT_ORIGINS: [(Vec3, Vec3); 8] = [
     ([-0.0825, 0.384, 0.0], [-FRAC_PI_2, 0.0, 0.0]),
     ([0.0, 0.0, 0.0], [FRAC_PI_2, 0.0, 0.0]),
     ([0.088, 0.0, 0.0], [FRAC_PI_2, 0.0, 0.0]),
-    ([0.0, 0.0, 0.107], [0.0, 0.0, 0.0]),
+    ([0.0, 0.0, 0.1065], [0.0, 0.0, 0.0]),
 ];
 
 /// Joint position limits (rad).
@@ -50,8 +52,17 @@ pub fn joint_armature(j: usize) -> f64 {
     5.0 / (j as f64 + 1.0)
 }
 
-/// Tool centre point beyond the flange along its z axis (m).
-pub const TCP_OFFSET: f64 = 0.1034;
+/// Tool centre point beyond the hand mount along its z axis (m): robosuite's `grip_site`, 0.097 m
+/// out in its Panda gripper (`grippers/panda_gripper.xml`), 0.2035 m from joint 7.
+pub const TCP_OFFSET: f64 = 0.097;
+
+/// Where the finger bodies start along the hand's z axis (m), robosuite's `leftfinger` /
+/// `rightfinger`.
+const FINGER_MOUNT: f64 = 0.0524;
+
+/// Where the pads' centres lie along the hand's z axis (m): robosuite's fingertip boxes, 3.6 mm
+/// short of the grip site.
+pub const PAD_CENTRE: f64 = 0.0934;
 
 /// Hand rotation about the flange z axis (the Panda hand is mounted at −45°).
 pub const HAND_YAW: f64 = -FRAC_PI_4;
@@ -77,6 +88,10 @@ const LINK_INERTIALS: [(Vec3, f64, f64); 8] = [
     ([0.0, 0.0, 0.08], 0.5, 0.05),
     ([0.0, 0.0, 0.0], 0.5, 0.05),
 ];
+
+/// robosuite's Panda gripper body's inertial (`right_gripper` in `panda_gripper.xml`, a frame
+/// turned −90° about the hand's z): centre of mass, mass (kg), diagonal inertia (kg m²).
+const GRIPPER_INERTIAL: (Vec3, f64, Vec3) = ([0.0, 0.0, 0.17], 0.3, [0.09, 0.07, 0.05]);
 
 /// Where an arm stands and what its names start with.
 #[derive(Debug, Clone, PartialEq)]
@@ -156,39 +171,52 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
             fmt_v(b),
         ));
     }
-    // Flange and hand (one body: link8 is fixed to link7).
+    // The hand (robosuite's `right_hand`, fixed to link 7) carrying the gripper.
     let (flange, _) = JOINT_ORIGINS[7];
     let hand_q = math::quat_from_axis_angle([0.0, 0.0, 1.0], HAND_YAW);
     let hand_i = LINK_INERTIALS[7].2;
+    let gripper_q = math::quat_from_axis_angle([0.0, 0.0, 1.0], -FRAC_PI_2);
+    let (g_pos, g_mass, g_inertia) = GRIPPER_INERTIAL;
     xml.push_str(&format!(
         "<body name=\"{p}hand\" pos=\"{}\" quat=\"{}\">\n\
          <inertial pos=\"{}\" mass=\"{}\" diaginertia=\"{hand_i} {hand_i} {hand_i}\"/>\n\
          <geom class=\"panda_collision\" type=\"box\" pos=\"0 0 0.03\" size=\"0.025 0.095 0.028\"/>\n\
          <geom class=\"panda_collision\" type=\"cylinder\" pos=\"0 0 0.004\" size=\"0.045 0.004\"/>\n\
          <site name=\"{p}ee\" pos=\"0 0 {TCP_OFFSET}\" size=\"0.005\" rgba=\"1 0 0 0.5\" group=\"3\"/>\n\
-         <camera name=\"{p}eye_in_hand\" pos=\"0.05 0 0.0\" quat=\"0 0.7071068 0.7071068 0\" fovy=\"75\"/>\n",
+         <camera name=\"{p}eye_in_hand\" pos=\"0.05 0 0.0\" quat=\"0 0.7071068 0.7071068 0\" fovy=\"75\"/>\n\
+         <body name=\"{p}gripper\" quat=\"{}\">\n\
+         <inertial pos=\"{}\" quat=\"0.707107 0.707107 0 0\" mass=\"{g_mass}\" diaginertia=\"{}\"/>\n\
+         </body>\n",
         fmt_v(flange),
         fmt_q(hand_q),
         fmt_v(LINK_INERTIALS[7].0),
         LINK_INERTIALS[7].1,
+        fmt_q(gripper_q),
+        fmt_v(g_pos),
+        fmt_v(g_inertia),
     ));
     for (finger, sign) in [(1, 1.0), (2, -1.0)] {
         let range = if sign > 0.0 { format!("0 {FINGER_TRAVEL}") } else { format!("-{FINGER_TRAVEL} 0") };
-        // The finger's inner pad face sits at y = q: pads meet at q = 0. Pads 16 × 16 mm
-        // (robosuite's fingertip boxes), centred on the tool centre point; overdamped slides
-        // (damping 100, armature 1) as robosuite's `panda_gripper.xml`.
+        // The finger's inner pad face sits at y = q: pads meet at q = 0. Finger and fingertip
+        // inertials, pads 16 × 16 mm and overdamped slides (damping 100, armature 1, friction
+        // loss 1) as robosuite's `panda_gripper.xml`; the fingers' large rotational inertia is
+        // most of what the wrist turns besides its armature.
         xml.push_str(&format!(
-            "<body name=\"{p}finger{finger}\" pos=\"0 0 0.0584\">\n\
-             <inertial pos=\"0 {:.4} 0.03\" mass=\"0.015\" diaginertia=\"2e-5 2e-5 5e-6\"/>\n\
+            "<body name=\"{p}finger{finger}\" pos=\"0 0 {FINGER_MOUNT}\">\n\
+             <inertial pos=\"0 0 0.05\" mass=\"0.1\" diaginertia=\"0.01 0.01 0.005\"/>\n\
              <joint name=\"{p}finger_joint{finger}\" type=\"slide\" axis=\"0 1 0\" range=\"{range}\" \
-             damping=\"100\" armature=\"1\"/>\n\
+             damping=\"100\" armature=\"1\" frictionloss=\"1\"/>\n\
              <geom class=\"panda_collision\" type=\"box\" pos=\"0 {:.4} 0.022\" size=\"0.012 0.008 0.022\"/>\n\
-             <geom name=\"{p}finger{finger}_pad\" class=\"panda_pad\" type=\"box\" pos=\"0 {:.4} 0.045\" \
+             <geom name=\"{p}finger{finger}_pad\" class=\"panda_pad\" type=\"box\" pos=\"0 {:.4} {:.4}\" \
              size=\"0.008 0.004 0.008\"/>\n\
+             <body name=\"{p}finger{finger}_tip\" pos=\"0 {:.4} 0.056\">\n\
+             <inertial pos=\"0 0 0\" mass=\"0.01\" diaginertia=\"0.01 0.01 0.01\"/>\n\
+             </body>\n\
              </body>\n",
-            sign * 0.012,
             sign * 0.0155,
             sign * 0.004,
+            PAD_CENTRE - FINGER_MOUNT,
+            sign * 0.0085,
         ));
     }
     xml.push_str("</body>\n"); // hand

@@ -264,3 +264,27 @@ fn eef_quaternion_is_continuous_along_scripted_episodes() {
         }
     }
 }
+
+/// robosuite rebuilds Lift's cube at every hard reset, so its mass follows the drawn size; the
+/// formula is MuJoCo's own for a box geom (checked against the compiled largest cube).
+#[test]
+fn lift_cube_mass_follows_its_drawn_size() {
+    let compiled = sim::compile(TaskId::Lift).unwrap();
+    let cube = compiled.model.id(Obj::Body, "cube").unwrap();
+    let geom = compiled.model.id(Obj::Geom, "cube_geom").unwrap();
+    let fresh = sim::SimEnv::new(&compiled);
+    let (largest, _) = lift::cube_inertial([lift::CUBE_HALF_RANGE.1; 3]);
+    assert!((fresh.sim().body_mass(cube) - largest).abs() < 1e-9, "compiled mass {}", fresh.sim().body_mass(cube));
+    let mut env = sim::SimEnv::new(&compiled);
+    let mut masses = Vec::new();
+    for seed in 0..6 {
+        env.reset(seed);
+        let half = env.sim().geom_size(geom);
+        let (want, _) = lift::cube_inertial(half);
+        let got = env.sim().body_mass(cube);
+        assert!((got - want).abs() < 1e-12, "seed {seed}: mass {got}, size {half:?} wants {want}");
+        assert!(got <= largest + 1e-12 && got >= lift::cube_inertial([lift::CUBE_HALF_RANGE.0; 3]).0 - 1e-12);
+        masses.push(got);
+    }
+    assert!(masses.iter().any(|&m| (m - masses[0]).abs() > 1e-4), "masses {masses:?}");
+}

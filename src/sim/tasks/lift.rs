@@ -20,6 +20,16 @@ pub const TABLE_SIZE: Vec3 = [0.8, 0.8, 0.05];
 pub const CUBE_HALF_RANGE: (f64, f64) = (0.020, 0.022);
 pub const PLACEMENT_RANGE: f64 = 0.03;
 pub const LIFT_HEIGHT: f64 = 0.04;
+/// robosuite's `BoxObject` density (kg/m³): the cube's mass follows its drawn size.
+pub const CUBE_DENSITY: f64 = 1000.0;
+
+/// Mass (kg) and diagonal inertia (kg m²) of a solid box of half-extents `half` at
+/// [`CUBE_DENSITY`], as MuJoCo computes them from a geom.
+pub fn cube_inertial(half: Vec3) -> (f64, Vec3) {
+    let mass = CUBE_DENSITY * 8.0 * half[0] * half[1] * half[2];
+    let [x, y, z] = half.map(|h| h * h);
+    (mass, [mass / 3.0 * (y + z), mass / 3.0 * (x + z), mass / 3.0 * (x + y)])
+}
 
 /// The success check: cube centre height above the table top by more than 0.04 m.
 pub fn cube_lifted(cube_z: f64) -> bool {
@@ -47,8 +57,8 @@ impl Task for Lift {
         xml.push_str(&super::cameras_xml([0.5, 0.0, 1.35]));
         xml.push_str(&format!(
             "<body name=\"cube\" pos=\"0 0 {}\">\n<freejoint name=\"cube_joint\"/>\n\
-             <geom name=\"cube_geom\" type=\"box\" size=\"{h} {h} {h}\" density=\"1000\" \
-             friction=\"1 0.005 0.0001\" condim=\"4\" rgba=\"0.85 0.15 0.15 1\"/>\n</body>\n",
+             <geom name=\"cube_geom\" type=\"box\" size=\"{h} {h} {h}\" density=\"{CUBE_DENSITY}\" \
+             friction=\"1 0.005 0.0001\" condim=\"3\" rgba=\"0.85 0.15 0.15 1\"/>\n</body>\n",
             TABLE_TOP + h
         ));
         xml
@@ -63,6 +73,9 @@ impl Task for Lift {
     fn place_objects(&self, sim: &mut Sim, rng: &mut Rng) {
         let half: Vec3 = std::array::from_fn(|_| rng.uniform(CUBE_HALF_RANGE.0, CUBE_HALF_RANGE.1));
         sim.set_geom_size(self.cube_geom, half);
+        // robosuite rebuilds the cube at every hard reset, so its mass follows the size.
+        let (mass, inertia) = cube_inertial(half);
+        sim.set_body_mass(self.cube.body, mass, inertia);
         let x = rng.uniform(-PLACEMENT_RANGE, PLACEMENT_RANGE);
         let y = rng.uniform(-PLACEMENT_RANGE, PLACEMENT_RANGE);
         let quat = random_yaw(rng);
