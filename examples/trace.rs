@@ -26,7 +26,7 @@ fn main() {
         let seed = sim::episode_seed(base_seed, i);
         let mut operator = Operator::new(task, profile, seed);
         let mut obs = env.reset(seed);
-        let (mut timeline, mut last, mut len, mut success) = (String::new(), "", 0, false);
+        let (mut timeline, mut last, mut len, mut success) = (String::new(), String::new(), 0, false);
         for step in 0..env.horizon() {
             let action = operator.act(&obs);
             let phase = operator.phase_name();

@@ -1,5 +1,5 @@
-//! `pacl tasks [show TASK [--mjcf]]`: the simulated tasks, or one task's observation layout or
-//! scene MJCF.
+//! `pacl tasks [show TASK [--mjcf]]`: the simulated tasks, or one task's observation layout and
+//! robomimic cameras, or its scene MJCF.
 
 use clap::{Args, Subcommand};
 
@@ -60,6 +60,7 @@ pub fn run(args: &TasksArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
                 "action      {} (per arm: 3 translation × 0.05 m, 3 axis-angle × 0.5 rad, 1 gripper)",
                 env.action_dim()
             )?;
+            writeln!(printer, "cameras     {}", task.cameras().join(", "))?;
             for (key, value) in &obs.low_dim {
                 writeln!(printer, "obs         {key:<22} {}", value.len())?;
             }

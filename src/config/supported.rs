@@ -86,6 +86,15 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 note: Some(format!("its observations: {}", known.join(", "))),
             });
         }
+        // A camera the task does not have (robomimic's cameras of the task): one more reason
+        // than cameras not being wired, and the one that stays once they are.
+        for camera in exp.policy.cameras.iter().filter(|c| !task.cameras().contains(&c.as_str())) {
+            out.push(Problem {
+                path: "policy.cameras",
+                message: format!("task `{}` has no camera `{camera}`", task.name()),
+                note: Some(format!("its cameras: {}", task.cameras().join(", "))),
+            });
+        }
     }
     out
 }
@@ -119,6 +128,19 @@ mod tests {
         assert_eq!(paths(robot), Vec::<&str>::new(), "sync mode runs");
         assert_eq!(paths(&format!("{robot}\nmode = \"async\"")), ["robot.mode"]);
         assert_eq!(paths("task = \"lift\"\n[policy]\ncameras = [\"agentview\"]"), ["policy.cameras"]);
+    }
+
+    #[test]
+    fn a_camera_the_task_lacks_is_refused_by_name() {
+        let file: ExperimentFile =
+            toml::from_str("name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = [\"agentview\", \"shouldercamera0\"]")
+                .unwrap();
+        let problems = check(&Experiment::resolve(&file, 0));
+        let messages: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();
+        assert_eq!(problems.iter().map(|p| p.path).collect::<Vec<_>>(), ["policy.cameras", "policy.cameras"]);
+        assert!(messages[0].starts_with("camera observations are not wired"), "{messages:?}");
+        assert_eq!(messages[1], "task `lift` has no camera `shouldercamera0`");
+        assert_eq!(problems[1].note.as_deref(), Some("its cameras: agentview, robot0_eye_in_hand"));
     }
 
     #[test]

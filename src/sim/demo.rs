@@ -35,7 +35,7 @@ impl Profile {
         }
     }
 
-    fn params(self) -> Skill {
+    pub(crate) fn params(self) -> Skill {
         match self {
             Profile::Better => Skill {
                 speed: 1.0,
@@ -96,18 +96,81 @@ impl From<crate::config::DemoProfile> for Profile {
 
 /// The numbers behind a profile.
 #[derive(Debug, Clone, Copy)]
-struct Skill {
+pub(crate) struct Skill {
     /// Cap on the translation action's norm.
-    speed: f64,
+    pub(crate) speed: f64,
     /// Stationary standard deviation of the OU action noise.
-    noise: f64,
+    pub(crate) noise: f64,
     /// Probability of pausing when a phase changes.
-    hesitation: f64,
-    hesitation_steps: (usize, usize),
+    pub(crate) hesitation: f64,
+    pub(crate) hesitation_steps: (usize, usize),
     /// Standard deviation of the per-attempt grasp offset (m, horizontal).
-    offset: f64,
+    pub(crate) offset: f64,
     /// Probability that a grasp attempt closes too high and misses.
-    failed_grasp: f64,
+    pub(crate) failed_grasp: f64,
+}
+
+/// One operator hand on one arm: its pauses and its time-correlated noise, and how it turns a
+/// target pose into a 7-D action (proportional, speed-capped, plus noise). Shared by the
+/// one-arm [`Operator`] and the two-arm Transport operator, so that every profile means the
+/// same on every task.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Hand {
+    pause: usize,
+    noise: [f64; 6],
+}
+
+impl Hand {
+    /// On a phase change: pause for a while with the profile's probability.
+    pub(crate) fn maybe_hesitate(&mut self, skill: &Skill, rng: &mut Rng) {
+        if rng.chance(skill.hesitation) {
+            let (lo, hi) = skill.hesitation_steps;
+            self.pause = lo + (rng.uniform01() * (hi - lo + 1) as f64) as usize;
+        }
+    }
+
+    /// The action toward `target` with the gripper pointing down at `yaw`; `near` lowers the
+    /// noise (operators slow down close to an object).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn action(
+        &mut self,
+        skill: &Skill,
+        rng: &mut Rng,
+        eef: Vec3,
+        rot: &Mat3,
+        target: Vec3,
+        yaw: f64,
+        grip: f64,
+        near: bool,
+    ) -> [f64; 7] {
+        let mut action = [0.0f64; 7];
+        action[6] = grip;
+        if self.pause > 0 {
+            self.pause -= 1;
+        } else {
+            // Translation: proportional, capped in norm at the operator's speed.
+            let err = math::sub(target, eef);
+            let mut a = math::scale(err, 1.0 / 0.05 * 2.5);
+            let n = math::norm(a);
+            if n > skill.speed {
+                a = math::scale(a, skill.speed / n);
+            }
+            action[..3].copy_from_slice(&a);
+            let rot_err = math::orientation_error(&down_rot(yaw), rot);
+            for k in 0..3 {
+                action[3 + k] = (rot_err[k] / 0.5 * 1.2).clamp(-0.8, 0.8);
+            }
+        }
+        let sigma = skill.noise * if near { 0.4 } else { 1.0 };
+        let theta: f64 = 0.25;
+        let drive = sigma * (2.0 * theta - theta * theta).sqrt();
+        for (k, noise) in self.noise.iter_mut().enumerate() {
+            *noise = (1.0 - theta) * *noise + drive * rng.normal();
+            let scale = if k < 3 { 1.0 } else { 0.3 };
+            action[k] += scale * *noise;
+        }
+        action
+    }
 }
 
 /// What one observation tells the operator (world frame, metres and radians).
@@ -216,7 +279,7 @@ pub fn nearest_symmetric(base: f64, period: f64, current: f64) -> f64 {
 
 /// The gripper pointing straight down with yaw `yaw`: x axis at angle `yaw` in the table plane,
 /// z axis down.
-fn down_rot(yaw: f64) -> Mat3 {
+pub(crate) fn down_rot(yaw: f64) -> Mat3 {
     let (s, c) = yaw.sin_cos();
     [c, s, 0.0, s, -c, 0.0, 0.0, 0.0, -1.0]
 }
@@ -251,16 +314,50 @@ impl Phase {
     }
 }
 
-/// A scripted operator for one episode.
-pub struct Operator {
+/// A scripted operator for one episode of any task: the shared one-arm pick-and-place machine,
+/// or Transport's two-arm hand-over.
+pub enum Operator {
+    PickPlace(PickPlaceOperator),
+    Transport(Box<super::tasks::transport::TransportOperator>),
+}
+
+impl Operator {
+    pub fn new(task: TaskId, profile: Profile, seed: u64) -> Self {
+        match task.script() {
+            Some(script) => {
+                Operator::PickPlace(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed))
+            }
+            None => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
+        }
+    }
+
+    /// The action for the next control step.
+    pub fn act(&mut self, obs: &Observation) -> Vec<f32> {
+        match self {
+            Operator::PickPlace(op) => op.act(obs),
+            Operator::Transport(op) => op.act(obs),
+        }
+    }
+
+    /// The current phase, for diagnostics (`approach`, `descend`, `grasp`, ...; Transport's name
+    /// both arms' phases).
+    pub fn phase_name(&self) -> String {
+        match self {
+            Operator::PickPlace(op) => op.phase_name().to_string(),
+            Operator::Transport(op) => op.phase_name(),
+        }
+    }
+}
+
+/// The one-arm pick-and-place operator, driven by a task's [`Script`].
+pub struct PickPlaceOperator {
     script: &'static dyn Script,
     pose_index: usize,
     skill: Skill,
     rng: Rng,
     phase: Phase,
     phase_steps: usize,
-    pause: usize,
-    noise: [f64; 6],
+    hand: Hand,
     offset: Vec3,
     miss: bool,
     grasp_yaw: f64,
@@ -270,17 +367,16 @@ pub struct Operator {
     place_yaw: f64,
 }
 
-impl Operator {
-    pub fn new(task: TaskId, profile: Profile, seed: u64) -> Self {
+impl PickPlaceOperator {
+    pub fn new(script: &'static dyn Script, pose_index: usize, profile: Profile, seed: u64) -> Self {
         let mut op = Self {
-            script: task.script(),
-            pose_index: task.object_pose_index(),
+            script,
+            pose_index,
             skill: profile.params(),
             rng: Rng::stream(seed, 2),
             phase: Phase::Approach,
             phase_steps: 0,
-            pause: 0,
-            noise: [0.0; 6],
+            hand: Hand::default(),
             offset: [0.0; 3],
             miss: false,
             grasp_yaw: 0.0,
@@ -304,10 +400,7 @@ impl Operator {
     fn enter(&mut self, phase: Phase) {
         self.phase = phase;
         self.phase_steps = 0;
-        if self.rng.chance(self.skill.hesitation) {
-            let (lo, hi) = self.skill.hesitation_steps;
-            self.pause = lo + (self.rng.uniform01() * (hi - lo + 1) as f64) as usize;
-        }
+        self.hand.maybe_hesitate(&self.skill, &mut self.rng);
     }
 
     /// The current phase, for diagnostics (`approach`, `descend`, `grasp`, ...).
@@ -328,34 +421,9 @@ impl Operator {
         let v = View::of(obs, self.pose_index);
         self.phase_steps += 1;
         let (target, yaw, grip) = self.plan(&v);
-        let mut action = [0.0f64; 7];
-        action[6] = grip;
-        if self.pause > 0 {
-            self.pause -= 1;
-        } else {
-            // Translation: proportional, capped in norm at the operator's speed.
-            let err = math::sub(target, v.eef);
-            let mut a = math::scale(err, 1.0 / 0.05 * 2.5);
-            let n = math::norm(a);
-            if n > self.skill.speed {
-                a = math::scale(a, self.skill.speed / n);
-            }
-            action[..3].copy_from_slice(&a);
-            let rot_err = math::orientation_error(&down_rot(yaw), &v.rot);
-            for k in 0..3 {
-                action[3 + k] = (rot_err[k] / 0.5 * 1.2).clamp(-0.8, 0.8);
-            }
-        }
         // Time-correlated noise, smaller when close to the object (operators slow down).
         let near = matches!(self.phase, Phase::Descend | Phase::Grasp | Phase::Lower(_));
-        let sigma = self.skill.noise * if near { 0.4 } else { 1.0 };
-        let theta: f64 = 0.25;
-        let drive = sigma * (2.0 * theta - theta * theta).sqrt();
-        for (k, noise) in self.noise.iter_mut().enumerate() {
-            *noise = (1.0 - theta) * *noise + drive * self.rng.normal();
-            let scale = if k < 3 { 1.0 } else { 0.3 };
-            action[k] += scale * *noise;
-        }
+        let action = self.hand.action(&self.skill, &mut self.rng, v.eef, &v.rot, target, yaw, grip, near);
         action.iter().map(|&x| x.clamp(-1.0, 1.0) as f32).collect()
     }
 

@@ -37,11 +37,18 @@ pub enum TaskId {
     Lift,
     Can,
     Square,
+    Transport,
 }
 
 impl TaskId {
     /// Every task this module provides, in the order `pacl tasks` lists them.
-    pub const ALL: [TaskId; 3] = [TaskId::Lift, TaskId::Can, TaskId::Square];
+    pub const ALL: [TaskId; 4] = [TaskId::Lift, TaskId::Can, TaskId::Square, TaskId::Transport];
+
+    /// The tasks an experiment may name ([`TryFrom<config::Task>`] accepts them): Transport is
+    /// simulated (`pacl tasks`, `demos`, `replay`, `bench sim`) but its pipeline run (demos,
+    /// pretrain, evaluate on 14-D actions) has not been checked yet, so `pacl check` still
+    /// refuses it.
+    pub const IN_EXPERIMENTS: [TaskId; 3] = [TaskId::Lift, TaskId::Can, TaskId::Square];
 
     /// The name used in experiment files, episode metadata and on the command line.
     pub fn name(self) -> &'static str {
@@ -49,6 +56,7 @@ impl TaskId {
             TaskId::Lift => "lift",
             TaskId::Can => "can",
             TaskId::Square => "square",
+            TaskId::Transport => "transport",
         }
     }
 
@@ -58,6 +66,9 @@ impl TaskId {
             TaskId::Lift => "Lift a ~4 cm cube until its centre is 4 cm above the table; 1 Panda, horizon 400",
             TaskId::Can => "Move a can from bin 1 into its compartment of bin 2; 1 Panda, horizon 400",
             TaskId::Square => "Fit the square nut over the square peg; 1 Panda, horizon 400",
+            TaskId::Transport => {
+                "Hand a hammer from a lidded bin over into a target bin, trash out of it; 2 Pandas, horizon 700"
+            }
         }
     }
 
@@ -67,6 +78,16 @@ impl TaskId {
             TaskId::Lift => Box::new(tasks::lift::Lift::default()),
             TaskId::Can => Box::new(tasks::can::Can::default()),
             TaskId::Square => Box::new(tasks::square::Square::default()),
+            TaskId::Transport => Box::new(tasks::transport::Transport::default()),
+        }
+    }
+
+    /// The cameras robomimic records for the task (its image datasets' `camera_names`): what an
+    /// experiment's `policy.cameras` may name.
+    pub fn cameras(self) -> &'static [&'static str] {
+        match self {
+            TaskId::Lift | TaskId::Can | TaskId::Square => &["agentview", "robot0_eye_in_hand"],
+            TaskId::Transport => &["shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"],
         }
     }
 
@@ -88,17 +109,20 @@ impl TaskId {
     /// task's `object` observation: what the scripted operator reads.
     pub fn object_pose_index(self) -> usize {
         match self {
-            TaskId::Lift => 0,
+            TaskId::Lift | TaskId::Transport => 0,
             TaskId::Can | TaskId::Square => tasks::POSE_IN_GRIPPER_OBS,
         }
     }
 
-    /// The task's scripted-operator decisions, for [`demo::Operator`].
-    pub fn script(self) -> &'static dyn demo::Script {
+    /// The task's decisions for the one-arm pick-and-place operator ([`demo::Operator`]);
+    /// `None` for Transport, whose two arms have their own operator
+    /// ([`tasks::transport::TransportOperator`]).
+    pub fn script(self) -> Option<&'static dyn demo::Script> {
         match self {
-            TaskId::Lift => &tasks::lift::LiftScript,
-            TaskId::Can => &tasks::can::CanScript,
-            TaskId::Square => &tasks::square::SquareScript,
+            TaskId::Lift => Some(&tasks::lift::LiftScript),
+            TaskId::Can => Some(&tasks::can::CanScript),
+            TaskId::Square => Some(&tasks::square::SquareScript),
+            TaskId::Transport => None,
         }
     }
 }
@@ -140,7 +164,7 @@ pub enum SimError {
     #[error(
         "task `{}` is not simulated in this version (simulated: {})",
         experiment_name(*.0),
-        TaskId::ALL.map(TaskId::name).join(", ")
+        TaskId::IN_EXPERIMENTS.map(TaskId::name).join(", ")
     )]
     NotSimulated(crate::config::Task),
     #[error(transparent)]
@@ -319,7 +343,7 @@ mod tests {
             assert_eq!(task.to_string(), task.name());
         }
         let err = "stack".parse::<TaskId>().unwrap_err().to_string();
-        assert_eq!(err, "unknown task `stack` (known: lift, can, square)");
+        assert_eq!(err, "unknown task `stack` (known: lift, can, square, transport)");
         for task in [Task::Lift, Task::Can, Task::Square] {
             assert_eq!(TaskId::try_from(task).unwrap().name(), serde_name(&task));
         }

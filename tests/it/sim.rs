@@ -288,3 +288,170 @@ fn lift_cube_mass_follows_its_drawn_size() {
     }
     assert!(masses.iter().any(|&m| (m - masses[0]).abs() > 1e-4), "masses {masses:?}");
 }
+
+/// Sets a free joint's pose and lets the scene settle for `steps` control steps with both arms
+/// holding still and their grippers open.
+fn place_and_settle(env: &mut sim::SimEnv, placements: &[(&str, [f64; 3], [f64; 4])], steps: usize) {
+    let compiled = sim::compile(TaskId::Transport).unwrap();
+    for (joint, pos, quat) in placements {
+        let adr = compiled.model.joint_qpos_adr(compiled.model.id(Obj::Joint, joint).unwrap());
+        let s = env.sim_mut();
+        s.qpos_mut()[adr..adr + 3].copy_from_slice(pos);
+        s.qpos_mut()[adr + 3..adr + 7].copy_from_slice(quat);
+        let dof = compiled.model.joint_dof_adr(compiled.model.id(Obj::Joint, joint).unwrap());
+        s.qvel_mut()[dof..dof + 6].fill(0.0);
+    }
+    env.sim_mut().forward();
+    let mut hold = vec![0.0f32; 14];
+    hold[6] = -1.0;
+    hold[13] = -1.0;
+    for _ in 0..steps {
+        env.step(&hold);
+    }
+}
+
+#[test]
+fn transport_success_needs_the_hammer_in_the_target_bin_and_the_trash_in_the_trash_bin() {
+    use pacl::sim::tasks::transport::{BIN_WALL, TABLE_TOP};
+    let mut env = sim::make_env(TaskId::Transport).unwrap();
+    let flat = [1.0, 0.0, 0.0, 0.0];
+    // The hammer lying flat (its axis along y, the head's long side up), a little above a base.
+    let lying = math::quat_from_axis_angle([1.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2);
+    let obs = env.reset(4);
+    let o = &obs.low_dim["object"];
+    let target = [o[21] as f64, o[22] as f64];
+    let trash_bin = [o[24] as f64, o[25] as f64];
+    let base_top = TABLE_TOP + BIN_WALL;
+    let hammer_in_target = ("payload_joint", [target[0], target[1], base_top + 0.05], lying);
+    let trash_in_trash_bin = ("trash_joint", [trash_bin[0], trash_bin[1], base_top + 0.03], flat);
+    let trash_in_target = ("trash_joint", [target[0] + 0.08, target[1] + 0.08, base_top + 0.03], flat);
+    // Near misses: the hammer on the table just beside the target bin; the trash left in the
+    // target bin; the hammer resting on the trash bin's base instead.
+    let hammer_beside = ("payload_joint", [target[0], target[1] - 0.23, TABLE_TOP + 0.05], lying);
+    let hammer_in_trash_bin = ("payload_joint", [trash_bin[0] - 0.06, trash_bin[1], base_top + 0.05], lying);
+    let cases = [
+        (vec![hammer_in_target, trash_in_trash_bin], true),
+        (vec![hammer_in_target, trash_in_target], false),
+        (vec![hammer_beside, trash_in_trash_bin], false),
+        (vec![hammer_in_trash_bin, trash_in_trash_bin], false),
+    ];
+    for (placements, want) in cases {
+        env.reset(4);
+        place_and_settle(&mut env, &placements, 15);
+        let o = env.observe().low_dim["object"].clone();
+        assert_eq!(env.is_success(), want, "{:?}: flags {} {}", placements, o[27], o[28]);
+        assert_eq!((o[27] > 0.5) && (o[28] > 0.5), want, "the flags say what success says");
+    }
+}
+
+#[test]
+fn transport_has_robosuites_layout_and_two_independent_arms() {
+    let mut env = sim::make_env(TaskId::Transport).unwrap();
+    assert_eq!((env.action_dim(), env.horizon()), (14, 700));
+    let obs = env.reset(2);
+    assert_eq!(obs.low_dim["object"].len(), 41);
+    assert_eq!(
+        env.observation_keys(),
+        [
+            "robot0_eef_pos",
+            "robot0_eef_quat",
+            "robot0_gripper_qpos",
+            "robot1_eef_pos",
+            "robot1_eef_quat",
+            "robot1_gripper_qpos",
+            "object"
+        ]
+    );
+    // gripper0_to_payload = payload − eef0 (the first 3 of `object` are the payload's position).
+    let o = &obs.low_dim["object"];
+    let eef0 = &obs.low_dim["robot0_eef_pos"];
+    for k in 0..3 {
+        assert!((o[29 + k] - (o[k] - eef0[k])).abs() < 1e-6);
+    }
+    // Actions are deltas in each robot's base frame: robot0 faces +y and robot1 −y, so the
+    // same forward (+x of the base) action takes robot0's hand to +y and robot1's to −y; an
+    // action for one arm leaves the other alone.
+    let start0 = obs.low_dim["robot0_eef_pos"].clone();
+    let start1 = obs.low_dim["robot1_eef_pos"].clone();
+    let mut action = vec![0.0f32; 14];
+    action[0] = 0.5;
+    let mut last = obs.clone();
+    for _ in 0..6 {
+        last = env.step(&action).observation;
+    }
+    let moved0: Vec<f32> = last.low_dim["robot0_eef_pos"].iter().zip(&start0).map(|(a, b)| a - b).collect();
+    let moved1: Vec<f32> = last.low_dim["robot1_eef_pos"].iter().zip(&start1).map(|(a, b)| a - b).collect();
+    assert!(moved0[1] > 0.02 && moved0[0].abs() < 0.01, "robot0 moved {moved0:?}");
+    assert!(moved1.iter().all(|d| d.abs() < 0.005), "robot1 moved {moved1:?} without an action");
+    let mut action = vec![0.0f32; 14];
+    action[7] = 0.5;
+    let before1 = last.low_dim["robot1_eef_pos"].clone();
+    let before0 = last.low_dim["robot0_eef_pos"].clone();
+    for _ in 0..6 {
+        last = env.step(&action).observation;
+    }
+    let moved1: Vec<f32> = last.low_dim["robot1_eef_pos"].iter().zip(&before1).map(|(a, b)| a - b).collect();
+    let moved0: Vec<f32> = last.low_dim["robot0_eef_pos"].iter().zip(&before0).map(|(a, b)| a - b).collect();
+    assert!(moved1[1] < -0.02 && moved1[0].abs() < 0.01, "robot1 moved {moved1:?}");
+    assert!(moved0.iter().all(|d| d.abs() < 0.005), "robot0 moved {moved0:?} without an action");
+}
+
+#[test]
+fn transport_hammer_head_is_redrawn_per_episode_with_its_mass() {
+    use pacl::sim::tasks::transport::{HEAD_HALF_RANGE, hammer_inertial};
+    let compiled = sim::compile(TaskId::Transport).unwrap();
+    let head = compiled.model.id(Obj::Geom, "payload_head").unwrap();
+    let body = compiled.model.id(Obj::Body, "payload").unwrap();
+    // The compiled hammer (largest head): MuJoCo's own inertial equals ours.
+    let fresh = sim::SimEnv::new(&compiled);
+    let (mass, com, iquat, inertia) = hammer_inertial(HEAD_HALF_RANGE.1);
+    assert!((fresh.sim().body_mass(body) - mass).abs() < 1e-9, "mass {} vs {mass}", fresh.sim().body_mass(body));
+    let (mj_com, mj_quat, mj_inertia) = fresh.sim().body_inertial(body);
+    let tensor = |q: [f64; 4], d: [f64; 3]| {
+        let r = math::quat_to_mat(q);
+        let mut t = [0.0; 9];
+        for i in 0..3 {
+            for j in 0..3 {
+                t[i * 3 + j] = (0..3).map(|k| r[i * 3 + k] * d[k] * r[j * 3 + k]).sum();
+            }
+        }
+        t
+    };
+    for k in 0..3 {
+        assert!((mj_com[k] - com[k]).abs() < 1e-9, "com {mj_com:?} vs {com:?}");
+    }
+    for (a, b) in tensor(mj_quat, mj_inertia).iter().zip(tensor(iquat, inertia)) {
+        assert!((a - b).abs() < 1e-9, "inertia {mj_inertia:?} at {mj_quat:?} vs {inertia:?} at {iquat:?}");
+    }
+    let mut env = sim::SimEnv::new(&compiled);
+    let mut heads = Vec::new();
+    for seed in 0..5 {
+        env.reset(seed);
+        let h = env.sim().geom_size(head)[1];
+        assert!((HEAD_HALF_RANGE.0..=HEAD_HALF_RANGE.1).contains(&h), "head half-size {h}");
+        assert!((env.sim().body_mass(body) - hammer_inertial(h).0).abs() < 1e-12);
+        heads.push(h);
+    }
+    assert!(heads.iter().any(|&h| (h - heads[0]).abs() > 1e-4), "heads {heads:?}");
+}
+
+#[test]
+fn transport_episodes_are_deterministic_per_seed_and_read_back_with_both_arms() {
+    let dir = std::env::temp_dir().join(format!("pacl-it-transport-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let one = sim::collect_demos(TaskId::Transport, 2, 3, Profile::Better, 1).unwrap();
+    let two = sim::collect_demos(TaskId::Transport, 2, 3, Profile::Better, 2).unwrap();
+    assert_eq!(one, two);
+    for (i, episode) in one.iter().enumerate() {
+        assert_eq!(episode.action_dim, 14);
+        pacl::episode_file::write_episode(&dir.join(format!("transport_{i}.mcap")), episode).unwrap();
+    }
+    let back = pacl::episode_file::read_dir(&dir).unwrap();
+    assert_eq!(back, one);
+    for key in ["robot0_eef_pos", "robot1_eef_pos", "robot0_gripper_qpos", "robot1_gripper_qpos", "object"] {
+        assert!(back[0].obs_dims.contains_key(key), "{key} missing from {:?}", back[0].obs_dims);
+    }
+    assert_eq!(back[0].obs_dims["object"], 41);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
