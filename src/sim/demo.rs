@@ -317,7 +317,7 @@ impl Phase {
 /// A scripted operator for one episode of any task: the shared one-arm pick-and-place machine,
 /// or Transport's two-arm hand-over.
 pub enum Operator {
-    PickPlace(PickPlaceOperator),
+    PickPlace(Box<PickPlaceOperator>),
     Transport(Box<super::tasks::transport::TransportOperator>),
 }
 
@@ -325,7 +325,7 @@ impl Operator {
     pub fn new(task: TaskId, profile: Profile, seed: u64) -> Self {
         match task.script() {
             Some(script) => {
-                Operator::PickPlace(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed))
+                Operator::PickPlace(Box::new(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed)))
             }
             None => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
         }

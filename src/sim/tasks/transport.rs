@@ -708,7 +708,7 @@ impl TransportOperator {
     pub fn act(&mut self, obs: &crate::episode::Observation) -> Vec<f32> {
         let s = Scene::of(obs);
         let mut out = Vec::with_capacity(14);
-        for arm in 0..2 {
+        for (arm, &(_, base_yaw)) in ARM_BASES.iter().enumerate() {
             self.arms[arm].steps += 1;
             let (target, yaw, grip) = self.plan(arm, &s);
             let near = matches!(self.arms[arm].phase, Phase::Descend(_) | Phase::Grasp(_) | Phase::Lower(_));
@@ -717,7 +717,7 @@ impl TransportOperator {
             let mut action = a.hand.action(&skill, &mut self.rng, s.eef[arm], &s.rot[arm], target, yaw, grip, near);
             // The hand plans in the world; the arm takes deltas in its base's frame, turned by
             // the base's yaw about z.
-            let (sin, cos) = ARM_BASES[arm].1.sin_cos();
+            let (sin, cos) = base_yaw.sin_cos();
             for k in [0, 3] {
                 let (x, y) = (action[k], action[k + 1]);
                 action[k] = cos * x + sin * y;
