@@ -267,6 +267,27 @@ fn cameras_xml() -> String {
         .to_string()
 }
 
+/// The hammer's orientation at reset (`[w, x, y, z]`), as robosuite's placement produces it:
+/// lying flat, its handle horizontal at yaw `turn` (head toward robot1, +y) or `−turn` (head
+/// toward robot0), the head's thin side vertical. robosuite's sampler draws `turn` as a rotation
+/// about y and composes it with the hammer's `init_quat` (one of two, at random), but its
+/// quaternion is w-first where the product expects x-first, so what MuJoCo receives is this yaw
+/// of a flat hammer, not a tilt: a hammer tilted by up to π/6 would start with its head 6 cm deep
+/// in the bin's floor.
+pub fn hammer_rest_quat(turn: f64, head_toward_robot1: bool) -> Quat {
+    // The hammer's z (handle, toward the head) to world x, its x (head's long side) to y, its y
+    // (head's thin side) to z: a 120° turn about (1, 1, 1).
+    let flat = [0.5, 0.5, 0.5, 0.5];
+    let z = [0.0, 0.0, 1.0];
+    if head_toward_robot1 {
+        math::quat_mul(math::quat_from_axis_angle(z, turn), flat)
+    } else {
+        // The other `init_quat`: the same hammer turned over about world x first.
+        let over = math::quat_mul(math::quat_from_axis_angle([1.0, 0.0, 0.0], PI), flat);
+        math::quat_mul(math::quat_from_axis_angle(z, -turn), over)
+    }
+}
+
 /// The success check from its two contact flags.
 pub fn transport_success(payload_in_target_bin: bool, trash_in_trash_bin: bool) -> bool {
     payload_in_target_bin && trash_in_trash_bin
@@ -386,11 +407,12 @@ impl Task for Transport {
         let lid_half = (LID_THICKNESS + HANDLE_SIZE[2]) / 2.0;
         let start = bin_pos[START];
         self.lid.set_pose(sim, [start[0], start[1], TABLE_TOP + lid_half + BIN_SIZE[2]], [1.0, 0.0, 0.0, 0.0]);
-        // The hammer in the start bin, turned about y by π/2 ± π/6, a handle half-width above
-        // the bin's floor (robosuite's sampler height plus the wall thickness).
-        let pitch = rng.uniform(FRAC_PI_2 - FRAC_PI_6, FRAC_PI_2 + FRAC_PI_6);
-        let z = TABLE_TOP + HAMMER_HANDLE_HALF + BIN_WALL;
-        self.payload.set_pose(sim, [start[0], start[1], z], math::quat_from_axis_angle([0.0, 1.0, 0.0], pitch));
+        // The hammer lying flat in the start bin, a handle half-width (and robosuite's 1 mm)
+        // above the bin's floor: [`hammer_rest_quat`].
+        let turn = rng.uniform(FRAC_PI_2 - FRAC_PI_6, FRAC_PI_2 + FRAC_PI_6);
+        let head_toward_robot1 = rng.chance(0.5);
+        let z = TABLE_TOP + HAMMER_HANDLE_HALF + BIN_WALL + 0.001;
+        self.payload.set_pose(sim, [start[0], start[1], z], hammer_rest_quat(turn, head_toward_robot1));
         // The trash in the target bin, yaw ±0.3π.
         let yaw = rng.uniform(-0.3 * PI, 0.3 * PI);
         let target = bin_pos[TARGET];
@@ -475,6 +497,11 @@ fn rot_of(q: &[f32]) -> math::Mat3 {
 }
 
 impl Scene {
+    /// The hammer's axis, turned to point toward robot1 (+y) whichever way its head points.
+    fn axis_to_robot1(&self) -> Vec3 {
+        if self.axis[1] >= 0.0 { self.axis } else { math::scale(self.axis, -1.0) }
+    }
+
     fn of(obs: &crate::episode::Observation) -> Self {
         let o = &obs.low_dim["object"];
         let arm = |k: usize| {
@@ -503,35 +530,35 @@ impl Scene {
 enum Item {
     Lid,
     Trash,
-    /// The hammer's handle, robot0 from the start bin (behind the centre, away from the head).
-    HammerTail,
-    /// The hammer's handle, robot1 from robot0's hand (toward the head).
-    HammerHead,
+    /// The hammer's handle, robot0 from the start bin, on robot0's side of the handle's centre.
+    HammerFromBin,
+    /// The hammer's handle, robot1 from robot0's hand, on robot1's side of the handle's centre.
+    HammerFromHand,
 }
 
-/// Where along the hammer's axis from the handle's centre each arm grips (m): 10 cm apart, so
-/// that both hands fit on the 20 cm handle at once.
+/// Where along the hammer's axis from the handle's centre each arm grips (m), each on its own
+/// side (robot0 toward −y, robot1 toward +y), whichever way the head points: 10 cm apart, so
+/// that both hands fit on the 20 cm handle at once, and no arm has to turn the hammer end for
+/// end (a half turn of the wrist that its last joint's limit may not allow).
 const HAMMER_GRIP: f64 = 0.05;
 /// Where robot0 holds the hammer for the hand-over (its grip point): the handle's centre ends
-/// at y = 0, midway between the arms, the head toward robot1.
+/// at y = 0, midway between the arms.
 const HAND_OVER: Vec3 = [0.0, -HAMMER_GRIP, 1.05];
 
 impl Item {
-    /// The object's reference point the operator watches (to see whether it came up).
+    /// The object's reference point the operator watches (to see whether it came up): the
+    /// point it grips. A hammer gripped off its centre hangs head down and turns about the
+    /// fingers, so its centre rises by less than the hand does while the grip point follows it.
     fn watched(self, s: &Scene) -> Vec3 {
-        match self {
-            Item::Lid => s.handle,
-            Item::Trash => s.trash,
-            Item::HammerTail | Item::HammerHead => s.payload,
-        }
+        self.grasp_point(s)
     }
 
     fn grasp_point(self, s: &Scene) -> Vec3 {
         match self {
             Item::Lid => s.handle,
             Item::Trash => s.trash,
-            Item::HammerTail => math::add(s.payload, math::scale(s.axis, -HAMMER_GRIP)),
-            Item::HammerHead => math::add(s.payload, math::scale(s.axis, HAMMER_GRIP)),
+            Item::HammerFromBin => math::add(s.payload, math::scale(s.axis_to_robot1(), -HAMMER_GRIP)),
+            Item::HammerFromHand => math::add(s.payload, math::scale(s.axis_to_robot1(), HAMMER_GRIP)),
         }
     }
 
@@ -544,7 +571,7 @@ impl Item {
             Item::Lid => nearest_symmetric(s.handle_yaw + FRAC_PI_2, PI, now),
             Item::Trash => nearest_symmetric(s.trash_yaw, FRAC_PI_2, now),
             // Fingers across the hammer's axis: the hand's x axis along it.
-            Item::HammerTail | Item::HammerHead => nearest_symmetric(s.axis[1].atan2(s.axis[0]), PI, now),
+            Item::HammerFromBin | Item::HammerFromHand => nearest_symmetric(s.axis[1].atan2(s.axis[0]), PI, now),
         }
     }
 
@@ -560,8 +587,8 @@ impl Item {
     /// bins' walls.
     fn clearance(self) -> f64 {
         match self {
-            Item::Lid | Item::HammerHead => 0.08,
-            Item::Trash | Item::HammerTail => 0.11,
+            Item::Lid | Item::HammerFromHand => 0.08,
+            Item::Trash | Item::HammerFromBin => 0.11,
         }
     }
 
@@ -570,8 +597,8 @@ impl Item {
         match self {
             Item::Lid => 1.08,
             Item::Trash => 1.08,
-            Item::HammerTail => 1.12,
-            Item::HammerHead => HAND_OVER[2] + 0.03,
+            Item::HammerFromBin => 1.12,
+            Item::HammerFromHand => HAND_OVER[2] + 0.03,
         }
     }
 }
@@ -628,7 +655,8 @@ struct ArmScript {
     offset: Vec3,
     miss: bool,
     grasp_yaw: f64,
-    grasp_eef_z: f64,
+    /// Where the tool centre point was when the gripper closed.
+    grasp_eef: Vec3,
     grasp_obj_z: f64,
     /// The yaw the hammer is carried at (robot0: head toward robot1).
     carry_yaw: f64,
@@ -637,8 +665,9 @@ struct ArmScript {
 /// The scripted Transport operator (a pair of human operators, as in robomimic's two-arm
 /// demonstrations): robot0 lifts the lid off the start bin and sets it down on its table, while
 /// robot1 moves the trash from the target bin into the trash bin; robot0 then takes the hammer
-/// out of the start bin and holds it out midway, head first; robot1 grips it by the head end,
-/// robot0 lets go, and robot1 lowers it into the target bin. Imperfections as the one-arm
+/// out of the start bin by the handle on its side of the centre and holds it out midway, along
+/// y; robot1 grips the handle on its own side, robot0 lets go and rises clear, and robot1 lowers
+/// the hammer into the target bin. Imperfections as the one-arm
 /// operator's ([`Profile`]): speed cap, noise, hesitations, grasp offsets and failed grasps
 /// noticed on lifting and retried.
 pub struct TransportOperator {
@@ -649,6 +678,9 @@ pub struct TransportOperator {
 
 /// Where robot0 sets the lid down (its handle's centre): on table 0, left of the start bin.
 const LID_DROP: Vec3 = [-0.2, TABLE_Y[0], TABLE_TOP + 0.06];
+/// How far above the hand-over point robot0's tool centre point rises, straight up, before
+/// either arm moves across: clear of the handle with its fingers open.
+const HAND_OVER_CLEARANCE: f64 = 0.08;
 /// Where robot1 waits for the hammer: above its grip point at the hand-over.
 const READY: Vec3 = [0.0, HAMMER_GRIP, HAND_OVER[2] + 0.1];
 
@@ -661,7 +693,7 @@ impl TransportOperator {
             offset: [0.0; 3],
             miss: false,
             grasp_yaw: 0.0,
-            grasp_eef_z: 0.0,
+            grasp_eef: [0.0; 3],
             grasp_obj_z: 0.0,
             carry_yaw: 0.0,
         };
@@ -681,7 +713,7 @@ impl TransportOperator {
         let s = self.skill.offset * if matches!(item, Item::Trash) { 1.0 } else { 0.5 };
         self.arms[arm].offset = [s * self.rng.normal(), s * self.rng.normal(), 0.0];
         // The hand-over grasp is made with both operators watching: it does not miss.
-        let p = if item == Item::HammerHead {
+        let p = if item == Item::HammerFromHand {
             0.0
         } else if first {
             self.skill.failed_grasp
@@ -764,21 +796,23 @@ impl TransportOperator {
                 if a.steps >= 12 {
                     let obj = item.watched(s);
                     let arm_state = &mut self.arms[arm];
-                    arm_state.grasp_eef_z = eef[2];
+                    arm_state.grasp_eef = eef;
                     arm_state.grasp_obj_z = obj[2];
-                    // robot0 carries the hammer head toward robot1 (+y): the hand's x axis
-                    // (along the hammer) turns to ±y, whichever keeps the head ahead.
-                    let hand_x = [s.rot[arm][0], s.rot[arm][3]];
-                    let along = hand_x[0] * s.axis[0] + hand_x[1] * s.axis[1];
-                    arm_state.carry_yaw = if along >= 0.0 { FRAC_PI_2 } else { -FRAC_PI_2 };
-                    let next = if item == Item::HammerHead { Phase::Hold } else { Phase::Lift(item) };
+                    // robot0 carries the hammer across to robot1 (along y): the hand's x axis
+                    // (along the hammer) turns to whichever of ±y is nearer, at most π/6.
+                    arm_state.carry_yaw = nearest_symmetric(FRAC_PI_2, PI, eef_yaw);
+                    let next = if item == Item::HammerFromHand { Phase::Hold } else { Phase::Lift(item) };
                     self.enter(arm, next);
                 }
                 (target, a.grasp_yaw, close)
             }
             Phase::Lift(item) => {
-                let target = [eef[0], eef[1], item.lift_to()];
-                let raised = eef[2] - a.grasp_eef_z;
+                // Straight up from where the fingers closed, 2 cm ahead of the hand at a time:
+                // with the whole rise as the target the speed cap leaves almost nothing of the
+                // horizontal correction, the loaded hand drifts, and the hammer's head drags
+                // along the start bin's wall and twists out of the fingers.
+                let target = [a.grasp_eef[0], a.grasp_eef[1], (eef[2] + 0.02).min(item.lift_to())];
+                let raised = eef[2] - a.grasp_eef[2];
                 let obj_raised = item.watched(s)[2] - a.grasp_obj_z;
                 if raised > 0.035 && obj_raised < 0.5 * raised - 0.005 {
                     self.enter(arm, Phase::Regrasp(item));
@@ -788,7 +822,7 @@ impl TransportOperator {
                 (target, a.grasp_yaw, close)
             }
             Phase::Regrasp(item) => {
-                let target = [eef[0], eef[1], a.grasp_eef_z + 0.1];
+                let target = [eef[0], eef[1], a.grasp_eef[2] + 0.1];
                 if a.steps >= 8 {
                     self.new_attempt(arm, item, false);
                     self.enter(arm, Phase::Approach(item));
@@ -806,7 +840,7 @@ impl TransportOperator {
                 } else if (err[0].hypot(err[1]) < 0.012 && err[2].abs() < 0.03 && yaw_err < 0.1)
                     || a.steps > 3 * timeout
                 {
-                    let next = if item == Item::HammerTail { Phase::Hold } else { Phase::Lower(item) };
+                    let next = if item == Item::HammerFromBin { Phase::Hold } else { Phase::Lower(item) };
                     self.enter(arm, next);
                 }
                 (goal, yaw, close)
@@ -820,7 +854,7 @@ impl TransportOperator {
                 };
                 let target = [goal[0], goal[1], floor];
                 let low = item.watched(s)[2] < release_z
-                    || (item == Item::HammerHead && s.payload_in_target_bin)
+                    || (item == Item::HammerFromHand && s.payload_in_target_bin)
                     || a.steps > timeout;
                 if low {
                     self.enter(arm, Phase::Release(item));
@@ -835,13 +869,19 @@ impl TransportOperator {
             }
             Phase::Retreat(item) => {
                 let (rise_to, next) = match (arm, item) {
-                    (0, Item::Lid) => (1.1, Phase::Approach(Item::HammerTail)),
+                    (0, Item::Lid) => (1.1, Phase::Approach(Item::HammerFromBin)),
                     (1, Item::Trash) => (1.1, Phase::Ready),
                     _ => (1.15, Phase::Done),
                 };
-                // robot0 backs away toward its base after the hand-over.
-                let target = if arm == 0 && item == Item::HammerTail {
-                    [eef[0], -0.35, rise_to]
+                // After the hand-over robot0 rises clear of the hammer, then backs away toward its
+                // base: open fingers drawn along the handle would catch the head (on robot0's
+                // side when it points that way) and pull the hammer out of robot1's hand.
+                let target = if arm == 0 && item == Item::HammerFromBin {
+                    if eef[2] < HAND_OVER[2] + HAND_OVER_CLEARANCE {
+                        [HAND_OVER[0], HAND_OVER[1], rise_to]
+                    } else {
+                        [eef[0], -0.35, rise_to]
+                    }
                 } else {
                     [eef[0], eef[1], rise_to]
                 };
@@ -857,10 +897,10 @@ impl TransportOperator {
                 let other = &self.arms[0];
                 let held = other.phase == Phase::Hold && other.steps > 6;
                 if held {
-                    self.new_attempt(arm, Item::HammerHead, true);
-                    self.enter(arm, Phase::Approach(Item::HammerHead));
+                    self.new_attempt(arm, Item::HammerFromHand, true);
+                    self.enter(arm, Phase::Approach(Item::HammerFromHand));
                 }
-                (READY, Item::HammerHead.grasp_yaw(s, arm), open)
+                (READY, Item::HammerFromHand.grasp_yaw(s, arm), open)
             }
             Phase::Hold => {
                 if arm == 0 {
@@ -868,16 +908,20 @@ impl TransportOperator {
                     // itself once its fingers are shut).
                     let taken = self.arms[1].phase == Phase::Hold;
                     if taken {
-                        self.enter(arm, Phase::Release(Item::HammerTail));
+                        self.enter(arm, Phase::Release(Item::HammerFromBin));
                     }
                     (HAND_OVER, a.carry_yaw, close)
                 } else {
-                    // robot1 holds until robot0 has let go and moved off.
-                    let released = matches!(self.arms[0].phase, Phase::Retreat(_) | Phase::Done);
+                    // robot1 holds still until robot0 has let go and risen clear.
+                    let released = match self.arms[0].phase {
+                        Phase::Retreat(_) => s.eef[0][2] > HAND_OVER[2] + HAND_OVER_CLEARANCE,
+                        Phase::Done => true,
+                        _ => false,
+                    };
                     if released {
-                        self.enter(arm, Phase::Carry(Item::HammerHead));
+                        self.enter(arm, Phase::Carry(Item::HammerFromHand));
                     }
-                    (eef, a.grasp_yaw, close)
+                    (a.grasp_eef, a.grasp_yaw, close)
                 }
             }
             Phase::Done => {
@@ -893,10 +937,12 @@ impl TransportOperator {
         match item {
             Item::Lid => ([LID_DROP[0], LID_DROP[1], item.lift_to()], a.grasp_yaw),
             Item::Trash => ([s.trash_bin[0], s.trash_bin[1], item.lift_to()], a.grasp_yaw),
-            Item::HammerTail => (HAND_OVER, a.carry_yaw),
-            // robot1 grips toward the head, the head toward itself: the handle's far end is
-            // 0.15 m away toward −y, the head 0.09 m toward +y; keep both inside the bin.
-            Item::HammerHead => ([s.target_bin[0], s.target_bin[1] + 0.03, 1.12], a.grasp_yaw),
+            Item::HammerFromBin => (HAND_OVER, a.carry_yaw),
+            // The hammer's centre over the bin's: it is 0.24 m long, the bin 0.28 m inside.
+            Item::HammerFromHand => {
+                let grip_from_centre = math::sub(item.grasp_point(s), s.payload);
+                ([s.target_bin[0] + grip_from_centre[0], s.target_bin[1] + grip_from_centre[1], 1.12], a.grasp_yaw)
+            }
         }
     }
 }
