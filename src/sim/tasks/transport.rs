@@ -13,8 +13,9 @@
 //!   resting on the start bin;
 //! - the hammer (payload): a 0.03 × 0.03 × 0.2 m box handle (density 150, friction 4) and a head
 //!   of half-size h drawn from U[0.015, 0.018] per episode (robosuite redraws it at every hard
-//!   reset), made of a box, a neck and a face cylinder and a claw (density 225); it lies in the
-//!   start bin turned about y by π/2 ± π/6;
+//!   reset), made of a box, a neck and a face cylinder and a claw (density 225); it lies flat in
+//!   the start bin, its handle at a yaw of ±(π/2 ± π/6), the head toward either arm
+//!   ([`hammer_rest_quat`]);
 //! - the trash, a 4 cm cube (density 1000), in the target bin with a yaw of ±0.3π.
 //!
 //! Success (`TransportGroup`): a hammer geom touches the target bin's base and a trash geom
@@ -497,11 +498,6 @@ fn rot_of(q: &[f32]) -> math::Mat3 {
 }
 
 impl Scene {
-    /// The hammer's axis, turned to point toward robot1 (+y) whichever way its head points.
-    fn axis_to_robot1(&self) -> Vec3 {
-        if self.axis[1] >= 0.0 { self.axis } else { math::scale(self.axis, -1.0) }
-    }
-
     fn of(obs: &crate::episode::Observation) -> Self {
         let o = &obs.low_dim["object"];
         let arm = |k: usize| {
@@ -536,14 +532,17 @@ enum Item {
     HammerFromHand,
 }
 
-/// Where along the hammer's axis from the handle's centre each arm grips (m), each on its own
-/// side (robot0 toward −y, robot1 toward +y), whichever way the head points: 10 cm apart, so
-/// that both hands fit on the 20 cm handle at once, and no arm has to turn the hammer end for
-/// end (a half turn of the wrist that its last joint's limit may not allow).
-const HAMMER_GRIP: f64 = 0.05;
-/// Where robot0 holds the hammer for the hand-over (its grip point): the handle's centre ends
-/// at y = 0, midway between the arms.
-const HAND_OVER: Vec3 = [0.0, -HAMMER_GRIP, 1.05];
+/// Where along the hammer's axis (toward the head) from the handle's centre the arms grip (m):
+/// each arm on its own side (robot0 toward −y, robot1 toward +y), whichever way the head
+/// points, so that no arm has to turn the hammer end for end (a half turn of the wrist that its
+/// last joint's limit may not allow). The grips are 10 cm apart, so that both hands fit on the
+/// 20 cm handle at once, and shifted toward the head, whose weight puts the centre of mass
+/// about 5.5 cm from the handle's centre: the arm on the head's side holds it there, the other
+/// 8.5 cm from it, where a 10.5 cm lever twisted the hammer out of the fingers.
+const HAMMER_GRIPS: (f64, f64) = (-0.035, 0.065);
+/// Where robot0 holds the hammer for the hand-over (its grip point), midway between the arms
+/// but for half the grips' distance.
+const HAND_OVER: Vec3 = [0.0, -0.05, 1.05];
 
 impl Item {
     /// The object's reference point the operator watches (to see whether it came up): the
@@ -557,8 +556,16 @@ impl Item {
         match self {
             Item::Lid => s.handle,
             Item::Trash => s.trash,
-            Item::HammerFromBin => math::add(s.payload, math::scale(s.axis_to_robot1(), -HAMMER_GRIP)),
-            Item::HammerFromHand => math::add(s.payload, math::scale(s.axis_to_robot1(), HAMMER_GRIP)),
+            Item::HammerFromBin | Item::HammerFromHand => {
+                let (tail_side, head_side) = HAMMER_GRIPS;
+                // The arm the head points toward holds the head's side.
+                let head_toward_robot1 = s.axis[1] >= 0.0;
+                let along = match (self == Item::HammerFromHand, head_toward_robot1) {
+                    (true, true) | (false, false) => head_side,
+                    (true, false) | (false, true) => tail_side,
+                };
+                math::add(s.payload, math::scale(s.axis, along))
+            }
         }
     }
 
@@ -572,6 +579,22 @@ impl Item {
             Item::Trash => nearest_symmetric(s.trash_yaw, FRAC_PI_2, now),
             // Fingers across the hammer's axis: the hand's x axis along it.
             Item::HammerFromBin | Item::HammerFromHand => nearest_symmetric(s.axis[1].atan2(s.axis[0]), PI, now),
+        }
+    }
+
+    /// How far off the grasp point a horizontal error `err` (grasp point − tool centre point)
+    /// puts the fingers: all of it, but for the hammer's handle, along which the fingers may
+    /// close anywhere within a centimetre of the grip point.
+    fn off_centre(self, s: &Scene, err: Vec3) -> f64 {
+        match self {
+            Item::HammerFromBin | Item::HammerFromHand => {
+                let axis = s.axis[0].hypot(s.axis[1]);
+                let (ux, uy) = (s.axis[0] / axis, s.axis[1] / axis);
+                let along = err[0] * ux + err[1] * uy;
+                let across = (err[0] * uy - err[1] * ux).abs();
+                across.max(along.abs() - 0.01)
+            }
+            Item::Lid | Item::Trash => err[0].hypot(err[1]),
         }
     }
 
@@ -682,7 +705,7 @@ const LID_DROP: Vec3 = [-0.2, TABLE_Y[0], TABLE_TOP + 0.06];
 /// either arm moves across: clear of the handle with its fingers open.
 const HAND_OVER_CLEARANCE: f64 = 0.08;
 /// Where robot1 waits for the hammer: above its grip point at the hand-over.
-const READY: Vec3 = [0.0, HAMMER_GRIP, HAND_OVER[2] + 0.1];
+const READY: Vec3 = [0.0, HAND_OVER[1] + HAMMER_GRIPS.1 - HAMMER_GRIPS.0, HAND_OVER[2] + 0.1];
 
 impl TransportOperator {
     pub fn new(profile: Profile, seed: u64) -> Self {
@@ -774,7 +797,7 @@ impl TransportOperator {
                 let target = math::add(grasp, [0.0, 0.0, item.clearance()]);
                 let err = math::sub(target, eef);
                 let yaw_err = math::wrap_angle(yaw - eef_yaw).abs();
-                if (err[0].hypot(err[1]) < 0.008 && err[2].abs() < 0.025 && yaw_err < 0.1) || a.steps > 2 * timeout {
+                if (err[0].hypot(err[1]) < 0.008 && err[2].abs() < 0.025 && yaw_err < 0.1) || a.steps > timeout {
                     self.arms[arm].grasp_yaw = yaw;
                     self.enter(arm, Phase::Descend(item));
                 }
@@ -783,10 +806,11 @@ impl TransportOperator {
             Phase::Descend(item) => {
                 let mut target = self.grasp_target(arm, item, s);
                 let err = math::sub(target, eef);
-                if err[0].hypot(err[1]) > 0.006 {
+                let off_centre = item.off_centre(s, err);
+                if off_centre > 0.006 {
                     target[2] = eef[2];
                 }
-                if (err[0].hypot(err[1]) < 0.007 && err[2].abs() < 0.004) || a.steps > 40 {
+                if (off_centre < 0.007 && err[2].abs() < 0.004) || a.steps > 40 {
                     self.enter(arm, Phase::Grasp(item));
                 }
                 (target, a.grasp_yaw, open)
@@ -811,7 +835,16 @@ impl TransportOperator {
                 // with the whole rise as the target the speed cap leaves almost nothing of the
                 // horizontal correction, the loaded hand drifts, and the hammer's head drags
                 // along the start bin's wall and twists out of the fingers.
-                let target = [a.grasp_eef[0], a.grasp_eef[1], (eef[2] + 0.02).min(item.lift_to())];
+                // The hammer comes up 1.5 cm toward its handle's end: its head reaches 3.3 cm
+                // further from the centre than the handle does and starts 1 to 2 cm from a wall.
+                let shift = if item == Item::HammerFromBin {
+                    let axis = s.axis[0].hypot(s.axis[1]);
+                    [-0.015 * s.axis[0] / axis, -0.015 * s.axis[1] / axis]
+                } else {
+                    [0.0; 2]
+                };
+                let target =
+                    [a.grasp_eef[0] + shift[0], a.grasp_eef[1] + shift[1], (eef[2] + 0.02).min(item.lift_to())];
                 let raised = eef[2] - a.grasp_eef[2];
                 let obj_raised = item.watched(s)[2] - a.grasp_obj_z;
                 if raised > 0.035 && obj_raised < 0.5 * raised - 0.005 {
