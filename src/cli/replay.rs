@@ -17,7 +17,8 @@ pub const EXAMPLES: &str = "Output:
   With --json, one JSON object per line: the reset state first ({\"step\": 0, ...}), then one per
   action ({\"step\": t, \"action\": [..]} is the state after action t-1, which it repeats), each
   with `success` (the task's check on that state) and `obs`, the observation keys in robosuite's
-  order (robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, object). Without --json, the same
+  order (robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, then robot1's on Transport, then
+  object). Without --json, the same
   as text lines.
 
 Examples:

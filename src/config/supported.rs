@@ -1,6 +1,7 @@
 //! What this build can run. A configuration can be meaningful (`config::validate` accepts it) and
 //! still ask for something that is not built: a task with no simulated scene, camera
-//! observations, an observation key the task lacks, the robot backend's asynchronous mode (every
+//! observations, an observation key the task lacks, an arm of the task that no observation key
+//! covers, the robot backend's asynchronous mode (every
 //! post-training method is built: `methods::of` is an exhaustive match). Each is refused here, by name, so that `pacl check` (and `pacl run`, which loads the same way) never
 //! accepts a run that would fail at one of its stages for a reason known before it starts.
 //! `docs/methods.md` ("What check refuses") lists the refusals and why.
@@ -17,8 +18,8 @@ use super::validate::Problem;
 /// (`sim::TaskId::try_from` succeeds exactly for these).
 pub fn simulated(task: Task) -> bool {
     match task {
-        Task::Lift | Task::Can | Task::Square => true,
-        Task::Transport | Task::ToolHang => false,
+        Task::Lift | Task::Can | Task::Square | Task::Transport => true,
+        Task::ToolHang => false,
     }
 }
 
@@ -86,6 +87,22 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 note: Some(format!("its observations: {}", known.join(", "))),
             });
         }
+        // The policy acts for every arm of the task: one it does not observe (a two-arm task
+        // with the one-arm default `obs_keys`) would train blind to half its action.
+        for arm in known.iter().filter_map(|k| k.strip_suffix("eef_pos")) {
+            if !exp.policy.obs_keys.iter().any(|k| k.starts_with(arm)) {
+                let keys: Vec<&str> = known.iter().filter(|k| k.starts_with(arm)).map(String::as_str).collect();
+                out.push(Problem {
+                    path: "policy.obs_keys",
+                    message: format!(
+                        "task `{}` has arm `{}` but `obs_keys` observes none of its keys",
+                        task.name(),
+                        arm.trim_end_matches('_')
+                    ),
+                    note: Some(format!("the policy acts for every arm; add {}", keys.join(", "))),
+                });
+            }
+        }
         // A camera the task does not have (robomimic's cameras of the task): one more reason
         // than cameras not being wired, and the one that stays once they are.
         for camera in exp.policy.cameras.iter().filter(|c| !task.cameras().contains(&c.as_str())) {
@@ -104,6 +121,10 @@ mod tests {
     use super::*;
     use crate::config::raw::ExperimentFile;
 
+    /// Transport's observation keys, both arms and the object (robomimic's low-dim keys).
+    const TRANSPORT_KEYS: &str = "[\"robot0_eef_pos\", \"robot0_eef_quat\", \"robot0_gripper_qpos\", \
+        \"robot1_eef_pos\", \"robot1_eef_quat\", \"robot1_gripper_qpos\", \"object\"]";
+
     fn paths(toml: &str) -> Vec<&'static str> {
         let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\n{toml}")).unwrap();
         check(&Experiment::resolve(&file, 0)).into_iter().map(|p| p.path).collect()
@@ -114,6 +135,7 @@ mod tests {
         for task in ["lift", "can", "square"] {
             assert_eq!(paths(&format!("task = \"{task}\"")), Vec::<&str>::new());
         }
+        assert_eq!(paths(&format!("task = \"transport\"\n[policy]\nobs_keys = {TRANSPORT_KEYS}")), Vec::<&str>::new());
         for method in ["dp", "dp-posttrain", "sub", "self-imitation", "ssdf", "dql", "idql", "rise", "pacl"] {
             assert_eq!(paths(&format!("task = \"lift\"\n[actor]\nmethod = \"{method}\"")), Vec::<&str>::new());
         }
@@ -121,7 +143,6 @@ mod tests {
 
     #[test]
     fn each_refusal_blames_its_field() {
-        assert_eq!(paths("task = \"transport\""), ["task"]);
         assert_eq!(paths("task = \"tool_hang\""), ["task"]);
         let robot =
             "task = \"lift\"\nbackend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"sim:lift\"";
@@ -160,14 +181,30 @@ mod tests {
     }
 
     #[test]
-    fn messages_name_what_is_built() {
+    fn an_arm_the_policy_does_not_observe_is_refused() {
         let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"transport\"").unwrap();
+        let problems = check(&Experiment::resolve(&file, 0));
+        assert_eq!(problems.len(), 1, "{problems:?}");
+        assert_eq!(problems[0].path, "policy.obs_keys");
+        assert_eq!(problems[0].message, "task `transport` has arm `robot1` but `obs_keys` observes none of its keys");
+        assert_eq!(
+            problems[0].note.as_deref(),
+            Some("the policy acts for every arm; add robot1_eef_pos, robot1_eef_quat, robot1_gripper_qpos")
+        );
+        // One key of the arm is enough to see it (a choice of the experiment's).
+        let one = "task = \"transport\"\n[policy]\nobs_keys = [\"robot0_eef_pos\", \"robot1_eef_pos\", \"object\"]";
+        assert_eq!(paths(one), Vec::<&str>::new());
+    }
+
+    #[test]
+    fn messages_name_what_is_built() {
+        let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"tool_hang\"").unwrap();
         let problems = check(&Experiment::resolve(&file, 0));
         assert_eq!(
             problems[0].message,
-            "task `transport` is not simulated in this build (simulated: lift, can, square)"
+            "task `tool_hang` is not simulated in this build (simulated: lift, can, square, transport)"
         );
-        assert_eq!(problems[0].note.as_deref(), Some("not built yet: transport, tool_hang"));
+        assert_eq!(problems[0].note.as_deref(), Some("not built yet: tool_hang"));
         assert_eq!(problems.len(), 1);
     }
 }

@@ -44,12 +44,6 @@ impl TaskId {
     /// Every task this module provides, in the order `pacl tasks` lists them.
     pub const ALL: [TaskId; 4] = [TaskId::Lift, TaskId::Can, TaskId::Square, TaskId::Transport];
 
-    /// The tasks an experiment may name ([`TryFrom<config::Task>`] accepts them): Transport is
-    /// simulated (`pacl tasks`, `demos`, `replay`, `bench sim`) but its pipeline run (demos,
-    /// pretrain, evaluate on 14-D actions) has not been checked yet, so `pacl check` still
-    /// refuses it.
-    pub const IN_EXPERIMENTS: [TaskId; 3] = [TaskId::Lift, TaskId::Can, TaskId::Square];
-
     /// The name used in experiment files, episode metadata and on the command line.
     pub fn name(self) -> &'static str {
         match self {
@@ -151,7 +145,8 @@ impl TryFrom<crate::config::Task> for TaskId {
             Task::Lift => Ok(TaskId::Lift),
             Task::Can => Ok(TaskId::Can),
             Task::Square => Ok(TaskId::Square),
-            Task::Transport | Task::ToolHang => Err(SimError::NotSimulated(task)),
+            Task::Transport => Ok(TaskId::Transport),
+            Task::ToolHang => Err(SimError::NotSimulated(task)),
         }
     }
 }
@@ -164,7 +159,7 @@ pub enum SimError {
     #[error(
         "task `{}` is not simulated in this version (simulated: {})",
         experiment_name(*.0),
-        TaskId::IN_EXPERIMENTS.map(TaskId::name).join(", ")
+        TaskId::ALL.map(TaskId::name).join(", ")
     )]
     NotSimulated(crate::config::Task),
     #[error(transparent)]
@@ -344,16 +339,11 @@ mod tests {
         }
         let err = "stack".parse::<TaskId>().unwrap_err().to_string();
         assert_eq!(err, "unknown task `stack` (known: lift, can, square, transport)");
-        for task in [Task::Lift, Task::Can, Task::Square] {
+        for task in [Task::Lift, Task::Can, Task::Square, Task::Transport] {
             assert_eq!(TaskId::try_from(task).unwrap().name(), serde_name(&task));
         }
-        for task in [Task::Transport, Task::ToolHang] {
-            let err = TaskId::try_from(task).unwrap_err().to_string();
-            assert_eq!(
-                err,
-                format!("task `{}` is not simulated in this version (simulated: lift, can, square)", serde_name(&task))
-            );
-        }
+        let err = TaskId::try_from(Task::ToolHang).unwrap_err().to_string();
+        assert_eq!(err, "task `tool_hang` is not simulated in this version (simulated: lift, can, square, transport)");
     }
 
     /// `pacl check` refuses the tasks that `config::supported::simulated` says are not simulated;

@@ -11,7 +11,10 @@ use pacl::config::{self, ExperimentFile, Overrides};
 use crate::{experiment_files, pacl, root, scratch};
 
 const WAIT_CAMERAS: &str = "camera observations are not wired into the pipeline yet";
-const WAIT_TRANSPORT: &str = "task `transport` is not simulated in this build";
+/// A sweep over tasks with one `obs_keys` and one `cameras` list: Transport's runs need both
+/// arms' keys and its own cameras (a task-dependent default would lift both).
+const TRANSPORT_ARM: &str = "task `transport` has arm `robot1` but `obs_keys` observes none of its keys";
+const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
 
 /// The profiles of the shipped experiments that ask for something this build does not have, and
@@ -25,18 +28,17 @@ fn refused() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
     };
     for name in ["main_results", "component_ablation"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
-        out.insert((name, "transport"), vec![WAIT_TRANSPORT]);
         out.insert((name, "tool_hang"), vec![WAIT_TOOL_HANG]);
     }
-    out.insert(("main_results", "full"), all(&[WAIT_TRANSPORT, WAIT_TOOL_HANG]));
+    out.insert(("main_results", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("main_results", "full-can"), all(&[]));
-    out.insert(("component_ablation", "full"), all(&[WAIT_TRANSPORT, WAIT_TOOL_HANG]));
+    out.insert(("component_ablation", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("component_ablation", "full-can"), all(&[]));
     for name in ["critic_ablation", "data_composition"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
-        out.insert((name, "transport"), vec![WAIT_TRANSPORT]);
-        out.insert((name, "full"), all(&[WAIT_TRANSPORT]));
     }
+    out.insert(("critic_ablation", "full"), all(&[]));
+    out.insert(("data_composition", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA]));
     for name in ["conditioning_ablation", "square_ablation"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
         out.insert((name, "full"), all(&[]));
@@ -212,4 +214,47 @@ fn every_smoke_profile_runs_end_to_end() {
         eprintln!("{name} --profile smoke: {runs} runs in {:.1} s", t.elapsed().as_secs_f64());
     }
     eprintln!("every smoke profile: {:.1} s", started.elapsed().as_secs_f64());
+}
+
+/// A tiny Transport run, end to end on 14-D actions and both arms' observations: scripted
+/// two-arm demonstrations, pretraining, the critic, post-training and evaluation (seconds).
+#[test]
+fn a_tiny_transport_run_goes_end_to_end() {
+    let dir = scratch("transport-tiny");
+    let file = dir.join("transport_tiny.toml");
+    std::fs::write(
+        &file,
+        "name = \"transport_tiny\"\ntask = \"transport\"\nmax_steps = 30\n\
+         [data]\nhuman = 2\nrollouts = 2\n\
+         [policy]\ndiffusion_steps = 10\ndown_dims = [16, 32]\ndiffusion_step_embed_dim = 16\n\
+         obs_keys = [\"robot0_eef_pos\", \"robot0_eef_quat\", \"robot0_gripper_qpos\", \
+         \"robot1_eef_pos\", \"robot1_eef_quat\", \"robot1_gripper_qpos\", \"object\"]\n\
+         [pretrain]\nepochs = 1\nbatch_size = 16\n[critic]\nepochs = 1\nbatch_size = 16\n\
+         [actor]\nmethod = \"pacl\"\nepochs = 1\nbatch_size = 16\n\
+         [inference]\ncandidates = 2\nddim_steps = 4\n[eval]\nepisodes = 2\n",
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let run = pacl().args(["run", file.to_str().unwrap(), "-q", "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let report = pacl()
+        .args(["report", out.join("transport_tiny").to_str().unwrap(), "--format", "json", "--no-figures"])
+        .output()
+        .unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!((runs[0]["task"].as_str(), runs[0]["episodes"].as_u64()), (Some("transport"), Some(2)));
+    // The demonstrations and the pretrained policy's rollouts act for both arms.
+    for stage in ["demos", "deploy"] {
+        let episodes: Vec<_> = crate::determinism::files(&out.join("stages").join(stage))
+            .into_values()
+            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+            .collect();
+        assert!(!episodes.is_empty(), "no {stage} episodes");
+        let episode = pacl::episode_file::read_episode(&episodes[0]).unwrap();
+        assert_eq!(episode.action_dim, 14, "{stage}");
+        assert!(episode.obs_dims.contains_key("robot1_eef_pos"), "{stage}: {:?}", episode.obs_dims);
+    }
 }

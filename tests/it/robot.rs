@@ -29,8 +29,13 @@ impl Drop for Server {
 
 /// `pacl serve sim --task lift --port 0`, and the address it printed.
 fn serve_lift() -> (Server, String) {
+    serve("lift")
+}
+
+/// `pacl serve sim --task TASK --port 0`, and the address it printed.
+fn serve(task: &str) -> (Server, String) {
     let mut child =
-        pacl().args(["serve", "sim", "--task", "lift", "--port", "0"]).stdout(Stdio::piped()).spawn().unwrap();
+        pacl().args(["serve", "sim", "--task", task, "--port", "0"]).stdout(Stdio::piped()).spawn().unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let address = line.trim().strip_prefix("listening on ").unwrap_or_else(|| panic!("printed {line:?}")).to_string();
@@ -148,4 +153,21 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     assert!(rerun.status.success(), "{}", String::from_utf8_lossy(&rerun.stderr));
     let stdout = String::from_utf8_lossy(&rerun.stdout);
     assert!(!stdout.contains(" 0 were cached"), "the new address kept the cache: {stdout}");
+}
+
+/// `pacl serve sim --task transport` describes both arms over the wire: 14 action entries,
+/// robot0's then robot1's, and both arms' observation keys.
+#[test]
+fn serve_sim_describes_transports_two_arms() {
+    let (mut server, address) = serve("transport");
+    let caps = pacl::robot::wire::describe(&address, Duration::from_secs(10), pacl::robot::PROTOCOL_VERSION).unwrap();
+    server.kill();
+    assert_eq!(
+        (caps.identity.as_str(), caps.arms.clone()),
+        ("sim:transport", vec!["robot0".to_string(), "robot1".into()])
+    );
+    assert_eq!((caps.action.dim, caps.action.meaning.len()), (14, 14));
+    assert_eq!((caps.action.meaning[7].as_str(), caps.max_steps), ("robot1_dx", 700));
+    let keys: std::collections::BTreeMap<_, _> = caps.observation_keys.iter().cloned().collect();
+    assert_eq!((keys["robot1_eef_pos"], keys["robot1_gripper_qpos"], keys["object"]), (3, 2, 41));
 }

@@ -391,9 +391,23 @@ fn transport_has_robosuites_layout_and_two_independent_arms() {
         last = env.step(&action).observation;
     }
     let moved1: Vec<f32> = last.low_dim["robot1_eef_pos"].iter().zip(&before1).map(|(a, b)| a - b).collect();
-    let moved0: Vec<f32> = last.low_dim["robot0_eef_pos"].iter().zip(&before0).map(|(a, b)| a - b).collect();
     assert!(moved1[1] < -0.02 && moved1[0].abs() < 0.01, "robot1 moved {moved1:?}");
-    assert!(moved0.iter().all(|d| d.abs() < 0.005), "robot0 moved {moved0:?} without an action");
+    // robot0, given no action, still settles from its own move (a few mm): what robot1's move
+    // must not change is robot0's path. The same episode with robot1 idle gives the same path.
+    let mut idle = sim::make_env(TaskId::Transport).unwrap();
+    idle.reset(2);
+    let mut first = vec![0.0f32; 14];
+    first[0] = 0.5;
+    let still = vec![0.0f32; 14];
+    let mut alone = obs.clone();
+    for step in 0..12 {
+        alone = idle.step(if step < 6 { &first } else { &still }).observation;
+    }
+    let apart: f32 =
+        last.low_dim["robot0_eef_pos"].iter().zip(&alone.low_dim["robot0_eef_pos"]).map(|(a, b)| (a - b).abs()).sum();
+    assert!(apart < 1e-3, "robot1's move changed robot0's path by {apart} m");
+    let settled: f32 = last.low_dim["robot0_eef_pos"].iter().zip(&before0).map(|(a, b)| (a - b).abs()).sum();
+    assert!(settled < 0.02, "robot0 moved {settled} m without an action");
 }
 
 #[test]
@@ -454,4 +468,47 @@ fn transport_episodes_are_deterministic_per_seed_and_read_back_with_both_arms() 
     }
     assert_eq!(back[0].obs_dims["object"], 41);
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The hammer starts lying flat in the start bin, as robosuite places it: its handle level at a
+/// yaw within π/6 of ±y, the head's thin side up, resting on the floor rather than sunk into it,
+/// with the head toward either arm across episodes; it stays there while the arms hold still.
+#[test]
+fn transport_hammer_starts_lying_flat_in_the_start_bin() {
+    use pacl::sim::tasks::transport::{BIN_WALL, HAMMER_HANDLE_HALF, TABLE_TOP, hammer_rest_quat};
+    for head_toward_robot1 in [true, false] {
+        let turn = 1.2;
+        let r = math::quat_to_mat(hammer_rest_quat(turn, head_toward_robot1));
+        let sign = if head_toward_robot1 { 1.0 } else { -1.0 };
+        // Columns: the hammer's x (the head's long side), y (its thin side), z (the handle).
+        let want_handle = [turn.cos(), sign * turn.sin(), 0.0];
+        for k in 0..3 {
+            assert!((r[3 * k + 2] - want_handle[k]).abs() < 1e-12, "handle {k}: {r:?}");
+        }
+        assert!((r[7].abs() - 1.0).abs() < 1e-12, "the head's thin side is vertical: {r:?}");
+    }
+    let mut env = sim::make_env(TaskId::Transport).unwrap();
+    let mut hold = vec![0.0f32; 14];
+    hold[6] = -1.0;
+    hold[13] = -1.0;
+    let mut toward_robot1 = Vec::new();
+    for seed in 0..8 {
+        let first = env.reset(seed);
+        let mut obs = first.clone();
+        for _ in 0..10 {
+            obs = env.step(&hold).observation;
+        }
+        for (when, o) in [("reset", &first.low_dim["object"]), ("settled", &obs.low_dim["object"])] {
+            let r = math::quat_to_mat([o[6] as f64, o[3] as f64, o[4] as f64, o[5] as f64]);
+            let axis = [r[2], r[5], r[8]];
+            assert!(axis[2].abs() < 0.02, "seed {seed} {when}: handle tilted, axis {axis:?}");
+            assert!(axis[1].abs() > (std::f64::consts::FRAC_PI_3).sin() - 1e-3, "seed {seed} {when}: yaw {axis:?}");
+            let floor = TABLE_TOP + BIN_WALL + HAMMER_HANDLE_HALF;
+            assert!((o[2] as f64 - floor).abs() < 0.004, "seed {seed} {when}: centre at {} (floor {floor})", o[2]);
+            if when == "settled" {
+                toward_robot1.push(axis[1] > 0.0);
+            }
+        }
+    }
+    assert!(toward_robot1.contains(&true) && toward_robot1.contains(&false), "head directions {toward_robot1:?}");
 }
