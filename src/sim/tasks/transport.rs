@@ -540,8 +540,8 @@ enum Item {
 /// about 5.5 cm from the handle's centre: the arm on the head's side holds it there, the other
 /// 8.5 cm from it, where a 10.5 cm lever twisted the hammer out of the fingers.
 const HAMMER_GRIPS: (f64, f64) = (-0.035, 0.065);
-/// Where robot0 holds the hammer for the hand-over (its grip point), midway between the arms
-/// but for half the grips' distance.
+/// Where robot0 holds the hammer for the hand-over (its grip point): 5 cm on its side of y = 0,
+/// robot1's grip 10 cm further along the handle.
 const HAND_OVER: Vec3 = [0.0, -0.05, 1.05];
 
 impl Item {
@@ -681,7 +681,7 @@ struct ArmScript {
     /// Where the tool centre point was when the gripper closed.
     grasp_eef: Vec3,
     grasp_obj_z: f64,
-    /// The yaw the hammer is carried at (robot0: head toward robot1).
+    /// The yaw robot0 carries the hammer at (the handle along y).
     carry_yaw: f64,
 }
 
@@ -971,7 +971,7 @@ impl TransportOperator {
             Item::Lid => ([LID_DROP[0], LID_DROP[1], item.lift_to()], a.grasp_yaw),
             Item::Trash => ([s.trash_bin[0], s.trash_bin[1], item.lift_to()], a.grasp_yaw),
             Item::HammerFromBin => (HAND_OVER, a.carry_yaw),
-            // The hammer's centre over the bin's: it is 0.24 m long, the bin 0.28 m inside.
+            // The hammer's centre over the bin's: it is 0.23 m long, the bin 0.28 m inside.
             Item::HammerFromHand => {
                 let grip_from_centre = math::sub(item.grasp_point(s), s.payload);
                 ([s.target_bin[0] + grip_from_centre[0], s.target_bin[1] + grip_from_centre[1], 1.12], a.grasp_yaw)
