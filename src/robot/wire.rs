@@ -169,9 +169,13 @@ fn stamped_from_pb(o: pb::Observation) -> Result<Stamped, String> {
 fn request_to_pb(r: &Request) -> pb::ClientMessage {
     use pb::client_message::Kind;
     let kind = match r {
-        Request::Reset { seed, prompt, max_steps } => {
-            Kind::Reset(pb::Reset { seed: *seed, prompt: prompt.clone(), max_steps: *max_steps })
-        }
+        Request::Reset { seed, prompt, max_steps } => Kind::Reset(pb::Reset {
+            seed: *seed,
+            prompt: prompt.clone(),
+            max_steps: *max_steps,
+            initial_state: Vec::new(),
+            initial_model: String::new(),
+        }),
         Request::Demonstrate { seed, operator, max_steps } => {
             Kind::Demonstrate(pb::Demonstrate { seed: *seed, operator: operator.clone(), max_steps: *max_steps })
         }
