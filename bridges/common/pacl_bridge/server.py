@@ -220,8 +220,12 @@ class _Service(pb_grpc.RobotServicer):
                     if not send(error(refusal)):
                         break
         except grpc.RpcError as e:
-            # The stream broke: a message that did not decode, or the client went away.
-            log.warning("a session's stream ended in error: %s", e)
+            # The stream broke: the client went away, or a message did not decode.
+            code = e.code() if hasattr(e, "code") else None
+            if code == grpc.StatusCode.CANCELLED:
+                log.info("the client left the session")
+            else:
+                log.warning("a session's stream ended in error: %s %s", code, e)
         except Exception:
             log.exception("a session's handler failed; the session ends, the server goes on")
         finally:
