@@ -184,13 +184,23 @@ class _Service(pb_grpc.RobotServicer):
                     session.close()
                     outbox.put(_END)
 
-        context.add_callback(close)
+        if not context.add_callback(close):
+            # The RPC ended before the callback could be registered: it would never run.
+            close()
+            return
         reader = threading.Thread(target=self._read, args=(request_iterator, session, send, close), daemon=True)
         yield message(capabilities=self._capabilities())
         reader.start()
         try:
             while True:
-                msg = outbox.get()
+                try:
+                    msg = outbox.get(timeout=0.5)
+                except queue.Empty:
+                    # Never block a server thread on an RPC that is over (interpreter exit
+                    # joins these threads).
+                    if not context.is_active():
+                        break
+                    continue
                 if msg is _END:
                     break
                 yield msg
