@@ -126,13 +126,43 @@ pub fn run_episodes(
     spec: &RolloutSpec,
     on_episode: &(dyn Fn(&Episode) + Sync),
 ) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    let mut report = |episode: &Episode, _: Option<&Decision>| {
+        on_episode(episode);
+        Ok(())
+    };
+    run_remaining(envs, seeds, vec![None; seeds.len()], policy, scorer, spec, &mut report)
+}
+
+/// What [`run_remaining`] calls as each episode ends, with the first decision when the episode
+/// is episode 0 (that decision's only record): keeping it (a stage's partial directory) may
+/// fail, which stops the rollout.
+pub type OnEpisode<'a> =
+    dyn FnMut(&Episode, Option<&Decision>) -> Result<(), Box<dyn std::error::Error + Send + Sync>> + 'a;
+
+/// [`run_episodes`] resuming an interrupted rollout: `done[i]` is episode `i` if an earlier
+/// attempt finished it (kept as it ended), and only the others run. Episodes depend on their
+/// seed only, so the result is the uninterrupted rollout's; the first decision is returned only
+/// if episode 0 ran now. With nothing left to run, `envs` is not used (it may be empty).
+pub fn run_remaining(
+    envs: Vec<Box<dyn Environment>>,
+    seeds: &[u64],
+    done: Vec<Option<Episode>>,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    spec: &RolloutSpec,
+    on_episode: &mut OnEpisode,
+) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    assert_eq!(done.len(), seeds.len(), "one entry of `done` per seed");
+    let mut pending: VecDeque<usize> = (0..seeds.len()).filter(|&i| done[i].is_none()).collect();
+    let mut finished = done;
+    if pending.is_empty() {
+        return Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), None));
+    }
     assert!(!envs.is_empty(), "run_episodes needs at least one environment");
     assert!(spec.candidates >= 1 && spec.action_horizon >= 1 && spec.obs_horizon >= 1);
     let candidates = if scorer.is_some() { spec.candidates } else { 1 };
     let mut slots: Vec<Slot> = envs.into_iter().map(|env| Slot { env, current: None }).collect();
-    let mut pending: VecDeque<usize> = (0..seeds.len()).collect();
     let mut aborts = vec![0u32; seeds.len()];
-    let mut finished: Vec<Option<Episode>> = vec![None; seeds.len()];
     let mut first_decision = None;
     let fail = |finished: Vec<Option<Episode>>, error| RolloutFailure {
         finished: finished.into_iter().flatten().collect(),
@@ -213,7 +243,10 @@ pub fn run_episodes(
             let mut run = slot.current.take().unwrap();
             match run.fault.take() {
                 None => {
-                    on_episode(&run.episode);
+                    let decision = first_decision.as_ref().filter(|d: &&Decision| d.episode == run.index);
+                    if let Err(error) = on_episode(&run.episode, decision) {
+                        return Err(fail(finished, error));
+                    }
                     finished[run.index] = Some(run.episode);
                 }
                 Some(Fault::Failed(error)) => return Err(fail(finished, error)),
@@ -614,5 +647,45 @@ mod tests {
         let err = run_episodes(faulty(0, Some(2)), &seeds, &SignPolicy, None, &spec(1), &|_| {}).unwrap_err();
         assert_eq!(err.finished, clean[..2].to_vec());
         assert_eq!(err.to_string(), "2 of 4 episodes finished before the rollout stopped: the robot is gone");
+    }
+
+    #[test]
+    fn a_rollout_resumed_from_its_kept_episodes_equals_an_uninterrupted_one() {
+        let seeds: Vec<u64> = (0..4).collect();
+        let (clean, _) = run_episodes(envs(1), &seeds, &SignPolicy, None, &spec(1), &|_| {}).unwrap();
+        // The first attempt fails at seed 2, having kept the episodes before it as they ended.
+        let mut kept: Vec<Option<Episode>> = vec![None; seeds.len()];
+        {
+            let mut keep = |e: &Episode, _: Option<&Decision>| {
+                kept[e.meta.episode_id as usize] = Some(e.clone());
+                Ok(())
+            };
+            let failed =
+                run_remaining(faulty(0, Some(2)), &seeds, vec![None; 4], &SignPolicy, None, &spec(1), &mut keep);
+            assert_eq!(failed.unwrap_err().finished.len(), 2);
+        }
+        assert_eq!(kept.iter().flatten().count(), 2);
+        // The rerun runs only the episodes left, and ends where the uninterrupted run did.
+        let mut ran = Vec::new();
+        let mut record = |e: &Episode, _: Option<&Decision>| {
+            ran.push(e.meta.episode_id);
+            Ok(())
+        };
+        let (resumed, decision) =
+            run_remaining(envs(1), &seeds, kept, &SignPolicy, None, &spec(1), &mut record).unwrap();
+        assert_eq!(resumed, clean);
+        assert_eq!(ran, [2, 3]);
+        assert!(decision.is_none(), "episode 0 was decided by the first attempt");
+        // Nothing left: no environment is needed.
+        let all = clean.iter().cloned().map(Some).collect();
+        let (again, _) =
+            run_remaining(Vec::new(), &seeds, all, &SignPolicy, None, &spec(1), &mut |_, _| Ok(())).unwrap();
+        assert_eq!(again, clean);
+        // A keeper that cannot keep stops the rollout.
+        let err = run_remaining(envs(1), &seeds, vec![None; 4], &SignPolicy, None, &spec(1), &mut |_, _| {
+            Err("disk full".into())
+        })
+        .unwrap_err();
+        assert!(err.to_string().ends_with("disk full"), "{err}");
     }
 }

@@ -834,7 +834,7 @@ mod tests {
         let run = |name: &str| {
             let out = root.join(name);
             std::fs::create_dir_all(&out).unwrap();
-            let ctx = StageContext { experiment: &exp, stage, output_dir: &out, inputs: &inputs };
+            let ctx = StageContext { experiment: &exp, stage, output_dir: &out, inputs: &inputs, partial_dir: None };
             Dql.posttrain(&Posttrain { exec: &exec, ctx: &ctx, episodes: episodes.clone() }).unwrap();
             out
         };

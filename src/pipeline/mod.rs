@@ -15,6 +15,7 @@
 
 pub mod learn;
 pub mod outputs;
+pub mod resume;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -327,6 +328,18 @@ impl PaclExecutor {
     }
 }
 
+/// The record of the first candidate ranking `d`, made in `first` (episode 0).
+fn decision_record(d: &rollout::Decision, first: &Episode) -> DecisionRecord {
+    DecisionRecord {
+        step: d.step,
+        eef_pos: first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec()),
+        candidates: d.candidates.clone(),
+        scores: d.scores.clone(),
+        chosen: d.chosen,
+        action_dim: first.action_dim,
+    }
+}
+
 impl PaclExecutor {
     fn demos(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
@@ -361,31 +374,44 @@ impl PaclExecutor {
                 .num_threads(self.jobs)
                 .build()
                 .map_err(|e| StageError::Other(Box::new(e)))?;
+            // Attempts an earlier, interrupted execution finished: taken as they are.
+            let resumed = resume::Kept::new(ctx.partial_dir);
+            let mut finished = resumed.episodes(|i| (i < max_attempts).then(|| sim::episode_seed(exp.data.seed, i)))?;
+            let keep = |e: &Episode| resumed.keep(e).map_err(StageError::from);
             while kept.len() < wanted && next < max_attempts {
                 let batch = ((wanted - kept.len()).max(self.jobs) as u64).min(max_attempts - next);
-                let eps: Vec<Episode> = if let Some(settings) = &robot_settings {
+                let missing: Vec<u64> = (next..next + batch).filter(|i| !finished.contains_key(i)).collect();
+                let ran: Vec<Episode> = if missing.is_empty() {
+                    Vec::new()
+                } else if let Some(settings) = &robot_settings {
                     // The robot's demonstrator, from the same seeds as the simulator's.
                     let seed_of = |i| sim::episode_seed(exp.data.seed, i);
                     robot::client::demonstrations(
                         settings,
-                        next..next + batch,
+                        &missing,
                         &seed_of,
                         profile.name(),
                         task.name(),
                         self.jobs,
+                        &keep,
                     )?
                 } else {
                     use rayon::prelude::*;
                     pool.install(|| {
-                        (next..next + batch)
-                            .into_par_iter()
+                        missing
+                            .par_iter()
                             .map_init(
                                 || sim::SimEnv::new(&compiled),
-                                |env, i| sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i),
+                                |env, &i| {
+                                    let e = sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i);
+                                    keep(&e).map(|()| e)
+                                },
                             )
-                            .collect()
-                    })
+                            .collect::<Result<_, _>>()
+                    })?
                 };
+                finished.extend(ran.into_iter().map(|e| (e.meta.episode_id, e)));
+                let eps: Vec<Episode> = (next..next + batch).filter_map(|i| finished.remove(&i)).collect();
                 next += batch;
                 for e in eps {
                     if e.outcome == Outcome::Success && kept.len() < wanted {
@@ -454,6 +480,9 @@ impl PaclExecutor {
         Ok(DiffusionChunkPolicy::new(loaded.trainer, loaded.normalizers, ddim_steps, &self.device))
     }
 
+    /// Runs the rollout of `seeds`, resuming from the episodes kept in `kept` and keeping each
+    /// one there as it ends; returns the episodes in seed order and the first candidate ranking
+    /// (kept as well, since a resumed rollout may not decide episode 0 again).
     #[allow(clippy::too_many_arguments, reason = "what deploy and evaluate differ in; each is used once")]
     fn rollouts(
         &self,
@@ -465,10 +494,14 @@ impl PaclExecutor {
         source: Source,
         producer: String,
         what: &str,
-    ) -> Result<(Vec<Episode>, Option<rollout::Decision>), StageError> {
+        kept: resume::Kept,
+    ) -> Result<(Vec<Episode>, Option<DecisionRecord>), StageError> {
+        let done = kept.rollout_episodes(seeds)?;
+        let left = done.iter().filter(|e| e.is_none()).count();
         // Many more environments than cores: their steps share the cores through rayon, and
         // every policy call then samples the chunks of up to `MAX_LIVE_ENVS` episodes at once.
-        let envs = environments(exp, seeds.len().clamp(1, MAX_LIVE_ENVS))?;
+        // A finished rollout needs no environment (nor its robot).
+        let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS))? };
         let spec = RolloutSpec {
             obs_keys: exp.policy.obs_keys.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,
@@ -482,17 +515,27 @@ impl PaclExecutor {
             producer,
         };
         let bar = progress_bar(self.progress, seeds.len() as u64, what);
-        let successes = std::sync::atomic::AtomicUsize::new(0);
-        let on_episode = |e: &Episode| {
-            let s = successes.fetch_add((e.outcome == Outcome::Success) as usize, std::sync::atomic::Ordering::Relaxed)
-                + (e.outcome == Outcome::Success) as usize;
+        let mut successes = done.iter().flatten().filter(|e| e.outcome == Outcome::Success).count();
+        bar.inc((seeds.len() - left) as u64);
+        let mut on_episode = |e: &Episode, decision: Option<&rollout::Decision>| {
+            kept.keep(e)?;
+            if let Some(d) = decision {
+                kept.keep_decision(&decision_record(d, e))?;
+            }
+            successes += (e.outcome == Outcome::Success) as usize;
             bar.inc(1);
-            bar.set_message(format!("{s} successes"));
+            bar.set_message(format!("{successes} successes"));
+            Ok(())
         };
         let scorer = scorer.map(|s| s as &dyn rollout::ChunkScorer);
-        let result = rollout::run_episodes(envs, seeds, policy, scorer, &spec, &on_episode);
+        let result = rollout::run_remaining(envs, seeds, done, policy, scorer, &spec, &mut on_episode);
         bar.finish_and_clear();
-        result.map_err(|failure| StageError::Other(Box::new(failure)))
+        let (episodes, decision) = result.map_err(|failure| StageError::Other(Box::new(failure)))?;
+        let record = match (decision, episodes.first()) {
+            (Some(d), Some(first)) => Some(decision_record(&d, first)),
+            _ => kept.decision()?,
+        };
+        Ok((episodes, record))
     }
 
     fn deploy(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -502,7 +545,8 @@ impl PaclExecutor {
         let n = exp.data.rollouts.get() as u64;
         let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.seed ^ DEPLOY_DOMAIN, i)).collect();
         let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
-        let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy")?;
+        let kept = resume::Kept::new(ctx.partial_dir);
+        let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy", kept)?;
         let summary = write_episodes(ctx.output_dir, &episodes, seeds)?;
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
         Ok(())
@@ -662,8 +706,18 @@ impl PaclExecutor {
             if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
             ctx.stage.key
         );
-        let (episodes, decision) =
-            self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
+        let kept = resume::Kept::new(ctx.partial_dir);
+        let (episodes, decision) = self.rollouts(
+            exp,
+            &seeds,
+            &policy,
+            scorer.as_ref(),
+            candidates,
+            Source::Rollout,
+            producer,
+            "evaluate",
+            kept,
+        )?;
         let summary = CollectionSummary::of(&episodes, seeds);
         let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
         let metrics = EvalMetrics {
@@ -682,15 +736,7 @@ impl PaclExecutor {
             .map(|e| serde_json::json!({ "seed": e.meta.seed, "success": e.outcome == Outcome::Success, "length": e.len() }))
             .collect();
         write_json(&ctx.output_dir.join("episodes.json"), &outcomes)?;
-        if let (Some(d), Some(first)) = (decision, episodes.first()) {
-            let record = DecisionRecord {
-                step: d.step,
-                eef_pos: first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec()),
-                candidates: d.candidates,
-                scores: d.scores,
-                chosen: d.chosen,
-                action_dim: first.action_dim,
-            };
+        if let Some(record) = decision {
             record.write(ctx.output_dir)?;
         }
         metrics.write(ctx.output_dir)?;
@@ -740,7 +786,13 @@ mod tests {
         std::fs::create_dir_all(&demos).unwrap();
         std::fs::create_dir_all(&evaluate).unwrap();
         let none = BTreeMap::new();
-        let ctx = StageContext { experiment: &exp, stage: of(StageKind::Demos), output_dir: &demos, inputs: &none };
+        let ctx = StageContext {
+            experiment: &exp,
+            stage: of(StageKind::Demos),
+            output_dir: &demos,
+            inputs: &none,
+            partial_dir: None,
+        };
         executor.run(StageKind::Demos, &ctx).unwrap();
         let recorded = CollectionSummary::read(&demos).unwrap().seeds;
         assert!(!recorded.is_empty() && recorded[0] == sim::episode_seed(exp.data.seed, 0), "{recorded:?}");
@@ -749,8 +801,13 @@ mod tests {
         // (there is none here: the pretrain input is missing).
         assert!(of(StageKind::Evaluate).inputs.contains_key(&StageKind::Demos));
         let inputs = BTreeMap::from([(StageKind::Demos, demos.clone())]);
-        let ctx =
-            StageContext { experiment: &exp, stage: of(StageKind::Evaluate), output_dir: &evaluate, inputs: &inputs };
+        let ctx = StageContext {
+            experiment: &exp,
+            stage: of(StageKind::Evaluate),
+            output_dir: &evaluate,
+            inputs: &inputs,
+            partial_dir: None,
+        };
         let err = executor.run(StageKind::Evaluate, &ctx).unwrap_err().to_string();
         let first = sim::episode_seed(eval_seed ^ EVAL_DOMAIN, 0);
         assert!(err.contains(&format!("evaluation episode 0 has seed {first}")), "{err}");

@@ -331,16 +331,19 @@ impl Environment for RobotEnv {
 }
 
 /// The robot's demonstrations as the `demos` stage's episodes: episode `i` of `indices` is
-/// demonstrated from seed `seed_of(i)` by `operator`, on up to `jobs` sessions at once. The
-/// episodes come back in index order, whatever the sessions' timing.
-pub fn demonstrations(
+/// demonstrated from seed `seed_of(i)` by `operator`, on up to `jobs` sessions at once, and
+/// handed to `keep` as it ends (nothing an operator demonstrated is lost if a later one fails).
+/// The episodes come back in index order, whatever the sessions' timing.
+#[allow(clippy::too_many_arguments, reason = "the demos stage's settings; each is used once")]
+pub fn demonstrations<E: From<RobotError> + Send>(
     settings: &RobotSettings,
-    indices: std::ops::Range<u64>,
+    indices: &[u64],
     seed_of: &(dyn Fn(u64) -> u64 + Sync),
     operator: &str,
     task: &str,
     jobs: usize,
-) -> Result<Vec<Episode>, RobotError> {
+    keep: &(dyn Fn(&Episode) -> Result<(), E> + Sync),
+) -> Result<Vec<Episode>, E> {
     let mut sessions = Vec::new();
     for address in &settings.addresses {
         let caps = wire::describe(address, settings.grace, PROTOCOL_VERSION)?;
@@ -349,19 +352,20 @@ pub fn demonstrations(
             return Err(RobotError::Mismatch {
                 address: address.clone(),
                 message: "it has no demonstrator; record demonstrations elsewhere and set data.source".into(),
-            });
+            }
+            .into());
         }
         for k in 0..(caps.max_sessions.max(1) as usize).min(jobs.max(1)) {
             match settings.open(address) {
                 Ok(session) => sessions.push(session),
                 Err(RobotError::Refused { .. }) if k > 0 => break,
-                Err(e) => return Err(e),
+                Err(e) => return Err(e.into()),
             }
         }
     }
-    let queue: Mutex<VecDeque<u64>> = Mutex::new(indices.clone().collect());
+    let queue: Mutex<VecDeque<u64>> = Mutex::new(indices.iter().copied().collect());
     let results: Mutex<Vec<(u64, Episode)>> = Mutex::new(Vec::new());
-    let first_error: Mutex<Option<RobotError>> = Mutex::new(None);
+    let first_error: Mutex<Option<E>> = Mutex::new(None);
     std::thread::scope(|scope| {
         for mut session in sessions {
             let (queue, results, first_error) = (&queue, &results, &first_error);
@@ -371,7 +375,10 @@ pub fn demonstrations(
                         return;
                     }
                     let Some(i) = queue.lock().expect("lock").pop_front() else { return };
-                    match demonstrate(&mut session, settings, seed_of(i), i, operator, task) {
+                    let demonstrated = demonstrate(&mut session, settings, seed_of(i), i, operator, task)
+                        .map_err(E::from)
+                        .and_then(|episode| keep(&episode).map(|()| episode));
+                    match demonstrated {
                         Ok(episode) => results.lock().expect("lock").push((i, episode)),
                         Err(e) => {
                             first_error.lock().expect("lock").get_or_insert(e);
@@ -706,7 +713,15 @@ mod tests {
         let address = server.address.to_string();
         let s = settings(&address, "sim:lift");
         let seed_of = |i| crate::sim::episode_seed(9, i);
-        let robot = demonstrations(&s, 0..3, &seed_of, "worse", "lift", 2).unwrap();
+        let kept = Mutex::new(Vec::new());
+        let keep = |e: &Episode| -> Result<(), RobotError> {
+            kept.lock().unwrap().push(e.meta.episode_id);
+            Ok(())
+        };
+        let robot = demonstrations(&s, &[0, 1, 2], &seed_of, "worse", "lift", 2, &keep).unwrap();
+        let mut kept = kept.into_inner().unwrap();
+        kept.sort();
+        assert_eq!(kept, [0, 1, 2], "each demonstration is kept as it ends");
         let sim = crate::sim::collect_demos(TaskId::Lift, 3, 9, crate::sim::Profile::Worse, 1).unwrap();
         assert_eq!(robot, sim);
     }

@@ -34,6 +34,10 @@ pub struct StageContext<'a> {
     pub output_dir: &'a Path,
     /// The finished output directories of the stage's inputs.
     pub inputs: &'a BTreeMap<StageKind, PathBuf>,
+    /// The stage key's partial directory (`Store::partial_stage_dir`): a rollout stage keeps
+    /// each episode there as it ends and, run again after a failure or a kill, resumes from what
+    /// it finds. It is removed once the output is in place; `None` where nobody keeps one.
+    pub partial_dir: Option<&'a Path>,
 }
 
 impl StageContext<'_> {
@@ -286,15 +290,24 @@ pub fn run_stage(
     // Returns the recorded compute time, so that this run and later cached runs report one value.
     let attempt = || -> Result<f64, StageError> {
         let temp = store.temp_stage_dir(&lock, instance.kind, &instance.key)?;
+        let partial = store.partial_stage_dir(&lock, instance.kind, &instance.key)?;
         let inputs: BTreeMap<StageKind, PathBuf> =
             instance.inputs.iter().map(|(k, key)| (*k, store.stage_dir(*k, key))).collect();
-        let ctx = StageContext { experiment, stage: instance, output_dir: &temp, inputs: &inputs };
+        let ctx = StageContext {
+            experiment,
+            stage: instance,
+            output_dir: &temp,
+            inputs: &inputs,
+            partial_dir: Some(&partial),
+        };
         let result = executor.run(instance.kind, &ctx).and_then(|()| {
             let meta = serde_json::to_string_pretty(instance).expect("JSON");
             std::fs::write(temp.join("stage.json"), meta + "\n")?;
             let computed = start.elapsed().as_secs_f64();
             StageTiming { seconds: computed }.write(&temp)?;
             store.commit_stage_dir(&temp, instance.kind, &instance.key)?;
+            // Only now: a kill before the rename must find the finished episodes again.
+            store.remove_partial_dir(&lock, instance.kind, &instance.key)?;
             Ok(computed)
         });
         if result.is_err() {

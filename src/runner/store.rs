@@ -3,6 +3,7 @@
 //! ```text
 //! <out>/stages/<stage>/<key>/          a finished stage output, shared by every run with that key
 //! <out>/stages/<stage>/.tmp-<key>-<host>-<pid>-<n>/   an output being written (renamed when complete)
+//! <out>/stages/<stage>/.partial-<key>/   what a failed or killed execution finished (its episodes), kept for the next
 //! <out>/stages/.locks/<stage>-<key>    the stage's lock, held by whoever runs it or removes its temps
 //! <out>/stages/.locks/submit           held by one Slurm submission at a time
 //! <out>/stages/.submitted/<stage>-<key>.json   the Slurm job that runs it (`Submitted`)
@@ -105,6 +106,26 @@ impl Store {
         }
         std::fs::create_dir(&dir)?;
         Ok(dir)
+    }
+
+    /// The stage's partial directory: what earlier executions of this key finished before they
+    /// failed or were killed (a rollout stage's episodes, each written as it ended), so that the
+    /// next execution resumes instead of starting again. Owned by the key and used only under its
+    /// [`StageLock`]; unlike a temporary directory it outlives its writer, and it is removed once
+    /// the output is in place ([`remove_partial_dir`](Self::remove_partial_dir)).
+    pub fn partial_stage_dir(&self, _lock: &StageLock, kind: StageKind, key: &str) -> io::Result<PathBuf> {
+        let dir = self.root.join(STAGES_DIR).join(kind.name()).join(format!(".partial-{key}"));
+        std::fs::create_dir_all(&dir)?;
+        Ok(dir)
+    }
+
+    /// Removes the stage's partial directory (its output exists: nothing there is needed).
+    pub fn remove_partial_dir(&self, _lock: &StageLock, kind: StageKind, key: &str) -> io::Result<()> {
+        let dir = self.root.join(STAGES_DIR).join(kind.name()).join(format!(".partial-{key}"));
+        match std::fs::remove_dir_all(&dir) {
+            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
     }
 
     /// Moves a completed temporary output into place. If another process finished the same stage

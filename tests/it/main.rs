@@ -8,6 +8,7 @@ mod experiments;
 mod invalid;
 mod output;
 mod replay;
+mod resume;
 mod robot;
 mod schema;
 mod sim;

@@ -1,6 +1,7 @@
 //! The robot backend on loopback: the quickstart's smoke profile against `pacl serve sim` gives
 //! the numbers of `backend = "sim"`, and a server killed mid-run fails the run promptly and
-//! cleanly, a rerun against a restarted server (on a new port) finishing it from the cache.
+//! cleanly, keeping the finished episodes, a rerun against a restarted server (on a new port)
+//! finishing it from the cache and the kept episodes.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -113,25 +114,29 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     // More evaluation episodes, so that the server is killed while they run.
     let extra = ["--set", "eval.episodes=200"];
     let mut run = pacl().args(smoke(&out, Some(&address), &extra)).stderr(Stdio::piped()).spawn().unwrap();
-    // Kill the server once an evaluation is under way (its temporary output exists).
+    // Kill the server once an evaluation has kept a finished episode (in its partial directory).
     let evaluate = out.join("stages").join("evaluate");
+    let kept = |evaluate: &Path| -> usize {
+        let Ok(entries) = std::fs::read_dir(evaluate) else { return 0 };
+        entries
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(".partial-"))
+            .filter_map(|p| std::fs::read_dir(p.join("episodes")).ok())
+            .map(|files| files.filter(|f| f.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap")).count())
+            .sum()
+    };
     let started = Instant::now();
-    loop {
-        let running = std::fs::read_dir(&evaluate)
-            .is_ok_and(|mut entries| entries.any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".tmp-")));
-        if running {
-            break;
-        }
+    while kept(&evaluate) == 0 {
         assert!(run.try_wait().unwrap().is_none(), "the run ended before the server was killed");
-        assert!(started.elapsed() < Duration::from_secs(300), "no evaluation started");
+        assert!(started.elapsed() < Duration::from_secs(300), "no evaluation episode was kept");
         std::thread::sleep(Duration::from_millis(20));
     }
-    // Long enough for the evaluation to load its policy and connect, on a loaded machine too.
-    std::thread::sleep(Duration::from_millis(3000));
     server.kill();
     let killed = Instant::now();
     let output = run.wait_with_output().unwrap();
     assert!(killed.elapsed() < Duration::from_secs(30), "the run took {:?} to fail", killed.elapsed());
+    let finished = kept(&evaluate);
+    assert!(finished >= 1, "the finished evaluation episodes are kept");
     assert_eq!(output.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&output.stderr);
     // Killed mid-episode the connection is lost; on a machine so loaded that an evaluation had
@@ -148,4 +153,8 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     assert!(rerun.status.success(), "{}", String::from_utf8_lossy(&rerun.stderr));
     let stdout = String::from_utf8_lossy(&rerun.stdout);
     assert!(!stdout.contains(" 0 were cached"), "the new address kept the cache: {stdout}");
+    // The evaluations resumed at their next episode, and their partial directories are gone.
+    let log = std::fs::read_to_string(out.join("quickstart").join("pacl.log")).unwrap();
+    assert!(log.contains("resuming: episodes finished by an earlier attempt"), "{log}");
+    assert_eq!(kept(&evaluate), 0);
 }
