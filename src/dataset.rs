@@ -35,6 +35,10 @@ pub enum DatasetError {
     ActionDimension { episode: u64, found: usize, expected: usize },
     #[error("episode {episode} is empty")]
     Empty { episode: u64 },
+    /// Outcome `unknown` belongs to neither `D_s` nor `D_f`: the stages leave such episodes out
+    /// (or label them first, `pacl label`), so one here is a caller's mistake.
+    #[error("episode {episode} (seed {seed}) has an unknown outcome: it belongs to neither D_s nor D_f")]
+    UnknownOutcome { episode: u64, seed: u64 },
 }
 
 /// Where one episode's rows sit in the dataset and what is known of it.
@@ -59,6 +63,9 @@ impl EpisodeSpan {
             (Source::Human, _) => DataPart::Human,
             (Source::Rollout, Outcome::Success) => DataPart::Success,
             (Source::Rollout, Outcome::Failure) => DataPart::Failure,
+            (Source::Rollout, Outcome::Unknown) => {
+                unreachable!("from_episodes refuses rollouts of unknown outcome")
+            }
         }
     }
 }
@@ -135,6 +142,9 @@ impl ChunkDataset {
             let id = episode.meta.episode_id;
             if episode.is_empty() {
                 return Err(DatasetError::Empty { episode: id });
+            }
+            if episode.meta.source == Source::Rollout && episode.outcome == Outcome::Unknown {
+                return Err(DatasetError::UnknownOutcome { episode: id, seed: episode.meta.seed });
             }
             let mut episode_dims = Vec::with_capacity(obs_keys.len());
             for key in obs_keys {

@@ -28,12 +28,102 @@ pub enum Source {
     Rollout,
 }
 
-/// The binary outcome of an episode: task done within `T_max` or not.
+/// The outcome of an episode: task done within `T_max` or not, or not known (an operator's
+/// stop, a robot without a success detector) until someone labels it (`pacl label`). An
+/// `unknown` episode belongs to neither `D_s` nor `D_f`, and an evaluation reports it beside its
+/// success rate, not in it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Outcome {
     Success,
     Failure,
+    Unknown,
+}
+
+impl Outcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Failure => "failure",
+            Outcome::Unknown => "unknown",
+        }
+    }
+}
+
+/// Who decided an episode's outcome.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Labeller {
+    /// A success detector: the robot's, or the simulator's success check.
+    Detector,
+    /// A person: at the robot, or later with `pacl label`.
+    Operator,
+    /// Nobody (the outcome is unknown).
+    Nobody,
+}
+
+impl Labeller {
+    pub fn name(self) -> &'static str {
+        match self {
+            Labeller::Detector => "detector",
+            Labeller::Operator => "operator",
+            Labeller::Nobody => "none",
+        }
+    }
+}
+
+/// What an episode run on a robot records beyond a simulated one (the `robot` metadata record
+/// of its episode file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotEpisode {
+    /// The robot's identity from its capabilities (`sim:lift`, a serial number).
+    pub identity: String,
+    /// `sync` (this build's only mode).
+    pub mode: String,
+    /// Why it ended on the robot (`success`, `horizon`, `stopped: ...`).
+    pub reason: String,
+    /// Attempts at this episode abandoned before it (the watchdog held the arm and the robot
+    /// came back), each run again from the same seed.
+    pub aborted_attempts: u32,
+    /// Per decision: wall time from asking for a chunk to having it (the `N` candidates and the
+    /// critic's choice), ms. Empty for a demonstration.
+    pub inference_ms: Timing,
+    /// Per control step: wall time between successive observations, ms.
+    pub control_period_ms: Timing,
+    /// Per control step: `|period − 1 / control_hz|`, ms.
+    pub jitter_ms: Timing,
+    pub chunks_sent: u64,
+    /// Chunks sent more than one control period after their start time.
+    pub chunks_late: u64,
+    /// Chunks the robot did not execute (none in `sync` mode: the robot waits for each).
+    pub chunks_dropped: u64,
+}
+
+/// A summary of durations, ms.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timing {
+    pub count: u64,
+    pub mean: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Timing {
+    /// The summary of `samples` (ms); the 99th percentile is the nearest rank.
+    pub fn of(samples: &[f64]) -> Timing {
+        if samples.is_empty() {
+            return Timing::default();
+        }
+        let mut sorted = samples.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let rank = ((0.99 * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+        Timing {
+            count: sorted.len() as u64,
+            mean: sorted.iter().sum::<f64>() / sorted.len() as f64,
+            p99: sorted[rank - 1],
+            max: sorted[sorted.len() - 1],
+        }
+    }
 }
 
 /// A camera image, `[height, width, 3]` RGB bytes, row-major, top row first.
@@ -93,6 +183,28 @@ pub trait Environment: Send {
     fn take_fault(&mut self) -> Option<Fault> {
         None
     }
+    /// What the environment knows of the episode that just ended beyond its steps: asked once,
+    /// after its last step. A simulator has nothing to add (its success check is the outcome).
+    fn episode_end(&mut self) -> Option<EnvironmentEnd> {
+        None
+    }
+}
+
+/// A robot's account of an episode that ended ([`Environment::episode_end`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvironmentEnd {
+    /// The robot's verdict, which overrides the steps' success flags (`unknown` after an
+    /// operator's stop).
+    pub outcome: Outcome,
+    pub labelled_by: Labeller,
+    pub identity: String,
+    pub reason: String,
+    /// Wall time between successive observations, ms.
+    pub control_periods_ms: Vec<f64>,
+    pub control_hz: f64,
+    pub chunks_sent: u64,
+    pub chunks_late: u64,
+    pub chunks_dropped: u64,
 }
 
 /// What went wrong with an environment's last `reset` or `step`.
@@ -136,6 +248,11 @@ pub struct Episode {
     pub action_dim: usize,
     /// `[T, action_dim]` row-major.
     pub actions: Vec<f32>,
+    /// Who decided [`outcome`](Self::outcome); `None` in episodes of the simulator's own
+    /// stages (its success check) and in files written before it was recorded.
+    pub labelled_by: Option<Labeller>,
+    /// The robot's record of an episode run on one; `None` in simulation.
+    pub robot: Option<RobotEpisode>,
 }
 
 impl Episode {
@@ -150,6 +267,8 @@ impl Episode {
             images: BTreeMap::new(),
             action_dim,
             actions: Vec::new(),
+            labelled_by: None,
+            robot: None,
         }
     }
 
@@ -235,6 +354,15 @@ mod tests {
         assert_eq!(ep.action(1), &[1.0, -1.0]);
         assert_eq!(obs(1.0).concat(&["b", "a"]), Some(vec![-1.0, 1.0, 2.0]));
         assert_eq!(obs(1.0).concat(&["missing"]), None);
+    }
+
+    #[test]
+    fn timing_summaries_take_the_nearest_rank() {
+        let samples: Vec<f64> = (1..=200).map(f64::from).collect();
+        let t = Timing::of(&samples);
+        assert_eq!((t.count, t.mean, t.p99, t.max), (200, 100.5, 198.0, 200.0));
+        assert_eq!(Timing::of(&[]), Timing::default());
+        assert_eq!(Timing::of(&[3.0]).p99, 3.0);
     }
 
     #[test]

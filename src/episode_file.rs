@@ -9,7 +9,16 @@
 //!   `rgb8`, base64 data);
 //! - a metadata record `episode` (task, source `human | rollout`, seed, episode id, control rate,
 //!   schema version, producer = profile or policy checkpoint, observation dimensions, action
-//!   dimension) and a metadata record `outcome` (`label = success | failure`, `length`).
+//!   dimension) and a metadata record `outcome` (`label = success | failure | unknown`,
+//!   `length`, and `labelled_by = detector | operator | none` where it is known);
+//! - for an episode run on a robot, a metadata record `robot`: its `identity`, `mode`, the end's
+//!   `reason`, `aborted_attempts`, the per-episode timing (`inference_ms_*`,
+//!   `control_period_ms_*`, `jitter_ms_*` as `count`, `mean`, `p99`, `max`) and
+//!   `chunks_sent`, `chunks_late`, `chunks_dropped`.
+//!
+//! Beside the files of a collection, never in them, its labels manifest ([`LabelManifest`],
+//! `outcome-labels.json`): outcomes given after recording (`pacl label`), which the stages that
+//! train on the collection apply ([`read_dir_labelled`]); relabelling rewrites no episode file.
 //!
 //! Files are written to a temporary name beside the target and renamed, so a reader never sees
 //! half a file; a truncated or foreign file fails with an error naming it.
@@ -21,7 +30,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Outcome, Source};
+use crate::episode::{
+    EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Labeller, Outcome, RobotEpisode, Source, Timing,
+};
 
 /// Errors reading or writing episode files; each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -173,14 +184,77 @@ fn write_contents<W: std::io::Write + std::io::Seek>(
         ("action_dim".to_string(), episode.action_dim.to_string()),
     ]);
     writer.write_metadata(&mcap::records::Metadata { name: "episode".into(), metadata: meta })?;
-    let label = match episode.outcome {
-        Outcome::Success => "success",
-        Outcome::Failure => "failure",
-    };
-    let outcome =
-        BTreeMap::from([("label".to_string(), label.to_string()), ("length".to_string(), episode.len().to_string())]);
+    let mut outcome = BTreeMap::from([
+        ("label".to_string(), episode.outcome.name().to_string()),
+        ("length".to_string(), episode.len().to_string()),
+    ]);
+    if let Some(by) = episode.labelled_by {
+        outcome.insert("labelled_by".into(), by.name().into());
+    }
     writer.write_metadata(&mcap::records::Metadata { name: "outcome".into(), metadata: outcome })?;
+    if let Some(robot) = &episode.robot {
+        writer.write_metadata(&mcap::records::Metadata { name: "robot".into(), metadata: robot_record(robot) })?;
+    }
     Ok(())
+}
+
+fn robot_record(r: &RobotEpisode) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::from([
+        ("identity".to_string(), r.identity.clone()),
+        ("mode".to_string(), r.mode.clone()),
+        ("reason".to_string(), r.reason.clone()),
+        ("aborted_attempts".to_string(), r.aborted_attempts.to_string()),
+        ("chunks_sent".to_string(), r.chunks_sent.to_string()),
+        ("chunks_late".to_string(), r.chunks_late.to_string()),
+        ("chunks_dropped".to_string(), r.chunks_dropped.to_string()),
+    ]);
+    for (name, t) in
+        [("inference_ms", r.inference_ms), ("control_period_ms", r.control_period_ms), ("jitter_ms", r.jitter_ms)]
+    {
+        m.insert(format!("{name}_count"), t.count.to_string());
+        for (stat, value) in [("mean", t.mean), ("p99", t.p99), ("max", t.max)] {
+            m.insert(format!("{name}_{stat}"), value.to_string());
+        }
+    }
+    m
+}
+
+fn parse_robot(path: &Path, m: &BTreeMap<String, String>) -> Result<RobotEpisode, EpisodeFileError> {
+    let text = |k| get(path, m, "robot", k);
+    let timing = |name: &str| -> Result<Timing, EpisodeFileError> {
+        let num = |stat: &str| {
+            let key = format!("{name}_{stat}");
+            parse_num::<f64>(path, get(path, m, "robot", &key)?, &key)
+        };
+        let count_key = format!("{name}_count");
+        Ok(Timing {
+            count: parse_num(path, get(path, m, "robot", &count_key)?, &count_key)?,
+            mean: num("mean")?,
+            p99: num("p99")?,
+            max: num("max")?,
+        })
+    };
+    Ok(RobotEpisode {
+        identity: text("identity")?.to_string(),
+        mode: text("mode")?.to_string(),
+        reason: text("reason")?.to_string(),
+        aborted_attempts: parse_num(path, text("aborted_attempts")?, "aborted_attempts")?,
+        inference_ms: timing("inference_ms")?,
+        control_period_ms: timing("control_period_ms")?,
+        jitter_ms: timing("jitter_ms")?,
+        chunks_sent: parse_num(path, text("chunks_sent")?, "chunks_sent")?,
+        chunks_late: parse_num(path, text("chunks_late")?, "chunks_late")?,
+        chunks_dropped: parse_num(path, text("chunks_dropped")?, "chunks_dropped")?,
+    })
+}
+
+fn parse_labeller(path: &Path, name: &str) -> Result<Labeller, EpisodeFileError> {
+    match name {
+        "detector" => Ok(Labeller::Detector),
+        "operator" => Ok(Labeller::Operator),
+        "none" => Ok(Labeller::Nobody),
+        other => Err(format_err(path, format!("unknown labeller `{other}`"))),
+    }
 }
 
 /// Reads one episode file back.
@@ -241,8 +315,11 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
     let outcome = match get(path, outcome_meta, "outcome", "label")? {
         "success" => Outcome::Success,
         "failure" => Outcome::Failure,
+        "unknown" => Outcome::Unknown,
         other => return Err(format_err(path, format!("unknown outcome label `{other}`"))),
     };
+    let labelled_by = outcome_meta.get("labelled_by").map(|by| parse_labeller(path, by)).transpose()?;
+    let robot = records.get("robot").map(|m| parse_robot(path, m)).transpose()?;
     let length: usize = parse_num(path, get(path, outcome_meta, "outcome", "length")?, "length")?;
 
     let mut episode = Episode {
@@ -253,6 +330,8 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
         images: BTreeMap::new(),
         action_dim,
         actions: Vec::with_capacity(length * action_dim),
+        labelled_by,
+        robot,
     };
     let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, e))?;
     for message in stream {
@@ -312,6 +391,82 @@ pub fn read_dir(dir: &Path) -> Result<Vec<Episode>, EpisodeFileError> {
     paths.iter().map(|p| read_episode(p)).collect()
 }
 
+/// The labels manifest's file name, in the directory of a collection's episode files.
+pub const LABEL_MANIFEST: &str = "outcome-labels.json";
+
+/// Outcomes given to a collection's episodes after they were recorded (`pacl label`), by
+/// episode id: the file beside the episode files, which it never rewrites.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelManifest {
+    pub labels: BTreeMap<u64, EpisodeLabel>,
+}
+
+/// One episode's label in a [`LabelManifest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeLabel {
+    /// The episode's seed, checked when the label is applied (a label for another episode is
+    /// an error, not a silent relabel).
+    pub seed: u64,
+    pub outcome: Outcome,
+    pub labelled_by: Labeller,
+}
+
+impl LabelManifest {
+    /// The manifest of the episode files in `dir`, if it has one.
+    pub fn read(dir: &Path) -> Result<Option<LabelManifest>, EpisodeFileError> {
+        let path = dir.join(LABEL_MANIFEST);
+        match fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| format_err(&path, e.to_string())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(source) => Err(EpisodeFileError::Io { path, source }),
+        }
+    }
+
+    /// Writes the manifest beside the episode files in `dir` (atomically).
+    pub fn write(&self, dir: &Path) -> Result<(), EpisodeFileError> {
+        let path = dir.join(LABEL_MANIFEST);
+        let text = serde_json::to_string_pretty(self).expect("labels serialise") + "\n";
+        let tmp = dir.join(format!(".{LABEL_MANIFEST}.tmp{}", std::process::id()));
+        let io = |source| EpisodeFileError::Io { path: path.clone(), source };
+        fs::write(&tmp, text).map_err(io)?;
+        fs::rename(&tmp, &path).map_err(io)
+    }
+
+    /// Gives each labelled episode of `episodes` its label; a label whose episode is not
+    /// among them, or has another seed, is an error naming the manifest.
+    pub fn apply(&self, dir: &Path, episodes: &mut [Episode]) -> Result<(), EpisodeFileError> {
+        let path = dir.join(LABEL_MANIFEST);
+        for (id, label) in &self.labels {
+            let episode = episodes.iter_mut().find(|e| e.meta.episode_id == *id).ok_or_else(|| {
+                format_err(&path, format!("a label for episode {id}, which is not in {}", dir.display()))
+            })?;
+            if episode.meta.seed != label.seed {
+                return Err(format_err(
+                    &path,
+                    format!(
+                        "the label of episode {id} is for seed {}, the episode has seed {}",
+                        label.seed, episode.meta.seed
+                    ),
+                ));
+            }
+            episode.outcome = label.outcome;
+            episode.labelled_by = Some(label.labelled_by);
+        }
+        Ok(())
+    }
+}
+
+/// [`read_dir`] with the directory's labels manifest applied, if it has one.
+pub fn read_dir_labelled(dir: &Path) -> Result<Vec<Episode>, EpisodeFileError> {
+    let mut episodes = read_dir(dir)?;
+    if let Some(manifest) = LabelManifest::read(dir)? {
+        manifest.apply(dir, &mut episodes)?;
+    }
+    Ok(episodes)
+}
+
 /// The conventional file name of an episode in a collection.
 pub fn episode_file_name(episode: &Episode) -> String {
     format!("{}_{}_{:05}.mcap", episode.meta.task, source_name(episode.meta.source), episode.meta.episode_id)
@@ -368,6 +523,81 @@ fn base64_decode(text: &str) -> Option<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn robot_episode() -> Episode {
+        let meta = EpisodeMeta {
+            task: "pick_cup".into(),
+            source: Source::Rollout,
+            seed: 41,
+            episode_id: 2,
+            control_hz: 20.0,
+            schema_version: EPISODE_SCHEMA_VERSION,
+            producer: "posttrain:0123456789abcdef".into(),
+        };
+        let mut first = crate::episode::Observation::default();
+        first.low_dim.insert("robot0_eef_pos".into(), vec![0.1, 0.2, 0.3]);
+        let mut ep = Episode::new(meta, 7, &first);
+        for t in 0..3 {
+            ep.push(&first, &[t as f32 * 0.1; 7]);
+        }
+        ep.outcome = Outcome::Unknown;
+        ep.labelled_by = Some(Labeller::Nobody);
+        let timing = |mean| Timing { count: 3, mean, p99: 2.0 * mean, max: 3.0 * mean };
+        ep.robot = Some(RobotEpisode {
+            identity: "fr3-lab-1".into(),
+            mode: "sync".into(),
+            reason: "stopped: operator".into(),
+            aborted_attempts: 1,
+            inference_ms: timing(31.25),
+            control_period_ms: timing(50.5),
+            jitter_ms: timing(0.75),
+            chunks_sent: 3,
+            chunks_late: 1,
+            chunks_dropped: 0,
+        });
+        ep
+    }
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("pacl-episode-file-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// A robot episode's metadata (identity, checkpoint, timing, labeller, unknown outcome)
+    /// comes back as it was written.
+    #[test]
+    fn robot_metadata_round_trips() {
+        let dir = temp_dir("robot");
+        let ep = robot_episode();
+        let path = dir.join(episode_file_name(&ep));
+        write_episode(&path, &ep).unwrap();
+        assert_eq!(read_episode(&path).unwrap(), ep);
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A manifest relabels on reading and leaves the file alone; a label of another seed is an
+    /// error naming the manifest.
+    #[test]
+    fn a_labels_manifest_relabels_without_rewriting_the_file() {
+        let dir = temp_dir("manifest");
+        let ep = robot_episode();
+        let path = dir.join(episode_file_name(&ep));
+        write_episode(&path, &ep).unwrap();
+        let bytes = fs::read(&path).unwrap();
+        let label = EpisodeLabel { seed: 41, outcome: Outcome::Success, labelled_by: Labeller::Operator };
+        LabelManifest { labels: BTreeMap::from([(2, label.clone())]) }.write(&dir).unwrap();
+        let read = read_dir_labelled(&dir).unwrap();
+        assert_eq!((read[0].outcome, read[0].labelled_by), (Outcome::Success, Some(Labeller::Operator)));
+        assert_eq!(read_dir(&dir).unwrap()[0].outcome, Outcome::Unknown, "the file keeps its outcome");
+        assert_eq!(fs::read(&path).unwrap(), bytes);
+        let wrong = EpisodeLabel { seed: 40, ..label };
+        LabelManifest { labels: BTreeMap::from([(2, wrong)]) }.write(&dir).unwrap();
+        let err = read_dir_labelled(&dir).unwrap_err().to_string();
+        assert!(err.contains(LABEL_MANIFEST) && err.contains("seed 40"), "{err}");
+        fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn base64_round_trips_all_lengths() {

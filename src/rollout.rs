@@ -15,7 +15,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Fault, Observation, Outcome, Source};
+use crate::episode::{
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
+    RobotEpisode, Source, Timing,
+};
 use crate::sim::TaskId;
 
 /// Proposes action chunks for a batch of observation windows.
@@ -79,6 +82,8 @@ struct Running {
     queue: VecDeque<Vec<f32>>,
     steps: usize,
     decisions: u64,
+    /// Wall time of each decision that gave this episode a chunk (its batch's), ms.
+    inference_ms: Vec<f64>,
     ended: bool,
     /// The environment's fault after the last step, if any.
     fault: Option<Fault>,
@@ -243,6 +248,10 @@ pub fn run_remaining(
             let mut run = slot.current.take().unwrap();
             match run.fault.take() {
                 None => {
+                    if let Some(end) = slot.env.episode_end() {
+                        let aborted = aborts[run.index];
+                        record_robot_end(&mut run, end, aborted);
+                    }
                     let decision = first_decision.as_ref().filter(|d: &&Decision| d.episode == run.index);
                     if let Err(error) = on_episode(&run.episode, decision) {
                         return Err(fail(finished, error));
@@ -256,6 +265,27 @@ pub fn run_remaining(
         }
     }
     Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision))
+}
+
+/// Records a robot's account of the episode `run` that ended: its outcome (which overrides the
+/// steps' success flags), who labelled it, the robot and the episode's timing.
+fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u32) {
+    let period_ms = 1e3 / end.control_hz.max(1e-9);
+    let jitter: Vec<f64> = end.control_periods_ms.iter().map(|p| (p - period_ms).abs()).collect();
+    run.episode.outcome = end.outcome;
+    run.episode.labelled_by = Some(end.labelled_by);
+    run.episode.robot = Some(RobotEpisode {
+        identity: end.identity,
+        mode: "sync".into(),
+        reason: end.reason,
+        aborted_attempts,
+        inference_ms: Timing::of(&run.inference_ms),
+        control_period_ms: Timing::of(&end.control_periods_ms),
+        jitter_ms: Timing::of(&jitter),
+        chunks_sent: end.chunks_sent,
+        chunks_late: end.chunks_late,
+        chunks_dropped: end.chunks_dropped,
+    });
 }
 
 fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observation, spec: &RolloutSpec) -> Running {
@@ -285,6 +315,7 @@ fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observatio
         queue: VecDeque::new(),
         steps: 0,
         decisions: 0,
+        inference_ms: Vec::new(),
         ended: false,
         fault: None,
     }
@@ -316,6 +347,7 @@ fn decide(
         noise.extend((0..candidates * horizon * action_dim).map(|_| rng.sample::<f32, _>(StandardNormal)));
         draws.push(rng.random::<f32>());
     }
+    let started = std::time::Instant::now();
     let proposed = policy.propose(&obs, batch, candidates, &noise);
     assert_eq!(proposed.len(), batch * candidates * horizon * action_dim, "policy output shape");
     // Keep the executed part of each chunk: [B·N, H_a, D_a].
@@ -329,6 +361,8 @@ fn decide(
         Some(s) if candidates > 1 => s.score(&obs, batch, candidates, &executed),
         _ => vec![0.0; batch * candidates],
     };
+    // The batch's latency is each of its episodes' (they waited for all of it).
+    let inference_ms = started.elapsed().as_secs_f64() * 1e3;
     let chunk_len = h_a * action_dim;
     let mut decisions = Vec::with_capacity(batch);
     for (b, &i) in needy.iter().enumerate() {
@@ -338,6 +372,7 @@ fn decide(
             Choice::Softmax { temperature } => softmax_candidate(own, temperature, draws[b]),
         };
         let run = slots[i].current.as_mut().unwrap();
+        run.inference_ms.push(inference_ms);
         let start = (b * candidates + chosen) * chunk_len;
         for action in executed[start..start + chunk_len].chunks_exact(action_dim) {
             run.queue.push_back(action.iter().map(|a| a.clamp(-1.0, 1.0)).collect());

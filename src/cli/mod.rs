@@ -15,6 +15,7 @@ mod check;
 mod demos;
 mod expand;
 mod inspect;
+mod label;
 mod logging;
 mod printer;
 mod replay;
@@ -96,6 +97,9 @@ pub enum Command {
     /// Serve a simulated task over the robot protocol (`serve sim`).
     #[command(subcommand, after_help = serve::EXAMPLES)]
     Serve(serve::ServeCommand),
+    /// Give a recorded episode its outcome (a labels manifest beside the episode files).
+    #[command(after_help = label::EXAMPLES)]
+    Label(label::LabelArgs),
 }
 
 /// Overrides shared by the commands that load an experiment.
@@ -185,6 +189,7 @@ pub fn run(command: Command, printer: &Printer) -> anyhow::Result<ExitStatus> {
         Command::Replay(args) => replay::run(&args, printer),
         Command::Bench(command) => bench::run(&command, printer),
         Command::Serve(command) => serve::run(&command, printer),
+        Command::Label(args) => label::run(&args, printer),
     }
 }
 

@@ -119,19 +119,39 @@ fn input<'a>(ctx: &'a StageContext, kind: StageKind) -> Result<&'a Path, StageEr
 /// Writes a collection's episodes and its summary, which records `seeds`, every episode seed
 /// the collection used (see [`CollectionSummary::seeds`]).
 fn write_episodes(dir: &Path, episodes: &[Episode], seeds: Vec<u64>) -> Result<CollectionSummary, StageError> {
-    let files = dir.join("episodes");
-    std::fs::create_dir_all(&files)?;
-    for episode in episodes {
-        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
-    }
+    write_episode_files(dir, episodes)?;
     let summary = CollectionSummary::of(episodes, seeds);
     summary.write(dir)?;
     Ok(summary)
 }
 
+fn write_episode_files(dir: &Path, episodes: &[Episode]) -> Result<(), StageError> {
+    let files = dir.join("episodes");
+    std::fs::create_dir_all(&files)?;
+    for episode in episodes {
+        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
+    }
+    Ok(())
+}
+
 fn read_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
     let mut episodes = episode_file::read_dir(&dir.join("episodes"))?;
     episodes.sort_by_key(|e| e.meta.episode_id);
+    Ok(episodes)
+}
+
+/// A collection's episodes as the stages that learn from outcomes see them (critic, label,
+/// post-train): with its labels manifest applied (`pacl label`; its digest is in their keys),
+/// and without the episodes whose outcome is still unknown, which belong to neither `D_s` nor
+/// `D_f`.
+fn read_labelled_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
+    let mut episodes = episode_file::read_dir_labelled(&dir.join("episodes"))?;
+    episodes.sort_by_key(|e| e.meta.episode_id);
+    let before = episodes.len();
+    episodes.retain(|e| e.outcome != Outcome::Unknown);
+    if episodes.len() < before {
+        tracing::info!(dir = %dir.display(), left_out = before - episodes.len(), "episodes of unknown outcome left out");
+    }
     Ok(episodes)
 }
 
@@ -345,7 +365,8 @@ impl PaclExecutor {
         let exp = ctx.experiment;
         let wanted = exp.data.human.get() as usize;
         let (episodes, seeds) = if let Some(source) = &exp.data.source {
-            let mut eps = episode_file::read_dir(Path::new(source))?;
+            // With the recording's labels manifest, if it has one (its digest is in the key).
+            let mut eps = episode_file::read_dir_labelled(Path::new(source))?;
             // Every initial state of the recording counts as seen, also of episodes not kept.
             let seeds = eps.iter().map(|e| e.meta.seed).collect();
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
@@ -554,8 +575,8 @@ impl PaclExecutor {
 
     fn critic(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
         let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let norms = fit_normalizers(&data);
@@ -600,8 +621,8 @@ impl PaclExecutor {
 
     fn label(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
         let strategy = match exp.actor.conditioning {
             Conditioning::None => return Err(fail("label runs only for a conditioning other than none")),
@@ -672,9 +693,9 @@ impl PaclExecutor {
         let exp = ctx.experiment;
         let method = methods::of(exp.actor.method);
         let data = method.data().ok_or_else(|| fail(format!("method {:?} is not post-trained", exp.actor.method)))?;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
         let rollouts = match ctx.input(StageKind::Deploy) {
-            Some(dir) => read_episodes(dir)?,
+            Some(dir) => read_labelled_episodes(dir)?,
             None => Vec::new(),
         };
         let episodes = data.select(exp, human, rollouts);
@@ -701,11 +722,10 @@ impl PaclExecutor {
             // DQL ranks by its own twin Q, saved with its policy.
             methods::Selection::SoftmaxMinQ => Some(methods::dql::load_scorer(policy_dir, &self.device)?),
         };
-        let producer = format!(
-            "{}:{}",
-            if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
-            ctx.stage.key
-        );
+        // The checkpoint's own key (the stage that trained it).
+        let checkpoint =
+            if ctx.input(StageKind::Posttrain).is_some() { StageKind::Posttrain } else { StageKind::Pretrain };
+        let producer = format!("{checkpoint}:{}", ctx.stage.inputs[&checkpoint]);
         let kept = resume::Kept::new(ctx.partial_dir);
         let (episodes, decision) = self.rollouts(
             exp,
@@ -719,21 +739,36 @@ impl PaclExecutor {
             kept,
         )?;
         let summary = CollectionSummary::of(&episodes, seeds);
-        let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
+        // Episodes of unknown outcome are reported beside the rate, not counted in it.
+        let labelled = (summary.episodes - summary.unknown) as u64;
+        let ci = wilson_interval(summary.successes as u64, labelled, Z_95);
         let metrics = EvalMetrics {
             episodes: ci.trials,
             successes: ci.successes,
             success_rate: ci.rate,
             ci_low: ci.low,
             ci_high: ci.high,
+            unknown: summary.unknown as u64,
+            aborted: episodes.iter().filter_map(|e| e.robot.as_ref()).map(|r| r.aborted_attempts as u64).sum(),
             mean_length: summary.mean_length,
             candidates: candidates as u32,
             seconds: started.elapsed().as_secs_f64(),
         };
+        if robot::client::RobotSettings::of(exp).is_some() {
+            // A robot's evaluation episodes are data too (for `pacl label`, for analysis).
+            write_episode_files(ctx.output_dir, &episodes)?;
+        }
         tracing::info!(success_rate = ci.rate, ci_low = ci.low, ci_high = ci.high, "evaluation");
         let outcomes: Vec<serde_json::Value> = episodes
             .iter()
-            .map(|e| serde_json::json!({ "seed": e.meta.seed, "success": e.outcome == Outcome::Success, "length": e.len() }))
+            .map(|e| {
+                serde_json::json!({
+                    "seed": e.meta.seed,
+                    "success": e.outcome == Outcome::Success,
+                    "outcome": e.outcome.name(),
+                    "length": e.len(),
+                })
+            })
             .collect();
         write_json(&ctx.output_dir.join("episodes.json"), &outcomes)?;
         if let Some(record) = decision {

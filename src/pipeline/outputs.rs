@@ -30,6 +30,9 @@ pub const DECISION_FILE: &str = "decision.json";
 pub struct CollectionSummary {
     pub episodes: usize,
     pub successes: usize,
+    /// Episodes of unknown outcome (an operator's stop): in neither `D_s` nor `D_f`.
+    #[serde(default)]
+    pub unknown: usize,
     pub mean_length: f64,
     /// Every episode seed the collection used, in order: also those of attempts it dropped
     /// (failed demonstrations), since their initial states were seen all the same. Evaluation
@@ -43,6 +46,7 @@ impl CollectionSummary {
         CollectionSummary {
             episodes: episodes.len(),
             successes: episodes.iter().filter(|e| e.outcome == Outcome::Success).count(),
+            unknown: episodes.iter().filter(|e| e.outcome == Outcome::Unknown).count(),
             mean_length: episodes.iter().map(|e| e.len() as f64).sum::<f64>() / episodes.len().max(1) as f64,
             seeds,
         }
@@ -95,11 +99,18 @@ impl Labels {
 /// What `evaluate` writes (`metrics.json`), read by `pacl report`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalMetrics {
+    /// Episodes with a known outcome: the rate's trials.
     pub episodes: u64,
     pub successes: u64,
     pub success_rate: f64,
     pub ci_low: f64,
     pub ci_high: f64,
+    /// Episodes of unknown outcome (an operator's stop), beside the rate and not in it.
+    #[serde(default)]
+    pub unknown: u64,
+    /// Attempts abandoned (a robot's watchdog) and run again from their seed.
+    #[serde(default)]
+    pub aborted: u64,
     pub mean_length: f64,
     pub candidates: u32,
     pub seconds: f64,

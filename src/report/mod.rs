@@ -141,6 +141,8 @@ pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
             use_failure: count(e.data.use_failure),
             episodes: m.episodes,
             successes: m.successes,
+            unknown: m.unknown,
+            aborted: m.aborted,
             success_rate: m.success_rate,
             ci_low: m.ci_low,
             ci_high: m.ci_high,

@@ -21,11 +21,18 @@ pub struct ResultRow {
     pub use_human: String,
     pub use_success: String,
     pub use_failure: String,
+    /// Episodes with a known outcome (the rate's trials) and their successes.
     pub episodes: u64,
     pub successes: u64,
     pub success_rate: f64,
     pub ci_low: f64,
     pub ci_high: f64,
+    /// Episodes of unknown outcome (beside the rate, not in it) and attempts abandoned and run
+    /// again (a robot's watchdog).
+    #[serde(default)]
+    pub unknown: u64,
+    #[serde(default)]
+    pub aborted: u64,
     /// The run's training seed.
     pub seed: u64,
     /// The configuration the run belongs to: a hash of its resolved configuration without `seed`,
@@ -53,6 +60,11 @@ pub struct PooledRow {
     /// Evaluation episodes and successes summed over the seeds.
     pub episodes: u64,
     pub successes: u64,
+    /// Unknown outcomes and abandoned attempts summed over the seeds.
+    #[serde(default)]
+    pub unknown: u64,
+    #[serde(default)]
+    pub aborted: u64,
     /// `successes / episodes` of the pooled counts, with its 95% Wilson interval.
     pub success_rate: f64,
     pub ci_low: f64,
@@ -104,6 +116,8 @@ pub fn pool(rows: &[ResultRow]) -> Vec<PooledRow> {
                 use_failure: first.use_failure.clone(),
                 episodes,
                 successes,
+                unknown: runs.iter().map(|r| r.unknown).sum(),
+                aborted: runs.iter().map(|r| r.aborted).sum(),
                 success_rate: ci.rate,
                 ci_low: ci.low,
                 ci_high: ci.high,
@@ -123,7 +137,7 @@ pub enum ReportFormat {
     Latex,
 }
 
-const COLUMNS: [&str; 17] = [
+const COLUMNS: [&str; 19] = [
     "experiment",
     "run_id",
     "task",
@@ -136,6 +150,8 @@ const COLUMNS: [&str; 17] = [
     "use_failure",
     "episodes",
     "successes",
+    "unknown",
+    "aborted",
     "success_rate",
     "ci_low",
     "ci_high",
@@ -143,7 +159,7 @@ const COLUMNS: [&str; 17] = [
     "config",
 ];
 
-fn cells(row: &ResultRow) -> [String; 17] {
+fn cells(row: &ResultRow) -> [String; 19] {
     [
         row.experiment.clone(),
         row.run_id.clone(),
@@ -157,6 +173,8 @@ fn cells(row: &ResultRow) -> [String; 17] {
         row.use_failure.clone(),
         row.episodes.to_string(),
         row.successes.to_string(),
+        row.unknown.to_string(),
+        row.aborted.to_string(),
         format!("{:.4}", row.success_rate),
         format!("{:.4}", row.ci_low),
         format!("{:.4}", row.ci_high),
@@ -165,7 +183,7 @@ fn cells(row: &ResultRow) -> [String; 17] {
     ]
 }
 
-const POOLED_COLUMNS: [&str; 18] = [
+const POOLED_COLUMNS: [&str; 20] = [
     "experiment",
     "config",
     "seeds",
@@ -179,6 +197,8 @@ const POOLED_COLUMNS: [&str; 18] = [
     "use_failure",
     "episodes",
     "successes",
+    "unknown",
+    "aborted",
     "success_rate",
     "ci_low",
     "ci_high",
@@ -186,7 +206,7 @@ const POOLED_COLUMNS: [&str; 18] = [
     "std_rate",
 ];
 
-fn pooled_cells(row: &PooledRow) -> [String; 18] {
+fn pooled_cells(row: &PooledRow) -> [String; 20] {
     [
         row.experiment.clone(),
         row.config.clone(),
@@ -201,6 +221,8 @@ fn pooled_cells(row: &PooledRow) -> [String; 18] {
         row.use_failure.clone(),
         row.episodes.to_string(),
         row.successes.to_string(),
+        row.unknown.to_string(),
+        row.aborted.to_string(),
         format!("{:.4}", row.success_rate),
         format!("{:.4}", row.ci_low),
         format!("{:.4}", row.ci_high),
@@ -420,6 +442,8 @@ mod tests {
             use_failure: "all".into(),
             episodes: e,
             successes: s,
+            unknown: 0,
+            aborted: 0,
             success_rate: ci.rate,
             ci_low: ci.low,
             ci_high: ci.high,
@@ -442,7 +466,7 @@ mod tests {
         let csv = render_rows(&rows, ReportFormat::Csv);
         assert_eq!(csv.lines().count(), 3);
         assert!(csv.starts_with("experiment,run_id,task,method"));
-        assert!(csv.contains(",dp,pacl,q,1,all,all,all,10,7,0.7000,"), "{csv}");
+        assert!(csv.contains(",dp,pacl,q,1,all,all,all,10,7,0,0,0.7000,"), "{csv}");
         let md = render_rows(&rows, ReportFormat::Markdown);
         assert_eq!(md.lines().count(), 4);
         let tex = render_rows(&rows, ReportFormat::Latex);
@@ -551,8 +575,10 @@ mod tests {
         assert_eq!(tables.len(), 2, "{csv}");
         assert_eq!(tables[0].lines().count(), 4);
         assert!(tables[1].starts_with("experiment,config,seeds,task,method"), "{csv}");
-        assert!(tables[1].contains(",0 1,lift,pacl,pacl,q,4,all,all,all,30,16,0.5333,"), "{csv}");
-        assert!(tables[1].contains(",0,lift,dp,-,q,1,all,all,all,10,5,0.5000,") && tables[1].ends_with(",0.5000,-\n"));
+        assert!(tables[1].contains(",0 1,lift,pacl,pacl,q,4,all,all,all,30,16,0,0,0.5333,"), "{csv}");
+        assert!(
+            tables[1].contains(",0,lift,dp,-,q,1,all,all,all,10,5,0,0,0.5000,") && tables[1].ends_with(",0.5000,-\n")
+        );
 
         let md = render_report(&rows, ReportFormat::Markdown);
         assert!(md.contains("Pooled over seeds:") && md.contains("| 0 1 | lift | pacl |"), "{md}");

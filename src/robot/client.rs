@@ -14,10 +14,11 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use super::wire::{self, Session, Silence};
-use super::{Capabilities, Chunk, Demonstrator, Event, PROTOCOL_VERSION, Request, RobotError, RobotOutcome};
+use super::{Capabilities, Chunk, Demonstrator, Event, Labeller, PROTOCOL_VERSION, Request, RobotError, RobotOutcome};
 use crate::config::{Backend, Experiment};
 use crate::episode::{
-    EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Fault, Observation, Outcome, Source, StepResult,
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
+    RobotEpisode, Source, StepResult, Timing,
 };
 
 /// The client-side safety limits (`[robot]`'s), applied to every action before it is sent.
@@ -174,6 +175,13 @@ pub struct RobotEnv {
     fault: Option<Fault>,
     /// Actions the safety limits clipped, over the environment's life.
     pub clipped: u64,
+    /// The current episode's record: when it started and its last observation came, the
+    /// periods between observations, late chunks, and how the robot ended it.
+    started: Instant,
+    last_at: Instant,
+    periods_ms: Vec<f64>,
+    chunks_late: u64,
+    end: Option<(Outcome, Labeller, String)>,
 }
 
 impl RobotEnv {
@@ -193,6 +201,11 @@ impl RobotEnv {
             last: Observation::default(),
             fault: None,
             clipped: 0,
+            started: Instant::now(),
+            last_at: Instant::now(),
+            periods_ms: Vec::new(),
+            chunks_late: 0,
+            end: None,
         })
     }
 
@@ -276,10 +289,16 @@ impl Environment for RobotEnv {
     fn reset(&mut self, seed: u64) -> Observation {
         self.chunk = 0;
         self.steps = 0;
+        self.periods_ms.clear();
+        self.chunks_late = 0;
+        self.end = None;
         let request = Request::Reset { seed, prompt: String::new(), max_steps: self.horizon as u32 };
         // A reset may wait for an operator: it gets the grace time, not the watchdog's.
         match self.exchange(&request, self.settings.grace) {
-            Ok(Event::Observation(stamped)) => self.last = stamped.observation,
+            Ok(Event::Observation(stamped)) => {
+                self.last = stamped.observation;
+                (self.started, self.last_at) = (Instant::now(), Instant::now());
+            }
             Ok(_) => self.fault = Some(self.protocol_fault("a reset was not answered by an observation")),
             Err(fault) => self.fault = Some(fault),
         }
@@ -291,14 +310,19 @@ impl Environment for RobotEnv {
         if self.settings.limits.clip(&mut action, &self.capabilities, &self.last) {
             self.clipped += 1;
         }
-        let request = Request::Chunk(Chunk {
-            index: self.chunk,
-            start_time: self.steps as f64 / self.capabilities.control_hz,
-            steps: 1,
-            actions: action,
-        });
+        let start_time = self.steps as f64 / self.capabilities.control_hz;
+        // Late: sent more than a control period after the time it was meant to start.
+        if self.started.elapsed().as_secs_f64() > start_time + 1.0 / self.capabilities.control_hz {
+            self.chunks_late += 1;
+        }
+        let request = Request::Chunk(Chunk { index: self.chunk, start_time, steps: 1, actions: action });
         self.chunk += 1;
-        match self.exchange(&request, self.settings.watchdog) {
+        let answer = self.exchange(&request, self.settings.watchdog);
+        if matches!(answer, Ok(Event::Observation(_) | Event::End(_))) {
+            self.periods_ms.push(self.last_at.elapsed().as_secs_f64() * 1e3);
+            self.last_at = Instant::now();
+        }
+        match answer {
             Ok(Event::Observation(stamped)) => {
                 self.steps += 1;
                 self.last = stamped.observation;
@@ -307,15 +331,9 @@ impl Environment for RobotEnv {
             Ok(Event::End(end)) => {
                 self.steps += 1;
                 self.last = end.last.observation;
-                match end.outcome {
-                    RobotOutcome::Success | RobotOutcome::Failure => StepResult {
-                        observation: self.last.clone(),
-                        success: end.outcome == RobotOutcome::Success,
-                        done: true,
-                    },
-                    // Not kept as data: the episode is run again.
-                    RobotOutcome::Unknown => self.faulted(Fault::Aborted(format!("outcome unknown: {}", end.reason))),
-                }
+                // An unknown outcome (an operator's stop) is kept as data of neither D_s nor D_f.
+                self.end = Some((outcome_of(end.outcome), end.labelled_by, end.reason));
+                StepResult { observation: self.last.clone(), success: end.outcome == RobotOutcome::Success, done: true }
             }
             Ok(_) => {
                 let fault = self.protocol_fault("an action was not answered by an observation");
@@ -327,6 +345,36 @@ impl Environment for RobotEnv {
 
     fn take_fault(&mut self) -> Option<Fault> {
         self.fault.take()
+    }
+
+    fn episode_end(&mut self) -> Option<EnvironmentEnd> {
+        // The robot ends every episode itself (its reset carried the horizon); one it did not
+        // end has no verdict.
+        let (outcome, labelled_by, reason) = self.end.take().unwrap_or((
+            Outcome::Unknown,
+            Labeller::Nobody,
+            "the robot did not end the episode at pacl's horizon".into(),
+        ));
+        Some(EnvironmentEnd {
+            outcome,
+            labelled_by,
+            identity: self.capabilities.identity.clone(),
+            reason,
+            control_periods_ms: std::mem::take(&mut self.periods_ms),
+            control_hz: self.capabilities.control_hz,
+            chunks_sent: self.chunk,
+            chunks_late: self.chunks_late,
+            // In sync mode the robot waits for every chunk: none is dropped.
+            chunks_dropped: 0,
+        })
+    }
+}
+
+fn outcome_of(outcome: RobotOutcome) -> Outcome {
+    match outcome {
+        RobotOutcome::Success => Outcome::Success,
+        RobotOutcome::Failure => Outcome::Failure,
+        RobotOutcome::Unknown => Outcome::Unknown,
     }
 }
 
@@ -420,6 +468,7 @@ fn demonstrate(
     };
     let dim = session.capabilities.action.dim;
     let mut episode: Option<Episode> = None;
+    let (mut last_at, mut periods_ms) = (Instant::now(), Vec::new());
     loop {
         // A demonstration may wait for its operator between steps: the grace time.
         let event = session.receive(settings.grace).map_err(|silence| match silence {
@@ -433,6 +482,10 @@ fn demonstrate(
         let protocol = |message: String| RobotError::Protocol { address: address.clone(), message };
         match event {
             Event::Observation(stamped) => {
+                if episode.is_some() {
+                    periods_ms.push(last_at.elapsed().as_secs_f64() * 1e3);
+                }
+                last_at = Instant::now();
                 if stamped.applied_action.len() != dim {
                     return Err(protocol(format!(
                         "a demonstration step with {} action values ({dim} expected)",
@@ -450,7 +503,24 @@ fn demonstrate(
             Event::End(end) => {
                 let mut ep =
                     episode.ok_or_else(|| protocol("a demonstration that ended before its first step".into()))?;
-                ep.outcome = if end.outcome == RobotOutcome::Success { Outcome::Success } else { Outcome::Failure };
+                periods_ms.push(last_at.elapsed().as_secs_f64() * 1e3);
+                ep.outcome = outcome_of(end.outcome);
+                ep.labelled_by = Some(end.labelled_by);
+                let period_ms = 1e3 / session.capabilities.control_hz;
+                let jitter: Vec<f64> = periods_ms.iter().map(|p| (p - period_ms).abs()).collect();
+                ep.robot = Some(RobotEpisode {
+                    identity: session.capabilities.identity.clone(),
+                    mode: "sync".into(),
+                    reason: end.reason,
+                    aborted_attempts: 0,
+                    // The demonstrator's actions: no chunks, no inference.
+                    inference_ms: Timing::default(),
+                    control_period_ms: Timing::of(&periods_ms),
+                    jitter_ms: Timing::of(&jitter),
+                    chunks_sent: 0,
+                    chunks_late: 0,
+                    chunks_dropped: 0,
+                });
                 return Ok(ep);
             }
             Event::Error(refusal) => return Err(RobotError::Rejected { address, message: refusal.message }),
@@ -681,6 +751,66 @@ mod tests {
         assert!(robot.take_fault().is_none());
     }
 
+    /// A robot whose operator stops every episode at its 4th action (as a bridge's stop key
+    /// does): the episode ends with outcome `unknown`.
+    struct StoppingRobot(SimRobot);
+
+    struct StoppingSession {
+        inner: Box<dyn RobotSession>,
+        actions: u32,
+    }
+
+    impl crate::robot::Robot for StoppingRobot {
+        fn capabilities(&self) -> Capabilities {
+            self.0.capabilities()
+        }
+        fn open(&self) -> Result<Box<dyn RobotSession>, String> {
+            Ok(Box::new(StoppingSession { inner: self.0.open()?, actions: 0 }))
+        }
+    }
+
+    impl RobotSession for StoppingSession {
+        fn handle(&mut self, request: Request, send: &mut dyn FnMut(Event) -> bool) {
+            self.actions = if matches!(request, Request::Reset { .. }) { 0 } else { self.actions + 1 };
+            let stop = self.actions == 4;
+            self.inner.handle(request, &mut |event| match event {
+                Event::Observation(last) if stop => send(Event::End(crate::robot::EpisodeEnd {
+                    steps: last.step,
+                    last,
+                    outcome: RobotOutcome::Unknown,
+                    labelled_by: Labeller::Nobody,
+                    reason: "stopped: operator".into(),
+                })),
+                event => send(event),
+            });
+        }
+    }
+
+    /// An operator's stop ends the episode at once with outcome `unknown`: kept as data (not
+    /// run again), with the robot's identity, its periods and chunks.
+    #[test]
+    fn an_operators_stop_ends_the_episode_as_unknown() {
+        let robot = StoppingRobot(SimRobot::new(TaskId::Lift, 2).unwrap());
+        let server = wire::spawn(Arc::new(robot), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut env = RobotEnv::open(settings(&address, "sim:lift"), &address).unwrap();
+        env.reset(7);
+        for _ in 0..3 {
+            assert!(!env.step(&[0.0; 7]).done);
+        }
+        let last = env.step(&[0.0; 7]);
+        assert!(last.done && !last.success);
+        assert!(env.take_fault().is_none(), "not a fault: the episode is kept");
+        let end = env.episode_end().unwrap();
+        assert_eq!((end.outcome, end.labelled_by), (Outcome::Unknown, Labeller::Nobody));
+        assert_eq!((end.identity.as_str(), end.reason.as_str()), ("sim:lift", "stopped: operator"));
+        assert_eq!((end.control_periods_ms.len(), end.chunks_sent, end.chunks_dropped), (4, 4, 0));
+        // The next episode starts afresh.
+        env.reset(8);
+        env.step(&[0.0; 7]);
+        assert!(env.take_fault().is_none());
+    }
+
     #[test]
     fn safety_limits_clip_speed_and_workspace_and_leave_the_rest_alone() {
         let caps = SimRobot::new(TaskId::Lift, 1).unwrap().capabilities();
@@ -722,6 +852,13 @@ mod tests {
         let mut kept = kept.into_inner().unwrap();
         kept.sort();
         assert_eq!(kept, [0, 1, 2], "each demonstration is kept as it ends");
+        // The robot's own record: its identity, its detector's verdict, a period per step.
+        let mut robot = robot;
+        for e in &mut robot {
+            let record = e.robot.take().expect("a robot record");
+            assert_eq!((record.identity.as_str(), record.control_period_ms.count), ("sim:lift", e.len() as u64));
+            assert_eq!(e.labelled_by.take(), Some(Labeller::Detector));
+        }
         let sim = crate::sim::collect_demos(TaskId::Lift, 3, 9, crate::sim::Profile::Worse, 1).unwrap();
         assert_eq!(robot, sim);
     }

@@ -141,15 +141,8 @@ pub enum RobotOutcome {
     Unknown,
 }
 
-/// Who decided an outcome.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Labeller {
-    /// The robot's success detector (the simulator's success check).
-    Detector,
-    Operator,
-    /// Nobody (the outcome is unknown).
-    Nobody,
-}
+/// Who decided an outcome: the episode contract's own type, which the protocol carries.
+pub use crate::episode::Labeller;
 
 /// A request the robot could not act on; the session goes on.
 #[derive(Debug, Clone, PartialEq, Eq)]

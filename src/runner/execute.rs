@@ -312,6 +312,9 @@ pub fn run_stage(
         });
         if result.is_err() {
             let _ = std::fs::remove_dir_all(&temp);
+            // A partial directory that kept nothing goes too (`remove_dir` leaves a non-empty one).
+            let _ = std::fs::remove_dir(partial.join("episodes"));
+            let _ = std::fs::remove_dir(&partial);
         }
         result
     };

@@ -16,5 +16,5 @@ pub use execute::{
     run_stage, with_causes, write_all_timings, write_runs,
 };
 pub use plan::{Plan, Status};
-pub use stages::{STAGES, StageInstance, StageKey, StageKind, StageSpec, When, stages_of};
+pub use stages::{STAGES, StageInstance, StageKey, StageKind, StageSpec, When, stages_in, stages_of};
 pub use store::{ReadError, RunRecord, RunStage, STAGES_DIR, StageLock, StageTiming, Store, Submitted};

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 
 use crate::config::{Expanded, Run};
 
-use super::stages::{StageInstance, StageKind, stages_of};
+use super::stages::{StageInstance, StageKind, stages_in};
 use super::store::Store;
 
 /// One unique stage execution (one key).
@@ -62,7 +62,7 @@ impl Plan {
         let mut runs = Vec::new();
         for (r, run) in expanded.runs.iter().enumerate() {
             let mut stages = Vec::new();
-            for instance in stages_of(&run.experiment) {
+            for instance in stages_in(&run.experiment, store) {
                 let id = (instance.kind, instance.key.clone());
                 let n = *index.entry(id).or_insert_with(|| {
                     let cached = store.is_done(instance.kind, &instance.key);

@@ -143,7 +143,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
-        version: 3,
+        version: 4,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -168,7 +168,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Deploy,
-        version: 3,
+        version: 4,
         runs_when: When::UsesRollouts,
         reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
         inputs: &[(S::Pretrain, When::Always)],
@@ -228,7 +228,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Evaluate,
-        version: 2,
+        version: 3,
         runs_when: When::Always,
         reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
         // Demos and deploy for the seeds they used: evaluation refuses to reuse one.
@@ -257,6 +257,12 @@ pub struct StageInstance {
     /// The version of the stage's code that computes it ([`StageSpec::version`]).
     #[serde(default)]
     pub version: u32,
+    /// The digests of the labels manifests (`pacl label`) of the collections it learns outcomes
+    /// from, by collection (`demos`, `deploy`, or `data.source` for the demos stage): part of
+    /// the key, so that a relabel runs the stage again. Empty (and absent from the key, which
+    /// is then what it was before manifests existed) without a manifest.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub relabels: BTreeMap<String, String>,
 }
 
 /// The configuration as the stages read it: [`Experiment::to_json`] with `critic` replaced by the
@@ -293,6 +299,33 @@ fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
 
 /// The stages a run has, in pipeline order, with their keys.
 pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
+    stages_with_labels(exp, &|_| None)
+}
+
+/// The stages that read outcomes from their input collections, with those collections' labels
+/// manifests applied (`pipeline::read_labelled_episodes`).
+const READS_RELABELS: [StageKind; 3] = [StageKind::Critic, StageKind::Label, StageKind::Posttrain];
+
+/// [`stages_of`] with the labels manifests found in `store` (and beside `data.source`) in the
+/// keys of the stages that read them: what a `pacl run` on that store executes.
+pub fn stages_in(exp: &Experiment, store: &super::Store) -> Vec<StageInstance> {
+    stages_with_labels(exp, &|collection| {
+        let dir = match collection {
+            Collection::Stage(kind, key) => store.stage_dir(kind, key).join("episodes"),
+            Collection::Source(path) => std::path::PathBuf::from(path),
+        };
+        let text = std::fs::read_to_string(dir.join(crate::episode_file::LABEL_MANIFEST)).ok()?;
+        Some(stable_hash("labels", &serde_json::Value::String(text)))
+    })
+}
+
+/// A collection of episodes whose labels manifest may enter a key.
+enum Collection<'a> {
+    Stage(StageKind, &'a str),
+    Source(&'a str),
+}
+
+fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(Collection) -> Option<String>) -> Vec<StageInstance> {
     let json = stage_view(exp);
     let mut keys: BTreeMap<StageKind, StageKey> = BTreeMap::new();
     let mut out = Vec::new();
@@ -314,12 +347,26 @@ pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
                 (*kind, key.clone())
             })
             .collect();
-        let key = stable_hash(
-            &format!("stage/{}/v{STAGE_FORMAT_VERSION}", spec.kind),
-            &serde_json::json!({ "reads": reads, "inputs": inputs, "version": spec.version }),
-        );
+        let mut relabels = BTreeMap::new();
+        if READS_RELABELS.contains(&spec.kind) {
+            for (kind, key) in inputs.iter().filter(|(k, _)| matches!(k, StageKind::Demos | StageKind::Deploy)) {
+                if let Some(digest) = manifest(Collection::Stage(*kind, key)) {
+                    relabels.insert(kind.name().to_string(), digest);
+                }
+            }
+        }
+        if let (StageKind::Demos, Some(source)) = (spec.kind, &exp.data.source) {
+            if let Some(digest) = manifest(Collection::Source(source)) {
+                relabels.insert("data.source".to_string(), digest);
+            }
+        }
+        let mut hashed = serde_json::json!({ "reads": reads, "inputs": inputs, "version": spec.version });
+        if !relabels.is_empty() {
+            hashed["relabels"] = serde_json::to_value(&relabels).expect("digests serialise");
+        }
+        let key = stable_hash(&format!("stage/{}/v{STAGE_FORMAT_VERSION}", spec.kind), &hashed);
         keys.insert(spec.kind, key.clone());
-        out.push(StageInstance { kind: spec.kind, key, reads, inputs, version: spec.version });
+        out.push(StageInstance { kind: spec.kind, key, reads, inputs, version: spec.version, relabels });
     }
     out
 }
@@ -363,40 +410,75 @@ mod tests {
     /// Changing a version, or what enters a key, recomputes cached outputs: it must be
     /// deliberate, so both are pinned here (update the pins in the commit that bumps).
     #[test]
+    fn a_labels_manifest_enters_the_keys_of_the_stages_that_read_outcomes() {
+        use crate::episode::{Labeller, Outcome};
+        use crate::episode_file::{EpisodeLabel, LabelManifest};
+        let e = exp("");
+        let root = std::env::temp_dir().join(format!("pacl-stages-relabel-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let store = crate::runner::Store::new(&root);
+        let keys = |stages: Vec<StageInstance>| -> Vec<(StageKind, String)> {
+            stages.into_iter().map(|s| (s.kind, s.key)).collect()
+        };
+        let plain = keys(stages_in(&e, &store));
+        assert_eq!(plain, keys(stages_of(&e)), "no manifest: the keys of old");
+        let deploy = store.stage_dir(S::Deploy, &key(&e, S::Deploy).unwrap()).join("episodes");
+        std::fs::create_dir_all(&deploy).unwrap();
+        let label = |outcome| {
+            let labels = [(3, EpisodeLabel { seed: 9, outcome, labelled_by: Labeller::Operator })];
+            LabelManifest { labels: labels.into_iter().collect() }.write(&deploy).unwrap();
+            keys(stages_in(&e, &store))
+        };
+        let (success, failure) = (label(Outcome::Success), label(Outcome::Failure));
+        for ((kind, before), ((_, s), (_, f))) in plain.iter().zip(success.iter().zip(&failure)) {
+            let reads = matches!(kind, S::Critic | S::Label | S::Posttrain | S::Evaluate);
+            assert_eq!(before != s, reads, "{kind}: a relabel moves the key exactly of what reads it");
+            assert_eq!(s != f, reads, "{kind}: another label, another key");
+        }
+        let label_stage = stages_in(&e, &store).into_iter().find(|s| s.kind == S::Label).unwrap();
+        assert_eq!(label_stage.relabels.keys().collect::<Vec<_>>(), ["deploy"]);
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
     fn versions_and_keys_are_pinned() {
         let versions: Vec<(StageKind, u32)> = StageKind::ALL.iter().map(|k| (*k, k.version())).collect();
         assert_eq!(
             versions,
             [
                 // 2: summary.json records every episode seed that decided the set (issue 10);
-                // 3: the simulator's fidelity fixes (issue 11).
-                (S::Demos, 3),
+                // 3: the simulator's fidelity fixes (issue 11); 4: summary.json counts unknown
+                // outcomes, robot episodes record the robot, their timing and labeller (issue 13).
+                (S::Demos, 4),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
-                // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11).
-                (S::Deploy, 3),
+                // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
+                // 4: as demos' 4 (issue 13).
+                (S::Deploy, 4),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
                 (S::Label, 1),
                 (S::Posttrain, 2),
-                // 2: the simulator's fidelity fixes (issue 11).
-                (S::Evaluate, 2),
+                // 2: the simulator's fidelity fixes (issue 11); 3: unknown outcomes and aborted
+                // attempts beside the rate, each episode's outcome, a robot's episodes (issue 13).
+                (S::Evaluate, 3),
             ]
         );
         // The keys of the default Square configuration (posttrain, and evaluate through it,
-        // moved when posttrain began to read `[dql]`: no output changed, so no version did).
+        // moved when posttrain began to read `[dql]`: no output changed, so no version did;
+        // all moved with the demos, deploy and evaluate versions of issue 13).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "548f96238f34edd7"),
-            (S::Pretrain, "e8dfc0644cda9fa7"),
-            (S::Deploy, "2efce90fb0f35580"),
-            (S::Critic, "14757e57a6bfdbe5"),
-            (S::Label, "c1ec0c1d09d5e8f8"),
+            (S::Demos, "c296e53c33930839"),
+            (S::Pretrain, "13246f9f7502af6c"),
+            (S::Deploy, "4e1743b3b74a839a"),
+            (S::Critic, "c5b505d002c1d0b4"),
+            (S::Label, "5515a82bb572c39d"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "4e65dc9df6abe106"),
-            (S::Evaluate, "f470bdc6784cb45c"),
+            (S::Posttrain, "bb6dc8e202276eb1"),
+            (S::Evaluate, "23dc5d65dd4ad0f1"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

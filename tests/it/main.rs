@@ -6,6 +6,7 @@ mod determinism;
 mod episode_file;
 mod experiments;
 mod invalid;
+mod label;
 mod output;
 mod replay;
 mod resume;

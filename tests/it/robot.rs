@@ -104,6 +104,22 @@ fn the_smoke_profile_against_serve_sim_gives_the_simulators_numbers() {
     assert_eq!(sim.len(), 6);
     for (s, r) in sim.iter().zip(&robot) {
         assert_eq!((s.meta.seed, s.outcome, &s.low_dim, &s.actions), (r.meta.seed, r.outcome, &r.low_dim, &r.actions));
+        // The robot's own record, read back from the file: identity, labeller, timing, chunks.
+        assert!(s.robot.is_none() && s.labelled_by.is_none(), "simulated episodes are as before");
+        let record = r.robot.as_ref().expect("a robot record");
+        assert_eq!((record.identity.as_str(), record.mode.as_str()), ("sim:lift", "sync"));
+        assert_eq!(r.labelled_by, Some(pacl::episode::Labeller::Detector));
+        assert!(r.meta.producer.starts_with("pretrain:"), "{}", r.meta.producer);
+        let steps = r.len() as u64;
+        assert_eq!((record.control_period_ms.count, record.chunks_sent, record.chunks_dropped), (steps, steps, 0));
+        assert_eq!(record.inference_ms.count, steps.div_ceil(8), "one decision per 8-step chunk");
+        assert!(record.inference_ms.p99 > 0.0 && record.inference_ms.max >= record.inference_ms.p99);
+    }
+    // The robot's evaluation episodes are kept as episode files too.
+    for entry in std::fs::read_dir(robot_out.join("stages").join("evaluate")).unwrap() {
+        let dir = entry.unwrap().path();
+        let episodes = pacl::episode_file::read_dir(&dir.join("episodes")).unwrap();
+        assert!(!episodes.is_empty() && episodes.iter().all(|e| e.robot.is_some()), "{}", dir.display());
     }
 }
 
