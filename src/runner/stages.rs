@@ -355,10 +355,10 @@ fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(Collection) -> Option<
                 }
             }
         }
-        if let (StageKind::Demos, Some(source)) = (spec.kind, &exp.data.source) {
-            if let Some(digest) = manifest(Collection::Source(source)) {
-                relabels.insert("data.source".to_string(), digest);
-            }
+        if let (StageKind::Demos, Some(source)) = (spec.kind, &exp.data.source)
+            && let Some(digest) = manifest(Collection::Source(source))
+        {
+            relabels.insert("data.source".to_string(), digest);
         }
         let mut hashed = serde_json::json!({ "reads": reads, "inputs": inputs, "version": spec.version });
         if !relabels.is_empty() {
