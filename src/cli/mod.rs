@@ -14,6 +14,7 @@ mod cancel;
 mod check;
 mod demos;
 mod expand;
+mod export;
 mod inspect;
 mod logging;
 mod printer;
@@ -90,6 +91,9 @@ pub enum Command {
     /// Replay an episode's or a list's actions in a task and print each step's observations.
     #[command(after_help = replay::EXAMPLES)]
     Replay(replay::ReplayArgs),
+    /// Write a directory's episode files as a robomimic HDF5 file or a LeRobot v3 dataset.
+    #[command(after_help = export::EXAMPLES)]
+    Export(export::ExportArgs),
     /// Benchmarks (`bench sim`, `bench model`).
     #[command(subcommand, after_help = bench::EXAMPLES)]
     Bench(bench::BenchCommand),
@@ -183,6 +187,7 @@ pub fn run(command: Command, printer: &Printer) -> anyhow::Result<ExitStatus> {
         Command::Demos(args) => demos::run(&args, printer),
         Command::Inspect(args) => inspect::run(&args, printer),
         Command::Replay(args) => replay::run(&args, printer),
+        Command::Export(args) => export::run(&args, printer),
         Command::Bench(command) => bench::run(&command, printer),
         Command::Serve(command) => serve::run(&command, printer),
     }

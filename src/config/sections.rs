@@ -150,7 +150,10 @@ pub struct Data {
     pub use_success: Count,
     /// How many failed rollouts (`D_f`) post-training uses: a count or "all".
     pub use_failure: Count,
-    /// A directory of recorded demonstrations to use instead of the scripted demonstrator.
+    /// Recorded demonstrations to use instead of the scripted demonstrator: a directory of
+    /// episode files, a robomimic HDF5 file (`file.hdf5`, or `file.hdf5#better` for the demos
+    /// its `mask/better` lists; needs the `hdf5` build feature) or a LeRobot v3 dataset directory
+    /// (docs/formats.md).
     pub source: Option<String>,
     /// Skill of the scripted demonstrator (ignored when `source` is set).
     pub profile: DemoProfile,

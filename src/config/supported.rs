@@ -1,6 +1,7 @@
 //! What this build can run. A configuration can be meaningful (`config::validate` accepts it) and
 //! still ask for something that is not built: a task with no simulated scene, camera
-//! observations, an observation key the task lacks, the robot backend's asynchronous mode (every
+//! observations, an observation key the task lacks, a `data.source` dataset this build cannot
+//! read or that does not fit the run, the robot backend's asynchronous mode (every
 //! post-training method is built: `methods::of` is an exhaustive match). Each is refused here, by name, so that `pacl check` (and `pacl run`, which loads the same way) never
 //! accepts a run that would fail at one of its stages for a reason known before it starts.
 //! `docs/methods.md` ("What check refuses") lists the refusals and why.
@@ -86,6 +87,55 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 note: Some(format!("its observations: {}", known.join(", "))),
             });
         }
+    }
+    out.extend(source_problems(exp));
+    out
+}
+
+/// What is wrong with the dataset `data.source` names, read from the dataset itself: a format
+/// this build cannot read, a file that cannot be opened, another task, observation keys it lacks,
+/// fewer episodes than `data.human` asks for (`docs/formats.md`).
+fn source_problems(exp: &Experiment) -> Vec<Problem> {
+    use crate::formats::{self, DatasetSource};
+    let Some(source) = exp.data.source.as_deref().filter(|s| !s.trim().is_empty()) else { return vec![] };
+    let problem = |message: String, note: Option<String>| Problem { path: "data.source", message, note };
+    let dataset = DatasetSource::parse(source);
+    if matches!(dataset, DatasetSource::Robomimic { .. }) && !formats::HDF5_BUILT {
+        return vec![problem(
+            format!("`{source}` is a robomimic HDF5 file; this build reads none"),
+            Some(format!(
+                "build with `--features {}` (HDF5 from source, needs cmake >= 3.26; docs/formats.md)",
+                formats::HDF5_FEATURE
+            )),
+        )];
+    }
+    let summary = match formats::inspect(&dataset) {
+        Ok(Some(summary)) => summary,
+        Ok(None) => return vec![],
+        Err(e) => return vec![problem(e.to_string(), None)],
+    };
+    let mut out = Vec::new();
+    if summary.task != Some(exp.task) {
+        out.push(problem(
+            format!(
+                "`{source}` records {}, not task `{}`",
+                summary.task_name.map_or("no task".to_string(), |n| format!("`{n}`")),
+                formats::task_name(exp.task)
+            ),
+            Some(format!("robomimic's env_name for it is `{}`", formats::robosuite_env(exp.task))),
+        ));
+    }
+    for key in exp.policy.obs_keys.iter().filter(|k| !summary.obs_keys.contains(k)) {
+        out.push(problem(
+            format!("`{source}` has no observation `{key}`, which `policy.obs_keys` reads"),
+            Some(format!("its observations: {}", summary.obs_keys.join(", "))),
+        ));
+    }
+    if summary.episodes < exp.data.human.get() as usize {
+        out.push(problem(
+            format!("`{source}` holds {} episodes, `data.human` asks for {}", summary.episodes, exp.data.human),
+            None,
+        ));
     }
     out
 }

@@ -27,6 +27,7 @@ use crate::config::{Conditioning, CriticVariant, Experiment};
 use crate::dataset::{ChunkDataset, DataPart, StepRef, TdRules};
 use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
 use crate::episode_file;
+use crate::formats;
 use crate::methods;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{self as critic_model, Critic, CriticOptions, CriticTrainer};
@@ -332,7 +333,20 @@ impl PaclExecutor {
         let exp = ctx.experiment;
         let wanted = exp.data.human.get() as usize;
         let (episodes, seeds) = if let Some(source) = &exp.data.source {
-            let mut eps = episode_file::read_dir(Path::new(source))?;
+            // A directory of episode files, a robomimic HDF5 file (`#filter`) or a LeRobot
+            // dataset (crate::formats); the key holds a digest of its contents.
+            let dataset = formats::DatasetSource::parse(source);
+            let mut eps = formats::read_source(&dataset)?;
+            if let Some(e) = eps.iter().find(|e| e.meta.task != formats::task_name(exp.task)) {
+                return Err(fail(format!(
+                    "{source} holds episodes of task `{}`, the experiment's is `{}`",
+                    e.meta.task,
+                    formats::task_name(exp.task)
+                )));
+            }
+            if let Some(key) = exp.policy.obs_keys.iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
+                return Err(fail(format!("{source} has no observation `{key}`, which policy.obs_keys reads")));
+            }
             // Every initial state of the recording counts as seen, also of episodes not kept.
             let seeds = eps.iter().map(|e| e.meta.seed).collect();
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);

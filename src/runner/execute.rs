@@ -58,6 +58,9 @@ pub enum StageError {
     Dataset(#[from] DatasetError),
     #[error(transparent)]
     EpisodeFile(#[from] EpisodeFileError),
+    /// A dataset that `data.source` names (robomimic HDF5, LeRobot) could not be read.
+    #[error(transparent)]
+    Format(#[from] crate::formats::FormatError),
     /// An input's record (`labels.json`, …) could not be read; names the file.
     #[error(transparent)]
     Read(#[from] ReadError),

@@ -278,7 +278,8 @@ pub fn stage_view(exp: &Experiment) -> serde_json::Value {
 /// `robot.identity`, which the client checks against the robot's own capabilities.
 const ROBOT_REACH: [&str; 3] = ["address", "watchdog_ms", "grace_s"];
 
-/// The value of a read field as it enters a key.
+/// The value of a read field as it enters a key: `robot` without where it is reached, and
+/// `data.source` with a digest of what it names.
 fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
     match (path, value) {
         ("robot", serde_json::Value::Object(mut fields)) => {
@@ -286,6 +287,12 @@ fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
                 fields.remove(field);
             }
             serde_json::Value::Object(fields)
+        }
+        // A recorded dataset enters by its contents too, so an edited file (or directory) is
+        // never mistaken for the one an output was computed from.
+        ("data.source", serde_json::Value::String(source)) => {
+            let digest = crate::formats::source_digest(&source);
+            serde_json::json!({ "path": source, "digest": digest })
         }
         (_, value) => value,
     }

@@ -5,6 +5,7 @@ mod cli;
 mod determinism;
 mod episode_file;
 mod experiments;
+mod formats;
 mod invalid;
 mod output;
 mod replay;
