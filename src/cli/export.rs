@@ -7,9 +7,8 @@ use std::path::{Path, PathBuf};
 use clap::{Args, ValueEnum};
 
 use super::{ExitStatus, Printer, plural};
-use crate::episode::{Environment, Episode};
-use crate::formats::{self, States};
-use crate::sim::{self, TaskId};
+use crate::episode::Episode;
+use crate::formats;
 
 pub const EXAMPLES: &str = "Examples:
   pacl export demos/lift --format robomimic --out lift_pacl.hdf5
@@ -72,9 +71,10 @@ fn write_robomimic(out: &Path, _episodes: &[Episode]) -> anyhow::Result<()> {
 /// flattened-state order), from replaying its actions from its seed. The replay must reproduce
 /// the recorded observations exactly, else the states would not be the episode's.
 #[cfg(feature = "hdf5")]
-pub fn simulator_states(episode: &Episode) -> anyhow::Result<States> {
-    let task: TaskId = episode.meta.task.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut env = sim::make_env(task)?;
+pub fn simulator_states(episode: &Episode) -> anyhow::Result<formats::States> {
+    use crate::episode::Environment as _;
+    let task: crate::sim::TaskId = episode.meta.task.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut env = crate::sim::make_env(task)?;
     let mut observation = env.reset(episode.meta.seed);
     let mut values = Vec::new();
     let mut dim = 0;
@@ -99,5 +99,5 @@ pub fn simulator_states(episode: &Episode) -> anyhow::Result<States> {
         dim = values.len() - before;
         observation = env.step(episode.action(t)).observation;
     }
-    Ok(States { dim, values })
+    Ok(formats::States { dim, values })
 }
