@@ -94,12 +94,11 @@ fn demo_names(path: &Path, data: &hdf5::Group) -> Result<Vec<String>, FormatErro
     Ok(names.into_iter().map(|(_, n)| n).collect())
 }
 
+/// Every `mask/<filter>` of a file: the demo names it lists.
+type Masks = BTreeMap<String, BTreeSet<String>>;
+
 /// The demos `filter` selects (all of them without one), and every mask of the file.
-fn select(
-    path: &Path,
-    file: &hdf5::File,
-    filter: Option<&str>,
-) -> Result<(Vec<String>, BTreeMap<String, BTreeSet<String>>), FormatError> {
+fn select(path: &Path, file: &hdf5::File, filter: Option<&str>) -> Result<(Vec<String>, Masks), FormatError> {
     let data = file.group("data").map_err(|_| bad(path, "data", "no `data` group (not a robomimic dataset)"))?;
     let all = demo_names(path, &data)?;
     let mut masks = BTreeMap::new();
