@@ -329,6 +329,7 @@ fn read_episode_rows(dir: &Path) -> Result<Vec<EpisodeRow>, FormatError> {
                         let outcome = match outcomes[row].as_str() {
                             "success" => Outcome::Success,
                             "failure" => Outcome::Failure,
+                            "unknown" => Outcome::Unknown,
                             other => return Err(bad(&path, part("outcome"), format!("`{other}`"))),
                         };
                         let meta = EpisodeMeta {
@@ -444,6 +445,8 @@ pub fn read(dir: &Path) -> Result<Vec<Episode>, FormatError> {
             images: BTreeMap::new(),
             action_dim: map.action_dim,
             actions: f.actions,
+            labelled_by: None,
+            robot: None,
         });
     }
     if let Some((index, _)) = frames.first_key_value() {
@@ -675,6 +678,7 @@ fn write_to(dir: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
     let outcome = |o: Outcome| match o {
         Outcome::Success => "success",
         Outcome::Failure => "failure",
+        Outcome::Unknown => "unknown",
     };
     fields.push(Field::new("pacl/seed", DataType::UInt64, false));
     columns.push(Arc::new(UInt64Array::from(episodes.iter().map(|e| e.meta.seed).collect::<Vec<_>>())));

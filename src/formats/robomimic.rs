@@ -22,7 +22,7 @@ use hdf5::types::{FixedAscii, TypeDescriptor, VarLenAscii, VarLenUnicode};
 use serde::{Deserialize, Serialize};
 
 use super::{FormatError, States, Summary, bad, robosuite_env, task_of, temp_beside};
-use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Outcome, Source};
+use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Labeller, Outcome, Source};
 
 /// robomimic's `EnvType.ROBOSUITE_TYPE`.
 const ROBOSUITE_TYPE: u32 = 1;
@@ -36,6 +36,9 @@ const OPERATOR_GROUPS: [&str; 3] = ["better", "okay", "worse"];
 struct PaclMeta {
     meta: EpisodeMeta,
     outcome: Outcome,
+    /// Who decided the outcome (absent in files written before it was kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    labelled_by: Option<Labeller>,
 }
 
 fn h5<'a>(path: &'a Path, part: &str) -> impl Fn(hdf5::Error) -> FormatError + use<'a> {
@@ -242,34 +245,35 @@ pub fn read(path: &Path, filter: Option<&str>) -> Result<Vec<Episode>, FormatErr
                 }
             }
         }
-        let (meta, outcome) = if demo.attr_names().map_err(h5(path, &part))?.iter().any(|a| a == "pacl_meta") {
-            let text = read_string_attr(path, &demo, "pacl_meta", &part)?;
-            let PaclMeta { meta, outcome } = serde_json::from_str(&text)
-                .map_err(|e| bad(path, format!("{part}/pacl_meta"), format!("not pacl's metadata: {e}")))?;
-            (meta, outcome)
-        } else {
-            let producer = OPERATOR_GROUPS
-                .iter()
-                .find(|g| masks.get(**g).is_some_and(|m| m.contains(name)))
-                .copied()
-                .unwrap_or("robomimic");
-            let seed = name.strip_prefix("demo_").and_then(|i| i.parse().ok()).unwrap_or(index as u64);
-            let meta = EpisodeMeta {
-                task: task_name.clone(),
-                source: Source::Human,
-                seed,
-                episode_id: index as u64,
-                control_hz,
-                schema_version: EPISODE_SCHEMA_VERSION,
-                producer: producer.to_string(),
+        let (meta, outcome, labelled_by) =
+            if demo.attr_names().map_err(h5(path, &part))?.iter().any(|a| a == "pacl_meta") {
+                let text = read_string_attr(path, &demo, "pacl_meta", &part)?;
+                let PaclMeta { meta, outcome, labelled_by } = serde_json::from_str(&text)
+                    .map_err(|e| bad(path, format!("{part}/pacl_meta"), format!("not pacl's metadata: {e}")))?;
+                (meta, outcome, labelled_by)
+            } else {
+                let producer = OPERATOR_GROUPS
+                    .iter()
+                    .find(|g| masks.get(**g).is_some_and(|m| m.contains(name)))
+                    .copied()
+                    .unwrap_or("robomimic");
+                let seed = name.strip_prefix("demo_").and_then(|i| i.parse().ok()).unwrap_or(index as u64);
+                let meta = EpisodeMeta {
+                    task: task_name.clone(),
+                    source: Source::Human,
+                    seed,
+                    episode_id: index as u64,
+                    control_hz,
+                    schema_version: EPISODE_SCHEMA_VERSION,
+                    producer: producer.to_string(),
+                };
+                // robomimic's rewards are the task's success check per step: a demo that ends
+                // unsuccessful says so with a zero last reward; without rewards, a human demo.
+                let failed = masks.get("failure").is_some_and(|m| m.contains(name))
+                    || rewards.as_ref().and_then(|r| r.last()).is_some_and(|&r| r <= 0.0);
+                let outcome = if failed { Outcome::Failure } else { Outcome::Success };
+                (meta, outcome, None)
             };
-            // robomimic's rewards are the task's success check per step: a demo that ends
-            // unsuccessful says so with a zero last reward; without rewards, a human demo.
-            let failed = masks.get("failure").is_some_and(|m| m.contains(name))
-                || rewards.as_ref().and_then(|r| r.last()).is_some_and(|&r| r <= 0.0);
-            let outcome = if failed { Outcome::Failure } else { Outcome::Success };
-            (meta, outcome)
-        };
         if meta.task != task_name {
             return Err(bad(
                 path,
@@ -277,7 +281,17 @@ pub fn read(path: &Path, filter: Option<&str>) -> Result<Vec<Episode>, FormatErr
                 format!("task `{}`, env_args says {}", meta.task, args.env_name),
             ));
         }
-        episodes.push(Episode { meta, outcome, obs_dims, low_dim, images, action_dim, actions });
+        episodes.push(Episode {
+            meta,
+            outcome,
+            obs_dims,
+            low_dim,
+            images,
+            action_dim,
+            actions,
+            labelled_by,
+            robot: None,
+        });
     }
     Ok(episodes)
 }
@@ -338,7 +352,7 @@ fn write_to(tmp: &Path, episodes: &[Episode], states: &[States]) -> hdf5::Result
         let demo = data.create_group(&name)?;
         let len = episode.len();
         demo.new_attr::<u64>().create("num_samples")?.write_scalar(&(len as u64))?;
-        let meta = PaclMeta { meta: episode.meta.clone(), outcome: episode.outcome };
+        let meta = PaclMeta { meta: episode.meta.clone(), outcome: episode.outcome, labelled_by: episode.labelled_by };
         write_string_attr(&demo, "pacl_meta", &serde_json::to_string(&meta).expect("metadata serialises"))?;
         write_f64(&demo, "actions", &[len, episode.action_dim], episode.actions.iter().map(|&v| v as f64))?;
         let reward = episode.terminal_reward() as f64;
@@ -369,11 +383,15 @@ fn write_to(tmp: &Path, episodes: &[Episode], states: &[States]) -> hdf5::Result
                 .create(format!("{camera}_image").as_str())?
                 .write_raw(&bytes)?;
         }
+        // An `unknown` outcome (an operator's stop) is in neither mask; pacl_meta keeps it.
         let outcome = match episode.outcome {
-            Outcome::Success => "success",
-            Outcome::Failure => "failure",
+            Outcome::Success => Some("success"),
+            Outcome::Failure => Some("failure"),
+            Outcome::Unknown => None,
         };
-        masks.get_mut(outcome).expect("both outcomes").push(name.clone());
+        if let Some(outcome) = outcome {
+            masks.get_mut(outcome).expect("both outcomes").push(name.clone());
+        }
         if episode.meta.source == Source::Human && OPERATOR_GROUPS.contains(&episode.meta.producer.as_str()) {
             masks.entry(episode.meta.producer.as_str()).or_default().push(name);
         }
