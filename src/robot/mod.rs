@@ -81,8 +81,10 @@ pub enum Demonstrator {
 /// A message from pacl to the robot within a session (after the `Hello`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Request {
-    /// Start an episode driven by chunks; `max_steps` 0 means the robot's own limit.
-    Reset { seed: u64, prompt: String, max_steps: u32 },
+    /// Start an episode driven by chunks; `max_steps` 0 means the robot's own limit. A non-empty
+    /// `initial_state` (a flattened MuJoCo state, with `initial_model` its MJCF or empty) asks
+    /// for a recorded start instead of the seed's; a robot that cannot restore one refuses.
+    Reset { seed: u64, prompt: String, max_steps: u32, initial_state: Vec<f64>, initial_model: String },
     /// Start an episode driven by the robot's demonstrator.
     Demonstrate { seed: u64, operator: String, max_steps: u32 },
     /// Execute these actions.
@@ -191,6 +193,9 @@ pub enum RobotError {
     Connect { address: String, message: String },
     #[error("the robot at {address} refused the session: {message}")]
     Refused { address: String, message: String },
+    /// Every session the robot serves at once is in use (`RESOURCE_EXHAUSTED` on the wire).
+    #[error("the robot at {address} is busy: {message}")]
+    Busy { address: String, message: String },
     #[error("the robot at {address} is `{found}`, the experiment's robot.identity is `{expected}`")]
     Identity { address: String, expected: String, found: String },
     #[error("the robot at {address} does not fit the experiment: {message}")]

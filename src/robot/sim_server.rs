@@ -183,7 +183,19 @@ impl SimSession {
 impl RobotSession for SimSession {
     fn handle(&mut self, request: Request, send: &mut dyn FnMut(Event) -> bool) {
         match request {
-            Request::Reset { seed, prompt: _, max_steps } => {
+            Request::Reset { initial_state, initial_model, .. }
+                if !initial_state.is_empty() || !initial_model.is_empty() =>
+            {
+                // The simulator's scenes are drawn from a seed by pacl's own task builder; a
+                // robosuite state vector does not map onto them (the robosuite bridge serves it).
+                send(Event::Error(Refusal::unsupported(format!(
+                    "this server starts episodes from seeds only: a reset with an initial state of {} values{} \
+                     cannot be served (the robosuite bridge restores recorded starts)",
+                    initial_state.len(),
+                    if initial_model.is_empty() { "" } else { " and an initial model" }
+                ))));
+            }
+            Request::Reset { seed, prompt: _, max_steps, .. } => {
                 let observation = self.env.reset(seed);
                 self.running = Some(Running { steps: 0, horizon: self.horizon(max_steps) });
                 send(Event::Observation(self.stamp(0, observation, Vec::new())));

@@ -169,12 +169,12 @@ fn stamped_from_pb(o: pb::Observation) -> Result<Stamped, String> {
 fn request_to_pb(r: &Request) -> pb::ClientMessage {
     use pb::client_message::Kind;
     let kind = match r {
-        Request::Reset { seed, prompt, max_steps } => Kind::Reset(pb::Reset {
+        Request::Reset { seed, prompt, max_steps, initial_state, initial_model } => Kind::Reset(pb::Reset {
             seed: *seed,
             prompt: prompt.clone(),
             max_steps: *max_steps,
-            initial_state: Vec::new(),
-            initial_model: String::new(),
+            initial_state: initial_state.clone(),
+            initial_model: initial_model.clone(),
         }),
         Request::Demonstrate { seed, operator, max_steps } => {
             Kind::Demonstrate(pb::Demonstrate { seed: *seed, operator: operator.clone(), max_steps: *max_steps })
@@ -196,7 +196,13 @@ fn request_from_pb(m: pb::ClientMessage) -> Result<Request, Refusal> {
     match m.kind {
         None => Err(Refusal::invalid("a message with no content")),
         Some(Kind::Hello(_)) => Err(Refusal::invalid("a second Hello in one session")),
-        Some(Kind::Reset(r)) => Ok(Request::Reset { seed: r.seed, prompt: r.prompt, max_steps: r.max_steps }),
+        Some(Kind::Reset(r)) => Ok(Request::Reset {
+            seed: r.seed,
+            prompt: r.prompt,
+            max_steps: r.max_steps,
+            initial_state: r.initial_state,
+            initial_model: r.initial_model,
+        }),
         Some(Kind::Demonstrate(d)) => {
             Ok(Request::Demonstrate { seed: d.seed, operator: d.operator, max_steps: d.max_steps })
         }
@@ -438,6 +444,9 @@ fn error_chain(e: &dyn std::error::Error) -> String {
 
 fn refused(address: &str, status: Status) -> RobotError {
     match status.code() {
+        tonic::Code::ResourceExhausted => {
+            RobotError::Busy { address: address.to_string(), message: status.message().to_string() }
+        }
         tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled | tonic::Code::Internal => {
             RobotError::Lost { address: address.to_string(), message: status.message().to_string() }
         }
@@ -572,7 +581,13 @@ mod tests {
     fn messages_round_trip_through_bytes() {
         use prost::Message;
         let requests = [
-            Request::Reset { seed: u64::MAX, prompt: "place the cup".into(), max_steps: 50 },
+            Request::Reset {
+                seed: u64::MAX,
+                prompt: "place the cup".into(),
+                max_steps: 50,
+                initial_state: vec![0.0, 0.25, -1e-300],
+                initial_model: "<mujoco/>".into(),
+            },
             Request::Demonstrate { seed: 7, operator: "worse".into(), max_steps: 0 },
             Request::Chunk(Chunk { index: 3, start_time: 1.2, steps: 2, actions: vec![0.1, -1.0, 0.3, 1.0] }),
             Request::Stop { reason: "operator".into() },
