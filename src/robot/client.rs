@@ -9,8 +9,8 @@
 //! the stage fails ([`RobotError::Gone`]). A lost connection (the server killed) or a broken
 //! protocol fails at once ([`Fault::Failed`]).
 
-use std::collections::VecDeque;
-use std::sync::Mutex;
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use super::wire::{self, Session, Silence};
@@ -72,6 +72,55 @@ fn limit_norm(v: &mut [f32], max: f64) -> bool {
     true
 }
 
+/// The sessions this process holds per robot address, so that rollouts running at once (the
+/// stages of a sweep under `--jobs`) never ask a robot for more than its `max_sessions`: a
+/// rollout that finds them all held here waits for one to be given back.
+struct SessionLedger {
+    held: Mutex<HashMap<String, u32>>,
+    given_back: Condvar,
+}
+
+fn ledger() -> &'static SessionLedger {
+    static LEDGER: OnceLock<SessionLedger> = OnceLock::new();
+    LEDGER.get_or_init(|| SessionLedger { held: Mutex::new(HashMap::new()), given_back: Condvar::new() })
+}
+
+/// One of a robot's `max_sessions`, held by this process until dropped.
+struct Lease {
+    address: String,
+}
+
+impl Lease {
+    /// A lease on one of the `max_sessions` of `address`, waiting for one if `wait`, otherwise
+    /// `None` when all are held.
+    fn take(address: &str, max_sessions: u32, wait: bool) -> Option<Lease> {
+        let ledger = ledger();
+        let mut held = ledger.held.lock().expect("lock");
+        loop {
+            let n = held.entry(address.to_string()).or_insert(0);
+            if *n < max_sessions.max(1) {
+                *n += 1;
+                return Some(Lease { address: address.to_string() });
+            }
+            if !wait {
+                return None;
+            }
+            tracing::debug!(address, max_sessions, "waiting for one of the robot's sessions");
+            held = ledger.given_back.wait(held).expect("lock");
+        }
+    }
+}
+
+impl Drop for Lease {
+    fn drop(&mut self) {
+        let ledger = ledger();
+        if let Some(n) = ledger.held.lock().expect("lock").get_mut(&self.address) {
+            *n = n.saturating_sub(1);
+        }
+        ledger.given_back.notify_all();
+    }
+}
+
 /// What the client needs of `[robot]` and the experiment.
 #[derive(Debug, Clone)]
 pub struct RobotSettings {
@@ -130,13 +179,28 @@ impl RobotSettings {
         Ok(())
     }
 
-    /// Opens a session with the robot at `address`, checked.
-    fn open(&self, address: &str) -> Result<Session, RobotError> {
-        let session = Session::open(address, self.grace, PROTOCOL_VERSION)?;
-        self.check(address, &session.capabilities)?;
-        Ok(session)
+    /// Opens a session with the robot at `address`, checked. A robot that answers busy (its
+    /// sessions held by another client, or one this process just gave back and the robot has not
+    /// closed yet) is asked again until the grace time has passed, if `wait`.
+    fn open(&self, address: &str, wait: bool) -> Result<Session, RobotError> {
+        let deadline = Instant::now() + self.grace;
+        loop {
+            match Session::open(address, self.grace, PROTOCOL_VERSION) {
+                Ok(session) => {
+                    self.check(address, &session.capabilities)?;
+                    return Ok(session);
+                }
+                Err(RobotError::Busy { .. }) if wait && Instant::now() + BUSY_RETRY < deadline => {
+                    std::thread::sleep(BUSY_RETRY);
+                }
+                Err(e) => return Err(e),
+            }
+        }
     }
 }
+
+/// How long a client waits before asking a busy robot for a session again.
+const BUSY_RETRY: Duration = Duration::from_millis(100);
 
 /// The environments of a rollout of `n` episodes on the experiment's robots: as many sessions as
 /// each robot serves at once (its `max_sessions`), up to `n` in all, at least one per robot.
@@ -148,10 +212,12 @@ pub fn environments(settings: &RobotSettings, n: usize) -> Result<Vec<Box<dyn En
         let left_for_others = settings.addresses.len() - i - 1;
         let sessions = (caps.max_sessions.max(1) as usize).min(n.saturating_sub(out.len() + left_for_others).max(1));
         for k in 0..sessions {
-            match RobotEnv::open(settings.clone(), address) {
+            // The first session is waited for; more are taken only while free.
+            let Some(lease) = Lease::take(address, caps.max_sessions, k == 0) else { break };
+            match RobotEnv::open_leased(settings.clone(), address, lease, k == 0) {
                 Ok(env) => out.push(Box::new(env)),
-                // Other runs hold the robot's other sessions: run on fewer.
-                Err(RobotError::Refused { message, .. }) if k > 0 => {
+                // Other clients hold the robot's other sessions: run on fewer.
+                Err(RobotError::Refused { message, .. } | RobotError::Busy { message, .. }) if k > 0 => {
                     tracing::debug!(address, sessions = k, message, "fewer sessions than asked");
                     break;
                 }
@@ -167,6 +233,8 @@ pub struct RobotEnv {
     settings: RobotSettings,
     address: String,
     session: Option<Session>,
+    /// The robot's session this environment holds (kept across a watchdog's new session).
+    _lease: Lease,
     capabilities: Capabilities,
     horizon: usize,
     chunk: u64,
@@ -185,8 +253,16 @@ pub struct RobotEnv {
 }
 
 impl RobotEnv {
+    /// Opens an environment on one of the robot's sessions, waiting (as [`environments`] does)
+    /// for one that this process or another client holds.
     pub fn open(settings: RobotSettings, address: &str) -> Result<RobotEnv, RobotError> {
-        let session = settings.open(address)?;
+        let caps = wire::describe(address, settings.grace, PROTOCOL_VERSION)?;
+        let lease = Lease::take(address, caps.max_sessions, true).expect("a waiting lease");
+        RobotEnv::open_leased(settings, address, lease, true)
+    }
+
+    fn open_leased(settings: RobotSettings, address: &str, lease: Lease, wait: bool) -> Result<RobotEnv, RobotError> {
+        let session = settings.open(address, wait)?;
         let capabilities = session.capabilities.clone();
         let own = capabilities.max_steps as usize;
         let horizon = (settings.max_steps as usize).min(if own == 0 { usize::MAX } else { own });
@@ -194,6 +270,7 @@ impl RobotEnv {
             settings,
             address: address.to_string(),
             session: Some(session),
+            _lease: lease,
             capabilities,
             horizon,
             chunk: 0,
@@ -292,7 +369,13 @@ impl Environment for RobotEnv {
         self.periods_ms.clear();
         self.chunks_late = 0;
         self.end = None;
-        let request = Request::Reset { seed, prompt: String::new(), max_steps: self.horizon as u32 };
+        let request = Request::Reset {
+            seed,
+            prompt: String::new(),
+            max_steps: self.horizon as u32,
+            initial_state: Vec::new(),
+            initial_model: String::new(),
+        };
         // A reset may wait for an operator: it gets the grace time, not the watchdog's.
         match self.exchange(&request, self.settings.grace) {
             Ok(Event::Observation(stamped)) => {
@@ -404,9 +487,11 @@ pub fn demonstrations<E: From<RobotError> + Send>(
             .into());
         }
         for k in 0..(caps.max_sessions.max(1) as usize).min(jobs.max(1)) {
-            match settings.open(address) {
-                Ok(session) => sessions.push(session),
-                Err(RobotError::Refused { .. }) if k > 0 => break,
+            let Some(lease) = Lease::take(address, caps.max_sessions, k == 0) else { break };
+            match settings.open(address, k == 0) {
+                // The session closes before its lease is given back (a tuple drops in order).
+                Ok(session) => sessions.push((session, lease)),
+                Err(RobotError::Refused { .. } | RobotError::Busy { .. }) if k > 0 => break,
                 Err(e) => return Err(e.into()),
             }
         }
@@ -415,15 +500,16 @@ pub fn demonstrations<E: From<RobotError> + Send>(
     let results: Mutex<Vec<(u64, Episode)>> = Mutex::new(Vec::new());
     let first_error: Mutex<Option<E>> = Mutex::new(None);
     std::thread::scope(|scope| {
-        for mut session in sessions {
+        for mut leased in sessions {
             let (queue, results, first_error) = (&queue, &results, &first_error);
             scope.spawn(move || {
+                let session = &mut leased.0;
                 loop {
                     if first_error.lock().expect("lock").is_some() {
                         return;
                     }
                     let Some(i) = queue.lock().expect("lock").pop_front() else { return };
-                    let demonstrated = demonstrate(&mut session, settings, seed_of(i), i, operator, task)
+                    let demonstrated = demonstrate(session, settings, seed_of(i), i, operator, task)
                         .map_err(E::from)
                         .and_then(|episode| keep(&episode).map(|()| episode));
                     match demonstrated {
@@ -619,7 +705,19 @@ mod tests {
         session.send(&chunk(vec![0.0; 7])).unwrap();
         let Ok(Event::Error(Refusal { message, .. })) = session.receive(long) else { panic!("no refusal") };
         assert!(message.contains("send a Reset first"), "{message}");
-        session.send(&Request::Reset { seed: 1, prompt: String::new(), max_steps: 10 }).unwrap();
+        // A recorded start this server cannot restore: refused as unsupported, the session goes on.
+        let reset = |initial_state: Vec<f64>| Request::Reset {
+            seed: 1,
+            prompt: String::new(),
+            max_steps: 10,
+            initial_state,
+            initial_model: String::new(),
+        };
+        session.send(&reset(vec![0.0; 20])).unwrap();
+        let Ok(Event::Error(Refusal { kind, message })) = session.receive(long) else { panic!("no refusal") };
+        assert_eq!(kind, crate::robot::RefusalKind::Unsupported, "{message}");
+        assert!(message.contains("an initial state of 20 values"), "{message}");
+        session.send(&reset(Vec::new())).unwrap();
         assert!(matches!(session.receive(long), Ok(Event::Observation(_))));
         session.send(&chunk(vec![0.0; 5])).unwrap();
         let Ok(Event::Error(Refusal { message, .. })) = session.receive(long) else { panic!("no refusal") };
@@ -658,6 +756,70 @@ mod tests {
         robot.reset(5);
         robot.step(&[0.0; 7]);
         assert!(robot.take_fault().is_none());
+    }
+
+    /// One episode of zero actions on `env` to the horizon, checking that nothing faulted.
+    fn run_to_the_horizon(env: &mut dyn Environment, seed: u64) {
+        env.reset(seed);
+        assert!(env.take_fault().is_none());
+        for _ in 0..env.horizon() {
+            let result = env.step(&[0.0; 7]);
+            assert!(env.take_fault().is_none(), "seed {seed}");
+            if result.done {
+                return;
+            }
+        }
+        panic!("seed {seed}: the robot did not end the episode at its horizon");
+    }
+
+    /// Two evaluations at once (a sweep's stages under `--jobs`) against a one-session robot:
+    /// the second waits for the first's session instead of being refused.
+    #[test]
+    fn rollouts_at_once_share_a_one_session_robot() {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 1).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        s.max_steps = 5;
+        let finished = AtomicU32::new(0);
+        std::thread::scope(|scope| {
+            for evaluation in 0..2u64 {
+                let (s, finished) = (&s, &finished);
+                scope.spawn(move || {
+                    let mut envs = environments(s, 3).unwrap();
+                    assert_eq!(envs.len(), 1, "one session: the robot's max_sessions");
+                    for seed in 0..3 {
+                        run_to_the_horizon(envs[0].as_mut(), 10 * evaluation + seed);
+                    }
+                    finished.fetch_add(1, Ordering::SeqCst);
+                });
+            }
+        });
+        assert_eq!(finished.load(Ordering::SeqCst), 2);
+    }
+
+    /// A session held by another client (outside this process's ledger): a rollout waits for it
+    /// within the grace time, and fails as busy when it is not given back within it.
+    #[test]
+    fn a_busy_robot_is_waited_for_within_the_grace_time() {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 1).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        s.grace = Duration::from_millis(1500);
+        let other = Session::open(&address, s.grace, PROTOCOL_VERSION).unwrap();
+        let started = Instant::now();
+        let refused = environments(&s, 1).err().expect("the robot is held");
+        let waited = started.elapsed();
+        assert!(matches!(refused, RobotError::Busy { .. }), "{refused}");
+        assert!(refused.to_string().contains("sessions of this server are in use"), "{refused}");
+        assert!(waited >= Duration::from_millis(1300) && waited < Duration::from_millis(4000), "{waited:?}");
+
+        let released = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            drop(other);
+        });
+        let mut envs = environments(&s, 1).expect("the session given back in time");
+        released.join().unwrap();
+        run_to_the_horizon(envs[0].as_mut(), 4);
     }
 
     /// A robot that answers its resets and then goes silent on the `silent_at`-th action; after
