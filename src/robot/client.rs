@@ -375,6 +375,8 @@ impl Environment for RobotEnv {
             max_steps: self.horizon as u32,
             initial_state: Vec::new(),
             initial_model: String::new(),
+            mode: super::ControlMode::Sync,
+            blending: super::Blending::Switch,
         };
         // A reset may wait for an operator: it gets the grace time, not the watchdog's.
         match self.exchange(&request, self.settings.grace) {
@@ -712,6 +714,8 @@ mod tests {
             max_steps: 10,
             initial_state,
             initial_model: String::new(),
+            mode: crate::robot::ControlMode::Sync,
+            blending: crate::robot::Blending::Switch,
         };
         session.send(&reset(vec![0.0; 20])).unwrap();
         let Ok(Event::Error(Refusal { kind, message })) = session.receive(long) else { panic!("no refusal") };
@@ -942,6 +946,7 @@ mod tests {
                     outcome: RobotOutcome::Unknown,
                     labelled_by: Labeller::Nobody,
                     reason: "stopped: operator".into(),
+                    queue: Default::default(),
                 })),
                 event => send(event),
             });

@@ -84,13 +84,56 @@ pub enum Request {
     /// Start an episode driven by chunks; `max_steps` 0 means the robot's own limit. A non-empty
     /// `initial_state` (a flattened MuJoCo state, with `initial_model` its MJCF or empty) asks
     /// for a recorded start instead of the seed's; a robot that cannot restore one refuses.
-    Reset { seed: u64, prompt: String, max_steps: u32, initial_state: Vec<f64>, initial_model: String },
+    /// `mode` says how the episode's chunks are executed, `blending` how an async chunk joins
+    /// the queued actions.
+    Reset {
+        seed: u64,
+        prompt: String,
+        max_steps: u32,
+        initial_state: Vec<f64>,
+        initial_model: String,
+        mode: ControlMode,
+        blending: Blending,
+    },
     /// Start an episode driven by the robot's demonstrator.
     Demonstrate { seed: u64, operator: String, max_steps: u32 },
     /// Execute these actions.
     Chunk(Chunk),
     /// End the current episode at once (outcome unknown), then the session.
     Stop { reason: String },
+}
+
+/// How a robot executes an episode's chunks (`ControlMode` on the wire; the proto file's comments
+/// define both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ControlMode {
+    /// A chunk is executed when it arrives, an observation after each action; the robot waits.
+    #[default]
+    Sync,
+    /// The robot's control loop runs at its control rate on its own clock, executing a queue of
+    /// actions (holding when it is empty); chunks join the queue by the step they are meant for.
+    Async,
+}
+
+/// How an async chunk that overlaps queued actions joins them (LeRobot's aggregation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Blending {
+    /// The chunk's actions replace the queued ones from its first step on.
+    #[default]
+    Switch,
+    /// Overlapping actions are averaged entry by entry; beyond the overlap, the chunk's own.
+    Average,
+}
+
+/// An async episode's account of its queue (all zero in sync mode).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct QueueCounts {
+    /// Control steps held for want of a queued action.
+    pub held_steps: u64,
+    /// Chunks that arrived with some of their actions already past (those were skipped).
+    pub chunks_late: u64,
+    /// Chunks dropped whole: reordered, repeated, or every action already past.
+    pub chunks_dropped: u64,
 }
 
 /// `steps` actions of `actions.len() / steps` entries each, row-major.
@@ -133,6 +176,7 @@ pub struct EpisodeEnd {
     /// `success`, `horizon`, `stopped: ...`.
     pub reason: String,
     pub steps: u64,
+    pub queue: QueueCounts,
 }
 
 /// An episode's outcome as the robot reports it: `unknown` belongs to neither `D_s` nor `D_f`.
@@ -182,6 +226,15 @@ pub trait RobotSession: Send {
     /// Acts on `request`, passing each resulting event to `send` in order; `send` returns false
     /// once the client is gone, and the session then stops what it was doing.
     fn handle(&mut self, request: Request, send: &mut dyn FnMut(Event) -> bool);
+
+    /// When the session next acts without a request (an async episode's next control step);
+    /// `None`: only when a request comes.
+    fn next_tick(&self) -> Option<std::time::Instant> {
+        None
+    }
+
+    /// Acts at the time [`next_tick`](Self::next_tick) named, passing the events to `send`.
+    fn tick(&mut self, _send: &mut dyn FnMut(Event) -> bool) {}
 }
 
 /// What can go wrong between pacl and a robot.

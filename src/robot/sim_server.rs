@@ -3,12 +3,14 @@
 //! scripted operator the demonstrator, so that an experiment run against this server in `sync`
 //! mode gives the numbers of `backend = "sim"` for the same seeds.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
 
 use super::{
-    ActionSpace, Capabilities, Demonstrator, EpisodeEnd, Event, Labeller, PROTOCOL_VERSION, Refusal, Request, Robot,
-    RobotOutcome, RobotSession, Stamped,
+    ActionSpace, Blending, Capabilities, Chunk, ControlMode, Demonstrator, EpisodeEnd, Event, Labeller,
+    PROTOCOL_VERSION, QueueCounts, Refusal, Request, Robot, RobotOutcome, RobotSession, Stamped,
 };
 use crate::episode::{Environment, Observation};
 use crate::sim::{self, CompiledTask, Profile, SimEnv, TaskId};
@@ -92,6 +94,79 @@ impl Drop for SimSession {
 struct Running {
     steps: u64,
     horizon: u64,
+    /// In async mode, its control loop.
+    realtime: Option<Realtime>,
+}
+
+/// An async episode's control loop: control step `k` is executed at `(k + 1) / control_hz`
+/// seconds after the reset's observation, with the action queued for it or, if none, the hold.
+struct Realtime {
+    started: Instant,
+    period: Duration,
+    blending: Blending,
+    /// `queue[j]`: the action for control step `steps + j`; `None` where no chunk gave one.
+    queue: VecDeque<Option<Vec<f32>>>,
+    /// The highest chunk index accepted so far.
+    last_index: Option<u64>,
+    /// Zero motion with the gripper as last commanded (zeros before any action).
+    hold: Vec<f32>,
+    counts: QueueCounts,
+}
+
+impl Realtime {
+    /// Queues `chunk` (actions of `dim` entries, the first meant for control step `start`),
+    /// with `next` the next step to execute.
+    fn join(&mut self, index: u64, start: u64, actions: &[f32], dim: usize, next: u64) {
+        if self.last_index.is_some_and(|last| index <= last) {
+            // Reordered or repeated: a later chunk is already queued.
+            self.counts.chunks_dropped += 1;
+            return;
+        }
+        self.last_index = Some(index);
+        let steps = actions.len() / dim;
+        let skip = next.saturating_sub(start) as usize;
+        if skip >= steps {
+            self.counts.chunks_dropped += 1;
+            return;
+        }
+        if skip > 0 {
+            self.counts.chunks_late += 1;
+        }
+        let offset = (start + skip as u64 - next) as usize;
+        if self.blending == Blending::Switch {
+            self.queue.truncate(offset);
+        }
+        while self.queue.len() < offset {
+            self.queue.push_back(None);
+        }
+        for (j, action) in actions.chunks_exact(dim).skip(skip).enumerate() {
+            match self.queue.get_mut(offset + j) {
+                Some(Some(queued)) => {
+                    for (q, a) in queued.iter_mut().zip(action) {
+                        *q = 0.5 * (*q + a);
+                    }
+                }
+                Some(slot) => *slot = Some(action.to_vec()),
+                None => self.queue.push_back(Some(action.to_vec())),
+            }
+        }
+    }
+
+    /// The action for the next control step, counting a hold.
+    fn next_action(&mut self) -> Vec<f32> {
+        let action = match self.queue.pop_front().flatten() {
+            Some(action) => action,
+            None => {
+                self.counts.held_steps += 1;
+                self.hold.clone()
+            }
+        };
+        // Every 7th entry is an arm's gripper: the hold keeps it, and zeroes the motion.
+        for (k, (h, a)) in self.hold.iter_mut().zip(&action).enumerate() {
+            *h = if k % 7 == 6 { *a } else { 0.0 };
+        }
+        action
+    }
 }
 
 impl SimSession {
@@ -104,7 +179,7 @@ impl SimSession {
         if max_steps == 0 { own } else { own.min(max_steps as u64) }
     }
 
-    fn end(&self, last: Stamped, success: bool) -> Event {
+    fn end(&self, last: Stamped, success: bool, queue: QueueCounts) -> Event {
         let steps = last.step;
         Event::End(EpisodeEnd {
             last,
@@ -112,10 +187,36 @@ impl SimSession {
             labelled_by: Labeller::Detector,
             reason: if success { "success" } else { "horizon" }.into(),
             steps,
+            queue,
         })
     }
 
-    fn chunk(&mut self, actions: &[f32], steps: usize, send: &mut dyn FnMut(Event) -> bool) {
+    /// Executes one action of the running episode and sends what followed: an observation
+    /// (with `applied`, in async mode, as the action executed), or the episode's end. Returns
+    /// whether the episode goes on and the client is there.
+    fn execute(&mut self, action: &[f32], applied: Vec<f32>, send: &mut dyn FnMut(Event) -> bool) -> bool {
+        let result = self.env.step(action);
+        let running = self.running.as_mut().expect("an episode is running");
+        running.steps += 1;
+        let (steps, horizon) = (running.steps, running.horizon);
+        let clock = running.realtime.as_ref().map(|r| r.started.elapsed().as_secs_f64());
+        let over = result.success || result.done || steps >= horizon;
+        let mut stamped = self.stamp(steps, result.observation, applied);
+        if let Some(clock) = clock {
+            // The robot's own clock: real time since the reset's observation.
+            stamped.timestamp = clock;
+        }
+        let event = if over {
+            let queue = self.running.take().and_then(|r| r.realtime).map(|r| r.counts).unwrap_or_default();
+            self.end(stamped, result.success, queue)
+        } else {
+            Event::Observation(stamped)
+        };
+        send(event) && !over
+    }
+
+    fn chunk(&mut self, chunk: &Chunk, send: &mut dyn FnMut(Event) -> bool) {
+        let (index, start_time, actions, steps) = (chunk.index, chunk.start_time, &chunk.actions, chunk.steps);
         let dim = self.env.action_dim();
         if actions.len() != steps * dim {
             send(Event::Error(Refusal::invalid(format!(
@@ -124,23 +225,17 @@ impl SimSession {
             ))));
             return;
         }
+        let Some(running) = self.running.as_mut() else {
+            send(Event::Error(Refusal::invalid("no episode is running: send a Reset first")));
+            return;
+        };
+        if let Some(realtime) = running.realtime.as_mut() {
+            let start = (start_time * self.env.control_hz()).round().max(0.0) as u64;
+            realtime.join(index, start, actions, dim, running.steps);
+            return;
+        }
         for action in actions.chunks_exact(dim) {
-            let Some(running) = self.running.as_mut() else {
-                send(Event::Error(Refusal::invalid("no episode is running: send a Reset first")));
-                return;
-            };
-            let result = self.env.step(action);
-            running.steps += 1;
-            let (steps, horizon) = (running.steps, running.horizon);
-            let over = result.success || result.done || steps >= horizon;
-            let stamped = self.stamp(steps, result.observation, Vec::new());
-            let event = if over {
-                self.running = None;
-                self.end(stamped, result.success)
-            } else {
-                Event::Observation(stamped)
-            };
-            if !send(event) || over {
+            if !self.execute(action, Vec::new(), send) {
                 // The rest of a chunk that outlives its episode is not executed.
                 return;
             }
@@ -172,11 +267,11 @@ impl SimSession {
             steps += 1;
             observation = result.observation;
             if result.success || result.done {
-                send(self.end(self.stamp(steps, observation, Vec::new()), result.success));
+                send(self.end(self.stamp(steps, observation, Vec::new()), result.success, QueueCounts::default()));
                 return;
             }
         }
-        send(self.end(self.stamp(steps, observation, Vec::new()), false));
+        send(self.end(self.stamp(steps, observation, Vec::new()), false, QueueCounts::default()));
     }
 }
 
@@ -195,12 +290,21 @@ impl RobotSession for SimSession {
                     if initial_model.is_empty() { "" } else { " and an initial model" }
                 ))));
             }
-            Request::Reset { seed, prompt: _, max_steps, .. } => {
+            Request::Reset { seed, prompt: _, max_steps, mode, blending, .. } => {
                 let observation = self.env.reset(seed);
-                self.running = Some(Running { steps: 0, horizon: self.horizon(max_steps) });
+                let realtime = (mode == ControlMode::Async).then(|| Realtime {
+                    started: Instant::now(),
+                    period: Duration::from_secs_f64(1.0 / self.env.control_hz()),
+                    blending,
+                    queue: VecDeque::new(),
+                    last_index: None,
+                    hold: vec![0.0; self.env.action_dim()],
+                    counts: QueueCounts::default(),
+                });
+                self.running = Some(Running { steps: 0, horizon: self.horizon(max_steps), realtime });
                 send(Event::Observation(self.stamp(0, observation, Vec::new())));
             }
-            Request::Chunk(chunk) => self.chunk(&chunk.actions, chunk.steps, send),
+            Request::Chunk(chunk) => self.chunk(&chunk, send),
             Request::Demonstrate { seed, operator, max_steps } => self.demonstrate(seed, &operator, max_steps, send),
             Request::Stop { reason } => {
                 if let Some(running) = self.running.take() {
@@ -211,9 +315,178 @@ impl RobotSession for SimSession {
                         labelled_by: Labeller::Nobody,
                         reason: format!("stopped: {reason}"),
                         steps: running.steps,
+                        queue: running.realtime.map(|r| r.counts).unwrap_or_default(),
                     }));
                 }
             }
         }
+    }
+
+    fn next_tick(&self) -> Option<Instant> {
+        let running = self.running.as_ref()?;
+        let realtime = running.realtime.as_ref()?;
+        Some(realtime.started + realtime.period * (running.steps as u32 + 1))
+    }
+
+    fn tick(&mut self, send: &mut dyn FnMut(Event) -> bool) {
+        let Some(realtime) = self.running.as_mut().and_then(|r| r.realtime.as_mut()) else { return };
+        let action = realtime.next_action();
+        self.execute(&action, action.clone(), send);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::wire::{self, Session};
+
+    /// Chunk `rows` actions of 7 entries, row `k` all `base + 0.01 k`.
+    fn rows(base: f32, from: usize, n: usize) -> Vec<f32> {
+        (from..from + n).flat_map(|k| [base + 0.01 * k as f32; 7]).collect()
+    }
+
+    fn queue_of(r: &Realtime) -> Vec<Option<f32>> {
+        r.queue.iter().map(|a| a.as_ref().map(|a| a[0])).collect()
+    }
+
+    fn realtime(blending: Blending) -> Realtime {
+        Realtime {
+            started: Instant::now(),
+            period: Duration::from_millis(50),
+            blending,
+            queue: VecDeque::new(),
+            last_index: None,
+            hold: vec![0.0; 7],
+            counts: QueueCounts::default(),
+        }
+    }
+
+    #[test]
+    fn chunks_join_the_queue_by_step_switching_or_averaging() {
+        let mut switch = realtime(Blending::Switch);
+        switch.join(0, 0, &[1.0; 4 * 7], 7, 0);
+        switch.join(1, 2, &[0.0; 4 * 7], 7, 0);
+        assert_eq!(queue_of(&switch), [Some(1.0), Some(1.0), Some(0.0), Some(0.0), Some(0.0), Some(0.0)]);
+        let mut average = realtime(Blending::Average);
+        average.join(0, 0, &[1.0; 4 * 7], 7, 0);
+        average.join(1, 2, &[0.0; 4 * 7], 7, 0);
+        assert_eq!(queue_of(&average), [Some(1.0), Some(1.0), Some(0.5), Some(0.5), Some(0.0), Some(0.0)]);
+        // A chunk beyond the queue leaves a gap that holds; one of an older index is dropped.
+        average.join(2, 8, &[0.25; 7], 7, 0);
+        assert_eq!(queue_of(&average)[6..], [None, None, Some(0.25)]);
+        average.join(1, 0, &[0.75; 7], 7, 0);
+        assert_eq!(average.counts, QueueCounts { held_steps: 0, chunks_late: 0, chunks_dropped: 1 });
+        // Late: with steps 0..3 executed, the first 3 of 4 actions are past; all 4 of the next.
+        let mut late = realtime(Blending::Switch);
+        late.join(0, 0, &rows(0.1, 0, 4), 7, 3);
+        assert_eq!(queue_of(&late), [Some(0.13)]);
+        late.join(1, 0, &rows(0.1, 0, 2), 7, 3);
+        assert_eq!(late.counts, QueueCounts { held_steps: 0, chunks_late: 1, chunks_dropped: 1 });
+        // Executing: the queued action, then the hold (zero motion, the gripper kept).
+        let mut hold = realtime(Blending::Switch);
+        hold.join(0, 0, &[0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0], 7, 0);
+        assert_eq!(hold.next_action(), [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0]);
+        assert_eq!(hold.next_action(), [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+        assert_eq!(hold.counts.held_steps, 1);
+    }
+
+    fn async_reset(max_steps: u32) -> Request {
+        Request::Reset {
+            seed: 3,
+            prompt: String::new(),
+            max_steps,
+            initial_state: Vec::new(),
+            initial_model: String::new(),
+            mode: ControlMode::Async,
+            blending: Blending::Switch,
+        }
+    }
+
+    /// The observations of one async episode until its end: `(step, applied action)` each.
+    fn run_out(session: &mut Session) -> (Vec<(u64, Vec<f32>)>, EpisodeEnd) {
+        let mut seen = Vec::new();
+        for _ in 0..1000 {
+            match session.receive(Duration::from_secs(5)) {
+                Ok(Event::Observation(o)) => seen.push((o.step, o.applied_action)),
+                Ok(Event::End(end)) => {
+                    seen.push((end.last.step, end.last.applied_action.clone()));
+                    return (seen, end);
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        panic!("the episode did not end");
+    }
+
+    fn served() -> (wire::ServerHandle, Session) {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 2).unwrap()), listener).unwrap();
+        let session = Session::open(&server.address.to_string(), Duration::from_secs(5), PROTOCOL_VERSION).unwrap();
+        (server, session)
+    }
+
+    /// With no chunk, an async episode runs on its own clock, holding every step.
+    #[test]
+    fn an_async_episode_runs_at_the_control_rate_and_holds_when_its_queue_is_empty() {
+        let (_server, mut session) = served();
+        let started = Instant::now();
+        session.send(&async_reset(6)).unwrap();
+        assert!(matches!(session.receive(Duration::from_secs(5)), Ok(Event::Observation(_))));
+        let (seen, end) = run_out(&mut session);
+        let took = started.elapsed();
+        assert_eq!(seen.iter().map(|(step, _)| *step).collect::<Vec<_>>(), [1, 2, 3, 4, 5, 6]);
+        assert!(seen.iter().all(|(_, applied)| applied == &vec![0.0; 7]), "{seen:?}");
+        assert_eq!(end.queue, QueueCounts { held_steps: 6, chunks_late: 0, chunks_dropped: 0 });
+        // Six periods of 50 ms, on the robot's clock and ours.
+        assert!(end.last.timestamp >= 0.3 - 1e-3, "{}", end.last.timestamp);
+        assert!(took >= Duration::from_millis(299) && took < Duration::from_secs(3), "{took:?}");
+    }
+
+    /// A chunk that arrives after its first steps were executed: those are skipped, the rest
+    /// run at their own steps.
+    #[test]
+    fn a_late_chunk_runs_from_the_current_step() {
+        let (_server, mut session) = served();
+        session.send(&async_reset(10)).unwrap();
+        let mut executed = 0;
+        while executed < 3 {
+            match session.receive(Duration::from_secs(5)) {
+                Ok(Event::Observation(o)) => executed = o.step,
+                other => panic!("{other:?}"),
+            }
+        }
+        session.send(&Request::Chunk(Chunk { index: 0, start_time: 0.0, steps: 8, actions: rows(0.1, 0, 8) })).unwrap();
+        let (seen, end) = run_out(&mut session);
+        // The observation of step k + 1 carries the action executed at step k: its chunk row
+        // or, before the chunk came and after its end, the hold.
+        let mut from_chunk = 0;
+        for (step, applied) in &seen {
+            let k = step - 1;
+            if applied[0] != 0.0 {
+                assert!((3..8).contains(&k), "step {k} ran {applied:?}");
+                assert_eq!(applied, &vec![0.1 + 0.01 * k as f32; 7], "step {k}");
+                from_chunk += 1;
+            }
+        }
+        assert!(from_chunk >= 1, "{seen:?}");
+        assert_eq!((end.steps, end.queue.chunks_late, end.queue.chunks_dropped), (10, 1, 0));
+        assert_eq!(end.queue.held_steps, 10 - from_chunk);
+    }
+
+    /// A chunk overtaken by a later one (reordered on the way) is dropped whole.
+    #[test]
+    fn a_reordered_chunk_is_dropped() {
+        let (_server, mut session) = served();
+        session.send(&async_reset(8)).unwrap();
+        assert!(matches!(session.receive(Duration::from_secs(5)), Ok(Event::Observation(_))));
+        let chunk = |index, base| Request::Chunk(Chunk { index, start_time: 0.0, steps: 8, actions: rows(base, 0, 8) });
+        session.send(&chunk(1, 0.5)).unwrap();
+        session.send(&chunk(0, -0.5)).unwrap();
+        let (seen, end) = run_out(&mut session);
+        for (step, applied) in &seen {
+            assert!(applied[0] >= 0.0, "step {step} ran the reordered chunk: {applied:?}");
+        }
+        assert_eq!(end.queue.chunks_dropped, 1);
+        assert!(seen.iter().any(|(_, applied)| applied[0] >= 0.5), "{seen:?}");
     }
 }

@@ -22,8 +22,9 @@ use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tonic::{Status, Streaming};
 
 use super::{
-    ActionSpace, CameraSpec, Capabilities, Chunk, Demonstrator, EpisodeEnd, Event, Labeller, MAX_CHUNK_STEPS,
-    MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Refusal, RefusalKind, Request, Robot, RobotError, RobotOutcome, Stamped,
+    ActionSpace, Blending, CameraSpec, Capabilities, Chunk, ControlMode, Demonstrator, EpisodeEnd, Event, Labeller,
+    MAX_CHUNK_STEPS, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, QueueCounts, Refusal, RefusalKind, Request, Robot,
+    RobotError, RobotOutcome, Stamped,
 };
 use crate::episode::{Image, Observation};
 
@@ -169,13 +170,23 @@ fn stamped_from_pb(o: pb::Observation) -> Result<Stamped, String> {
 fn request_to_pb(r: &Request) -> pb::ClientMessage {
     use pb::client_message::Kind;
     let kind = match r {
-        Request::Reset { seed, prompt, max_steps, initial_state, initial_model } => Kind::Reset(pb::Reset {
-            seed: *seed,
-            prompt: prompt.clone(),
-            max_steps: *max_steps,
-            initial_state: initial_state.clone(),
-            initial_model: initial_model.clone(),
-        }),
+        Request::Reset { seed, prompt, max_steps, initial_state, initial_model, mode, blending } => {
+            Kind::Reset(pb::Reset {
+                seed: *seed,
+                prompt: prompt.clone(),
+                max_steps: *max_steps,
+                initial_state: initial_state.clone(),
+                initial_model: initial_model.clone(),
+                mode: match mode {
+                    ControlMode::Sync => pb::ControlMode::Sync,
+                    ControlMode::Async => pb::ControlMode::Async,
+                } as i32,
+                blending: match blending {
+                    Blending::Switch => pb::ChunkBlending::Switch,
+                    Blending::Average => pb::ChunkBlending::Average,
+                } as i32,
+            })
+        }
         Request::Demonstrate { seed, operator, max_steps } => {
             Kind::Demonstrate(pb::Demonstrate { seed: *seed, operator: operator.clone(), max_steps: *max_steps })
         }
@@ -202,6 +213,16 @@ fn request_from_pb(m: pb::ClientMessage) -> Result<Request, Refusal> {
             max_steps: r.max_steps,
             initial_state: r.initial_state,
             initial_model: r.initial_model,
+            mode: match pb::ControlMode::try_from(r.mode) {
+                Ok(pb::ControlMode::Sync) => ControlMode::Sync,
+                Ok(pb::ControlMode::Async) => ControlMode::Async,
+                Err(_) => return Err(Refusal::invalid(format!("control mode {}", r.mode))),
+            },
+            blending: match pb::ChunkBlending::try_from(r.blending) {
+                Ok(pb::ChunkBlending::Switch) => Blending::Switch,
+                Ok(pb::ChunkBlending::Average) => Blending::Average,
+                Err(_) => return Err(Refusal::invalid(format!("chunk blending {}", r.blending))),
+            },
         }),
         Some(Kind::Demonstrate(d)) => {
             Ok(Request::Demonstrate { seed: d.seed, operator: d.operator, max_steps: d.max_steps })
@@ -241,6 +262,9 @@ fn event_to_pb(e: &Event) -> pb::ServerMessage {
             } as i32,
             reason: end.reason.clone(),
             steps: end.steps,
+            held_steps: end.queue.held_steps,
+            chunks_late: end.queue.chunks_late,
+            chunks_dropped: end.queue.chunks_dropped,
         }),
         Event::Error(r) => Kind::Error(pb::Error {
             code: match r.kind {
@@ -273,7 +297,9 @@ fn event_from_pb(m: pb::ServerMessage) -> Result<Event, String> {
                 Ok(pb::Labeller::None) => Labeller::Nobody,
                 _ => return Err(format!("labeller {}", e.labelled_by)),
             };
-            Ok(Event::End(EpisodeEnd { last, outcome, labelled_by, reason: e.reason, steps: e.steps }))
+            let queue =
+                QueueCounts { held_steps: e.held_steps, chunks_late: e.chunks_late, chunks_dropped: e.chunks_dropped };
+            Ok(Event::End(EpisodeEnd { last, outcome, labelled_by, reason: e.reason, steps: e.steps, queue }))
         }
         Some(Kind::Error(e)) => Ok(Event::Error(Refusal {
             kind: if e.code == pb::ErrorCode::Unsupported as i32 {
@@ -341,7 +367,23 @@ impl pb::robot_server::Robot for Service {
         // per session.
         tokio::task::spawn_blocking(move || {
             loop {
-                let message = match handle.block_on(inbound.message()) {
+                let mut send = |event: Event| tx.blocking_send(Ok(event_to_pb(&event))).is_ok();
+                // An async episode's control loop: the session acts at its own times, and reads
+                // requests in between.
+                let next = match session.next_tick() {
+                    None => handle.block_on(inbound.message()),
+                    Some(at) => {
+                        // Streaming::message is cancel safe: a timed-out read loses nothing.
+                        match handle.block_on(tokio::time::timeout_at(at.into(), inbound.message())) {
+                            Ok(next) => next,
+                            Err(_) => {
+                                session.tick(&mut send);
+                                continue;
+                            }
+                        }
+                    }
+                };
+                let message = match next {
                     Ok(Some(m)) => m,
                     Ok(None) => break,
                     Err(status) => {
@@ -349,7 +391,6 @@ impl pb::robot_server::Robot for Service {
                         break;
                     }
                 };
-                let mut send = |event: Event| tx.blocking_send(Ok(event_to_pb(&event))).is_ok();
                 match request_from_pb(message) {
                     Ok(request) => {
                         let stop = matches!(request, Request::Stop { .. });
@@ -587,6 +628,8 @@ mod tests {
                 max_steps: 50,
                 initial_state: vec![0.0, 0.25, -1e-300],
                 initial_model: "<mujoco/>".into(),
+                mode: ControlMode::Async,
+                blending: Blending::Average,
             },
             Request::Demonstrate { seed: 7, operator: "worse".into(), max_steps: 0 },
             Request::Chunk(Chunk { index: 3, start_time: 1.2, steps: 2, actions: vec![0.1, -1.0, 0.3, 1.0] }),
@@ -605,6 +648,7 @@ mod tests {
                 labelled_by: Labeller::Nobody,
                 reason: "stopped: operator".into(),
                 steps: 12,
+                queue: QueueCounts { held_steps: 3, chunks_late: 2, chunks_dropped: 1 },
             }),
             Event::Error(Refusal::unsupported("no demonstrator")),
         ];
