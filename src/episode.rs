@@ -78,7 +78,7 @@ impl Labeller {
 pub struct RobotEpisode {
     /// The robot's identity from its capabilities (`sim:lift`, a serial number).
     pub identity: String,
-    /// `sync` (this build's only mode).
+    /// `sync` or `async`.
     pub mode: String,
     /// Why it ended on the robot (`success`, `horizon`, `stopped: ...`).
     pub reason: String,
@@ -188,6 +188,41 @@ pub trait Environment: Send {
     fn episode_end(&mut self) -> Option<EnvironmentEnd> {
         None
     }
+    /// The environment as one that runs its own control loop, if it does (a robot in `async`
+    /// mode): then episodes run through that, not `reset` and `step`.
+    fn realtime(&mut self) -> Option<&mut dyn RealtimeEnvironment> {
+        None
+    }
+}
+
+/// An environment that executes queued actions at its control rate on its own clock, whether or
+/// not the policy keeps up (a robot in `async` mode; docs/robot.md). Episodes end as with
+/// [`Environment`]: [`Environment::episode_end`] after the last executed step.
+pub trait RealtimeEnvironment {
+    /// Starts an episode from `seed`; its first observation (control step 0).
+    fn start(&mut self, seed: u64) -> Result<Observation, Fault>;
+    /// Queues a chunk (`index` counts the episode's chunks from 0), its first action meant for
+    /// control step `first_step`.
+    fn queue_chunk(&mut self, index: u64, first_step: u64, actions: &[Vec<f32>]) -> Result<(), Fault>;
+    /// The next step the environment executed, waiting for it (up to a watchdog) if `wait`;
+    /// without `wait`, `None` when none has come yet.
+    fn executed(&mut self, wait: bool) -> Result<Option<Executed>, Fault>;
+    /// The next chunk is asked for when at most this fraction of a chunk is still queued.
+    fn queue_threshold(&self) -> f64;
+}
+
+/// One control step a [`RealtimeEnvironment`] executed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Executed {
+    /// Steps executed in the episode so far, this one included.
+    pub steps: u64,
+    /// The action executed (the queue's, blended, or the hold).
+    pub action: Vec<f32>,
+    /// The observation after it.
+    pub observation: Observation,
+    pub success: bool,
+    /// The episode is over.
+    pub done: bool,
 }
 
 /// A robot's account of an episode that ended ([`Environment::episode_end`]).
@@ -199,6 +234,8 @@ pub struct EnvironmentEnd {
     pub labelled_by: Labeller,
     pub identity: String,
     pub reason: String,
+    /// `sync` or `async`.
+    pub mode: &'static str,
     /// Wall time between successive observations, ms.
     pub control_periods_ms: Vec<f64>,
     pub control_hz: f64,

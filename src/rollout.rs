@@ -167,6 +167,9 @@ pub fn run_remaining(
     assert!(spec.candidates >= 1 && spec.action_horizon >= 1 && spec.obs_horizon >= 1);
     let candidates = if scorer.is_some() { spec.candidates } else { 1 };
     let mut slots: Vec<Slot> = envs.into_iter().map(|env| Slot { env, current: None }).collect();
+    if slots.iter_mut().all(|s| s.env.realtime().is_some()) {
+        return run_realtime(slots, seeds, pending, finished, policy, scorer, candidates, spec, on_episode);
+    }
     let mut aborts = vec![0u32; seeds.len()];
     let mut first_decision = None;
     let fail = |finished: Vec<Option<Episode>>, error| RolloutFailure {
@@ -267,6 +270,154 @@ pub fn run_remaining(
     Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision))
 }
 
+/// What a worker of [`run_realtime`] reports.
+enum Reported {
+    Finished(Episode, Option<Decision>),
+    Failed(Box<dyn std::error::Error + Send + Sync>),
+}
+
+/// [`run_remaining`] on environments that run their own control loop (robots in `async` mode):
+/// one thread per environment runs its episodes one after another, each by
+/// [`run_realtime_episode`]; an abandoned episode is run again on the same environment (at most
+/// [`MAX_ABORTS`] times). Episodes are handed to `on_episode` on the calling thread, as they end.
+#[allow(clippy::too_many_arguments, reason = "run_remaining's settings, passed on")]
+fn run_realtime(
+    slots: Vec<Slot>,
+    seeds: &[u64],
+    pending: VecDeque<usize>,
+    mut finished: Vec<Option<Episode>>,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    candidates: usize,
+    spec: &RolloutSpec,
+    on_episode: &mut OnEpisode,
+) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    let pending = std::sync::Mutex::new(pending);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let (tx, rx) = std::sync::mpsc::channel::<Reported>();
+    let mut first_decision = None;
+    let mut error = None;
+    std::thread::scope(|scope| {
+        for mut slot in slots {
+            let (pending, stop, tx) = (&pending, &stop, tx.clone());
+            scope.spawn(move || {
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                    let Some(index) = pending.lock().expect("lock").pop_front() else { return };
+                    let mut aborted = 0;
+                    let reported = loop {
+                        match run_realtime_episode(&mut slot, index, seeds[index], policy, scorer, candidates, spec) {
+                            Ok((mut run, decision)) => {
+                                if let Some(end) = slot.env.episode_end() {
+                                    record_robot_end(&mut run, end, aborted);
+                                }
+                                break Reported::Finished(run.episode, decision);
+                            }
+                            Err(Fault::Failed(error)) => break Reported::Failed(error),
+                            Err(Fault::Aborted(reason)) => {
+                                aborted += 1;
+                                tracing::warn!(episode = index, seed = seeds[index], reason, "episode abandoned");
+                                if aborted >= MAX_ABORTS {
+                                    break Reported::Failed(
+                                        format!(
+                                            "episode {index} (seed {}) was abandoned {MAX_ABORTS} times, last: {reason}",
+                                            seeds[index]
+                                        )
+                                        .into(),
+                                    );
+                                }
+                            }
+                        }
+                    };
+                    let failed = matches!(reported, Reported::Failed(_));
+                    if tx.send(reported).is_err() || failed {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for reported in rx {
+            match reported {
+                Reported::Finished(episode, decision) => {
+                    let index = episode.meta.episode_id as usize;
+                    if index == 0 && decision.is_some() {
+                        first_decision = decision;
+                    }
+                    if error.is_none()
+                        && let Err(e) = on_episode(&episode, first_decision.as_ref().filter(|_| index == 0))
+                    {
+                        error = Some(e);
+                        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                    }
+                    finished[index] = Some(episode);
+                }
+                Reported::Failed(e) => {
+                    error.get_or_insert(e);
+                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+            }
+        }
+    });
+    if let Some(error) = error {
+        return Err(RolloutFailure { finished: finished.into_iter().flatten().collect(), total: seeds.len(), error });
+    }
+    Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision))
+}
+
+/// One episode on an environment that runs its own control loop, with LeRobot's asynchronous
+/// inference: a chunk is decided from the latest observation (the `N` candidates and the
+/// critic's choice) and queued to start at that observation's step whenever at most
+/// `queue_threshold · H_a` of the queued actions are left, while the robot goes on executing;
+/// the steps it executed meanwhile (its queue's, or holds) are recorded as they come. Returns
+/// the episode and its first decision.
+fn run_realtime_episode(
+    slot: &mut Slot,
+    index: usize,
+    seed: u64,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    candidates: usize,
+    spec: &RolloutSpec,
+) -> Result<(Running, Option<Decision>), Fault> {
+    slot.current = None;
+    let realtime = slot.env.realtime().expect("a real-time environment");
+    let threshold = realtime.queue_threshold();
+    let observation = realtime.start(seed)?;
+    slot.current = Some(start(slot.env.as_ref(), index, seed, observation, spec));
+    let horizon = slot.env.horizon();
+    let (mut first_decision, mut chunks, mut queued_until, mut steps) = (None, 0u64, 0u64, 0u64);
+    loop {
+        let h_a = spec.action_horizon.min(policy.prediction_horizon()) as u64;
+        if queued_until.saturating_sub(steps) as f64 <= threshold * h_a as f64 {
+            let decision = decide(std::slice::from_mut(slot), &[0], policy, scorer, candidates, spec).pop();
+            first_decision = first_decision.or(decision);
+            let chunk: Vec<Vec<f32>> = slot.current.as_mut().expect("running").queue.drain(..).collect();
+            queued_until = steps + chunk.len() as u64;
+            slot.env.realtime().expect("real-time").queue_chunk(chunks, steps, &chunk)?;
+            chunks += 1;
+        }
+        // Every step executed while the chunk was decided, waiting for one.
+        let mut wait = true;
+        while let Some(executed) = slot.env.realtime().expect("real-time").executed(wait)? {
+            wait = false;
+            let run = slot.current.as_mut().expect("running");
+            run.episode.push(&run.observation, &executed.action);
+            run.steps += 1;
+            steps = executed.steps;
+            if executed.success {
+                run.episode.outcome = Outcome::Success;
+            }
+            run.observation = executed.observation;
+            let state = run.observation.concat(&spec.obs_keys).expect("observation keys checked at start");
+            run.history.pop_front();
+            run.history.push_back(state);
+            if executed.done || run.steps >= horizon {
+                return Ok((slot.current.take().expect("running"), first_decision));
+            }
+        }
+    }
+}
+
 /// Records a robot's account of the episode `run` that ended: its outcome (which overrides the
 /// steps' success flags), who labelled it, the robot and the episode's timing.
 fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u32) {
@@ -276,7 +427,7 @@ fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u3
     run.episode.labelled_by = Some(end.labelled_by);
     run.episode.robot = Some(RobotEpisode {
         identity: end.identity,
-        mode: "sync".into(),
+        mode: end.mode.into(),
         reason: end.reason,
         aborted_attempts,
         inference_ms: Timing::of(&run.inference_ms),

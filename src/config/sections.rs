@@ -481,6 +481,28 @@ pub enum RobotMode {
     Async,
 }
 
+/// How an async chunk joins the actions still queued on the robot (LeRobot's aggregation).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ChunkBlending {
+    /// The new chunk replaces the queued actions from its first step on.
+    #[default]
+    Switch,
+    /// Where the chunks overlap, each executed action is their mean; then the new chunk's own.
+    Average,
+}
+
+/// The default async queue threshold: half a chunk (LeRobot's default `chunk_size_threshold`).
+pub const DEFAULT_QUEUE_THRESHOLD: f64 = 0.5;
+
+// Kept out of run ids while they hold their defaults, so that adding them changed no id.
+fn is_default_queue_threshold(x: &f64) -> bool {
+    *x == DEFAULT_QUEUE_THRESHOLD
+}
+fn is_default_blending(b: &ChunkBlending) -> bool {
+    *b == ChunkBlending::Switch
+}
+
 /// `[robot]`: the real-robot backend; required and validated only when `backend = "robot"`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -494,6 +516,13 @@ pub struct Robot {
     pub identity: String,
     /// `sync` (steps like the simulator) or `async` (chunks computed while the last executes).
     pub mode: RobotMode,
+    /// Async mode: the next chunk is asked for when the robot's queue holds at most this
+    /// fraction of a chunk (`H_a`) of actions (LeRobot's `chunk_size_threshold`), in [0, 1].
+    #[serde(skip_serializing_if = "is_default_queue_threshold")]
+    pub queue_threshold: f64,
+    /// Async mode: how a new chunk joins the actions still queued on the robot.
+    #[serde(skip_serializing_if = "is_default_blending")]
+    pub blending: ChunkBlending,
     /// Control rate in Hz (SPEC: 20); a robot with another rate is refused.
     pub control_rate_hz: f64,
     /// Largest end-effector speed in m/s; faster commands are clipped.
@@ -517,6 +546,8 @@ impl Default for Robot {
             address: Addresses::One(String::new()),
             identity: String::new(),
             mode: RobotMode::Sync,
+            queue_threshold: DEFAULT_QUEUE_THRESHOLD,
+            blending: ChunkBlending::Switch,
             control_rate_hz: 20.0,
             max_linear_speed: 0.25,
             max_angular_speed: 1.0,

@@ -1,6 +1,6 @@
 //! What this build can run. A configuration can be meaningful (`config::validate` accepts it) and
 //! still ask for something that is not built: a task with no simulated scene, camera
-//! observations, an observation key the task lacks, the robot backend's asynchronous mode (every
+//! observations, an observation key the task lacks (every robot mode is built, and every
 //! post-training method is built: `methods::of` is an exhaustive match). Each is refused here, by name, so that `pacl check` (and `pacl run`, which loads the same way) never
 //! accepts a run that would fail at one of its stages for a reason known before it starts.
 //! `docs/methods.md` ("What check refuses") lists the refusals and why.
@@ -10,7 +10,7 @@
 //! [`simulated`]).
 
 use super::experiment::Experiment;
-use super::sections::{Backend, RobotMode, Task};
+use super::sections::{Backend, Task};
 use super::validate::Problem;
 
 /// Whether `task` has a simulated scene and scripted demonstrator in this build
@@ -49,18 +49,6 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             ),
             note: Some(format!("not built yet: {}", names("task", |t| !simulated(t)))),
         });
-    }
-    if let (Backend::Robot, Some(robot)) = (exp.backend, &exp.robot) {
-        match robot.mode {
-            RobotMode::Sync => {}
-            RobotMode::Async => out.push(Problem {
-                path: "robot.mode",
-                message: "`robot.mode = \"async\"` is not built yet".into(),
-                note: Some(
-                    "this build drives a robot in `sync` mode only (one action, one observation; docs/robot.md)".into(),
-                ),
-            }),
-        }
     }
     if !exp.policy.cameras.is_empty() {
         out.push(Problem {
@@ -117,7 +105,7 @@ mod tests {
         let robot =
             "task = \"lift\"\nbackend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"sim:lift\"";
         assert_eq!(paths(robot), Vec::<&str>::new(), "sync mode runs");
-        assert_eq!(paths(&format!("{robot}\nmode = \"async\"")), ["robot.mode"]);
+        assert_eq!(paths(&format!("{robot}\nmode = \"async\"")), Vec::<&str>::new(), "async mode runs");
         assert_eq!(paths("task = \"lift\"\n[policy]\ncameras = [\"agentview\"]"), ["policy.cameras"]);
     }
 

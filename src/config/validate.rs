@@ -61,6 +61,15 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 });
             }
             positive(&mut push, "robot.grace_s", robot.grace_s);
+            if !(0.0..=1.0).contains(&robot.queue_threshold) {
+                push(problem(
+                    "robot.queue_threshold",
+                    format!(
+                        "`robot.queue_threshold` is a fraction of a chunk in [0, 1], not {}",
+                        robot.queue_threshold
+                    ),
+                ));
+            }
             if robot.watchdog_ms == 0 {
                 push(problem("robot.watchdog_ms", "`robot.watchdog_ms` must be positive"));
             }

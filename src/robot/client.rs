@@ -14,11 +14,14 @@ use std::sync::{Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use super::wire::{self, Session, Silence};
-use super::{Capabilities, Chunk, Demonstrator, Event, Labeller, PROTOCOL_VERSION, Request, RobotError, RobotOutcome};
-use crate::config::{Backend, Experiment};
+use super::{
+    Blending, Capabilities, Chunk, ControlMode, Demonstrator, Event, Labeller, PROTOCOL_VERSION, QueueCounts, Request,
+    RobotError, RobotOutcome,
+};
+use crate::config::{Backend, ChunkBlending, Experiment, RobotMode};
 use crate::episode::{
-    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
-    RobotEpisode, Source, StepResult, Timing,
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Executed, Fault, Observation, Outcome,
+    RealtimeEnvironment, RobotEpisode, Source, StepResult, Timing,
 };
 
 /// The client-side safety limits (`[robot]`'s), applied to every action before it is sent.
@@ -132,6 +135,11 @@ pub struct RobotSettings {
     pub limits: SafetyLimits,
     pub watchdog: Duration,
     pub grace: Duration,
+    /// How the robot executes chunks (`robot.mode`), and in async mode how a chunk joins the
+    /// queue and when the next is asked for.
+    pub mode: ControlMode,
+    pub blending: Blending,
+    pub queue_threshold: f64,
 }
 
 impl RobotSettings {
@@ -150,6 +158,15 @@ impl RobotSettings {
             },
             watchdog: Duration::from_millis(robot.watchdog_ms),
             grace: Duration::from_secs_f64(robot.grace_s),
+            mode: match robot.mode {
+                RobotMode::Sync => ControlMode::Sync,
+                RobotMode::Async => ControlMode::Async,
+            },
+            blending: match robot.blending {
+                ChunkBlending::Switch => Blending::Switch,
+                ChunkBlending::Average => Blending::Average,
+            },
+            queue_threshold: robot.queue_threshold,
         })
     }
 
@@ -250,6 +267,8 @@ pub struct RobotEnv {
     periods_ms: Vec<f64>,
     chunks_late: u64,
     end: Option<(Outcome, Labeller, String)>,
+    /// An async episode's queue, as the robot counted it at the end.
+    queue: QueueCounts,
 }
 
 impl RobotEnv {
@@ -283,6 +302,7 @@ impl RobotEnv {
             periods_ms: Vec::new(),
             chunks_late: 0,
             end: None,
+            queue: QueueCounts::default(),
         })
     }
 
@@ -343,6 +363,34 @@ impl RobotEnv {
         Fault::Failed(Box::new(RobotError::Protocol { address: self.address.clone(), message: message.into() }))
     }
 
+    /// Starts an episode from `seed` in `mode`: its first observation becomes [`Self::last`].
+    fn begin(&mut self, seed: u64, mode: ControlMode) -> Result<(), Fault> {
+        self.chunk = 0;
+        self.steps = 0;
+        self.periods_ms.clear();
+        self.chunks_late = 0;
+        self.end = None;
+        self.queue = QueueCounts::default();
+        let request = Request::Reset {
+            seed,
+            prompt: String::new(),
+            max_steps: self.horizon as u32,
+            initial_state: Vec::new(),
+            initial_model: String::new(),
+            mode,
+            blending: self.settings.blending,
+        };
+        // A reset may wait for an operator: it gets the grace time, not the watchdog's.
+        match self.exchange(&request, self.settings.grace)? {
+            Event::Observation(stamped) => {
+                self.last = stamped.observation;
+                (self.started, self.last_at) = (Instant::now(), Instant::now());
+                Ok(())
+            }
+            _ => Err(self.protocol_fault("a reset was not answered by an observation")),
+        }
+    }
+
     /// The last good observation, as the result of a step that faulted.
     fn faulted(&mut self, fault: Fault) -> StepResult {
         self.fault = Some(fault);
@@ -364,28 +412,8 @@ impl Environment for RobotEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Observation {
-        self.chunk = 0;
-        self.steps = 0;
-        self.periods_ms.clear();
-        self.chunks_late = 0;
-        self.end = None;
-        let request = Request::Reset {
-            seed,
-            prompt: String::new(),
-            max_steps: self.horizon as u32,
-            initial_state: Vec::new(),
-            initial_model: String::new(),
-            mode: super::ControlMode::Sync,
-            blending: super::Blending::Switch,
-        };
-        // A reset may wait for an operator: it gets the grace time, not the watchdog's.
-        match self.exchange(&request, self.settings.grace) {
-            Ok(Event::Observation(stamped)) => {
-                self.last = stamped.observation;
-                (self.started, self.last_at) = (Instant::now(), Instant::now());
-            }
-            Ok(_) => self.fault = Some(self.protocol_fault("a reset was not answered by an observation")),
-            Err(fault) => self.fault = Some(fault),
+        if let Err(fault) = self.begin(seed, ControlMode::Sync) {
+            self.fault = Some(fault);
         }
         self.last.clone()
     }
@@ -447,11 +475,94 @@ impl Environment for RobotEnv {
             reason,
             control_periods_ms: std::mem::take(&mut self.periods_ms),
             control_hz: self.capabilities.control_hz,
+            mode: match self.settings.mode {
+                ControlMode::Sync => "sync",
+                ControlMode::Async => "async",
+            },
             chunks_sent: self.chunk,
-            chunks_late: self.chunks_late,
-            // In sync mode the robot waits for every chunk: none is dropped.
-            chunks_dropped: 0,
+            // In sync mode the robot waits for every chunk (none is dropped) and lateness is
+            // the client's; in async mode the robot counts both.
+            chunks_late: self.chunks_late + self.queue.chunks_late,
+            chunks_dropped: self.queue.chunks_dropped,
         })
+    }
+
+    fn realtime(&mut self) -> Option<&mut dyn RealtimeEnvironment> {
+        if self.settings.mode == ControlMode::Async { Some(self) } else { None }
+    }
+}
+
+impl RealtimeEnvironment for RobotEnv {
+    fn start(&mut self, seed: u64) -> Result<Observation, Fault> {
+        self.begin(seed, ControlMode::Async)?;
+        Ok(self.last.clone())
+    }
+
+    fn queue_chunk(&mut self, index: u64, first_step: u64, actions: &[Vec<f32>]) -> Result<(), Fault> {
+        let mut flat = Vec::with_capacity(actions.iter().map(Vec::len).sum());
+        for action in actions {
+            let mut action = action.clone();
+            // Against the latest observation: the robot may have moved on since the chunk's.
+            if self.settings.limits.clip(&mut action, &self.capabilities, &self.last) {
+                self.clipped += 1;
+            }
+            flat.extend(action);
+        }
+        let start_time = first_step as f64 / self.capabilities.control_hz;
+        let request = Request::Chunk(Chunk { index, start_time, steps: actions.len(), actions: flat });
+        self.chunk += 1;
+        let session = self.session.as_mut().ok_or_else(|| {
+            Fault::Failed(Box::new(RobotError::Lost { address: self.address.clone(), message: "no session".into() }))
+        })?;
+        session.send(&request).map_err(|e| Fault::Failed(Box::new(e)))
+    }
+
+    fn executed(&mut self, wait: bool) -> Result<Option<Executed>, Fault> {
+        let Some(session) = self.session.as_mut() else {
+            return Err(Fault::Failed(Box::new(RobotError::Lost {
+                address: self.address.clone(),
+                message: "no session".into(),
+            })));
+        };
+        let timeout = if wait { self.settings.watchdog } else { Duration::ZERO };
+        let event = match session.receive(timeout) {
+            Ok(event) => event,
+            Err(Silence::Timeout) if !wait => return Ok(None),
+            Err(Silence::Timeout) => return Err(self.watchdog_fired()),
+            Err(Silence::Closed(e)) => return Err(Fault::Failed(Box::new(e))),
+        };
+        let (stamped, success, done) = match event {
+            Event::Observation(stamped) => (stamped, false, false),
+            Event::End(end) => {
+                self.queue = end.queue;
+                self.end = Some((outcome_of(end.outcome), end.labelled_by, end.reason));
+                (end.last, end.outcome == RobotOutcome::Success, true)
+            }
+            Event::Error(refusal) => {
+                return Err(Fault::Failed(Box::new(RobotError::Rejected {
+                    address: self.address.clone(),
+                    message: refusal.message,
+                })));
+            }
+        };
+        if stamped.applied_action.len() != self.capabilities.action.dim {
+            return Err(self.protocol_fault("an async step without the action it executed"));
+        }
+        self.periods_ms.push(self.last_at.elapsed().as_secs_f64() * 1e3);
+        self.last_at = Instant::now();
+        self.steps = stamped.step;
+        self.last = stamped.observation;
+        Ok(Some(Executed {
+            steps: stamped.step,
+            action: stamped.applied_action,
+            observation: self.last.clone(),
+            success,
+            done,
+        }))
+    }
+
+    fn queue_threshold(&self) -> f64 {
+        self.settings.queue_threshold
     }
 }
 
@@ -639,6 +750,9 @@ mod tests {
             limits: SafetyLimits { max_linear_speed: 10.0, max_angular_speed: 100.0, workspace: None },
             watchdog: Duration::from_millis(2000),
             grace: Duration::from_secs(5),
+            mode: ControlMode::Sync,
+            blending: Blending::Switch,
+            queue_threshold: 0.5,
         }
     }
 
@@ -671,6 +785,80 @@ mod tests {
             }
         }
         assert_eq!(robot.clipped, 0);
+    }
+
+    /// A policy whose every candidate pushes `+x` at a quarter speed, taking `think` to decide
+    /// (the stand-in for the N candidates' sampling); its chunks have 8 actions.
+    struct Slow {
+        think: Duration,
+    }
+
+    impl crate::rollout::ChunkPolicy for Slow {
+        fn prediction_horizon(&self) -> usize {
+            8
+        }
+        fn propose(&self, _obs: &[f32], batch: usize, candidates: usize, _noise: &[f32]) -> Vec<f32> {
+            std::thread::sleep(self.think);
+            [0.25, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0].repeat(batch * candidates * 8)
+        }
+    }
+
+    fn async_rollout(think: Duration, max_steps: u32) -> Vec<Episode> {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 2).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        (s.mode, s.max_steps) = (ControlMode::Async, max_steps);
+        let spec = crate::rollout::RolloutSpec {
+            obs_keys: vec!["robot0_eef_pos".into()],
+            obs_horizon: 2,
+            action_horizon: 8,
+            action_offset: 0,
+            candidates: 1,
+            choice: crate::rollout::Choice::Best,
+            task: TaskId::Lift,
+            source: Source::Rollout,
+            producer: "test".into(),
+        };
+        let envs = environments(&s, 2).unwrap();
+        assert_eq!(envs.len(), 2);
+        let (episodes, first) =
+            crate::rollout::run_episodes(envs, &[1, 2, 3], &Slow { think }, None, &spec, &|_| ()).unwrap();
+        assert!(first.is_some_and(|d| d.episode == 0 && d.step == 0));
+        episodes
+    }
+
+    /// In async mode the robot runs at its control rate while the next chunk is decided: with
+    /// inference well inside a period no step is held and no chunk is late.
+    #[test]
+    fn an_async_rollout_runs_its_chunks_at_the_control_rate() {
+        for episode in async_rollout(Duration::from_millis(5), 24) {
+            let record = episode.robot.as_ref().unwrap();
+            assert_eq!((record.mode.as_str(), episode.len()), ("async", 24));
+            assert_eq!(episode.labelled_by, Some(Labeller::Detector));
+            // Every executed action is the policy's (no hold: the gripper stayed closed at -1).
+            assert!((0..24).all(|t| episode.action(t) == [0.25, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]), "{episode:?}");
+            // A chunk is asked for with 4 of 8 actions left: one at the start, then every 4 steps.
+            assert!(record.chunks_sent >= 6 && record.chunks_sent <= 7, "{record:?}");
+            assert_eq!(record.inference_ms.count, record.chunks_sent);
+            assert_eq!((record.chunks_late, record.chunks_dropped), (0, 0), "{record:?}");
+            assert_eq!(record.control_period_ms.count, 24);
+            // 24 periods of 50 ms on a loaded machine: the mean is the rate's.
+            assert!((record.control_period_ms.mean - 50.0).abs() < 10.0, "{record:?}");
+        }
+    }
+
+    /// Inference slower than the queue lasts: the robot holds, the late chunks' past actions
+    /// are skipped, and the record says so.
+    #[test]
+    fn an_async_rollout_with_slow_inference_holds_and_counts_late_chunks() {
+        for episode in async_rollout(Duration::from_millis(260), 20) {
+            let record = episode.robot.as_ref().unwrap();
+            assert_eq!(episode.len(), 20);
+            assert!(record.chunks_late >= 1, "{record:?}");
+            let held = (0..20).filter(|&t| episode.action(t)[0] == 0.0).count();
+            assert!(held >= 5, "the first chunk alone takes 5 periods: {held} holds");
+            assert!(record.inference_ms.mean >= 250.0, "{record:?}");
+        }
     }
 
     #[test]

@@ -72,6 +72,7 @@ impl Robot for SimRobot {
             task: self.task,
             env: SimEnv::new(&self.compiled),
             running: None,
+            async_ended: false,
             open: self.open.clone(),
         }))
     }
@@ -81,6 +82,9 @@ struct SimSession {
     task: TaskId,
     env: SimEnv,
     running: Option<Running>,
+    /// The last episode was async and no other has started: a chunk now was decided before
+    /// the client saw its end, and is ignored.
+    async_ended: bool,
     open: Arc<AtomicU32>,
 }
 
@@ -207,7 +211,9 @@ impl SimSession {
             stamped.timestamp = clock;
         }
         let event = if over {
-            let queue = self.running.take().and_then(|r| r.realtime).map(|r| r.counts).unwrap_or_default();
+            let realtime = self.running.take().and_then(|r| r.realtime);
+            self.async_ended = realtime.is_some();
+            let queue = realtime.map(|r| r.counts).unwrap_or_default();
             self.end(stamped, result.success, queue)
         } else {
             Event::Observation(stamped)
@@ -226,7 +232,9 @@ impl SimSession {
             return;
         }
         let Some(running) = self.running.as_mut() else {
-            send(Event::Error(Refusal::invalid("no episode is running: send a Reset first")));
+            if !self.async_ended {
+                send(Event::Error(Refusal::invalid("no episode is running: send a Reset first")));
+            }
             return;
         };
         if let Some(realtime) = running.realtime.as_mut() {
@@ -253,7 +261,7 @@ impl SimSession {
             ))));
             return;
         };
-        self.running = None;
+        (self.running, self.async_ended) = (None, false);
         let horizon = self.horizon(max_steps);
         let mut operator = sim::demo::Operator::new(self.task, profile, seed);
         let mut observation = self.env.reset(seed);
@@ -291,6 +299,7 @@ impl RobotSession for SimSession {
                 ))));
             }
             Request::Reset { seed, prompt: _, max_steps, mode, blending, .. } => {
+                self.async_ended = false;
                 let observation = self.env.reset(seed);
                 let realtime = (mode == ControlMode::Async).then(|| Realtime {
                     started: Instant::now(),
@@ -308,6 +317,7 @@ impl RobotSession for SimSession {
             Request::Demonstrate { seed, operator, max_steps } => self.demonstrate(seed, &operator, max_steps, send),
             Request::Stop { reason } => {
                 if let Some(running) = self.running.take() {
+                    self.async_ended = running.realtime.is_some();
                     let last = self.stamp(running.steps, self.env.observe(), Vec::new());
                     send(Event::End(EpisodeEnd {
                         last,
