@@ -272,7 +272,7 @@ pub fn run_remaining(
 
 /// What a worker of [`run_realtime`] reports.
 enum Reported {
-    Finished(Episode, Option<Decision>),
+    Finished(Box<(Episode, Option<Decision>)>),
     Failed(Box<dyn std::error::Error + Send + Sync>),
 }
 
@@ -310,7 +310,7 @@ fn run_realtime(
                                 if let Some(end) = slot.env.episode_end() {
                                     record_robot_end(&mut run, end, aborted);
                                 }
-                                break Reported::Finished(run.episode, decision);
+                                break Reported::Finished(Box::new((run.episode, decision)));
                             }
                             Err(Fault::Failed(error)) => break Reported::Failed(error),
                             Err(Fault::Aborted(reason)) => {
@@ -338,7 +338,8 @@ fn run_realtime(
         drop(tx);
         for reported in rx {
             match reported {
-                Reported::Finished(episode, decision) => {
+                Reported::Finished(finished_episode) => {
+                    let (episode, decision) = *finished_episode;
                     let index = episode.meta.episode_id as usize;
                     if index == 0 && decision.is_some() {
                         first_decision = decision;

@@ -123,6 +123,33 @@ fn the_smoke_profile_against_serve_sim_gives_the_simulators_numbers() {
     }
 }
 
+/// `robot.mode = "async"`: the whole smoke run against `pacl serve sim`, the robot executing at
+/// 20 Hz on its own clock while the policy decides (default `--jobs`: the stages share the
+/// server's sessions).
+#[test]
+fn the_smoke_profile_runs_in_async_mode_at_the_control_rate() {
+    let (mut server, address) = serve_lift();
+    let out = scratch("robot-smoke-async");
+    let output = pacl().args(smoke(&out, Some(&address), &["--set", "robot.mode=\"async\""])).output().unwrap();
+    server.kill();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(measured(&out).len(), 4, "demos, deploy and two evaluations");
+    let episodes = deployed(&out);
+    assert_eq!(episodes.len(), 6);
+    for e in &episodes {
+        let record = e.robot.as_ref().expect("a robot record");
+        assert_eq!((record.identity.as_str(), record.mode.as_str()), ("sim:lift", "async"));
+        assert_eq!(e.labelled_by, Some(pacl::episode::Labeller::Detector));
+        let steps = e.len() as u64;
+        assert_eq!(record.control_period_ms.count, steps);
+        // A chunk at the start, then one whenever half of the 8 queued actions are left.
+        assert!(record.chunks_sent >= steps.div_ceil(8) && record.chunks_sent <= steps.div_ceil(4) + 1, "{record:?}");
+        assert_eq!(record.inference_ms.count, record.chunks_sent);
+        // On the robot's clock: the loop's periods average the 50 ms of 20 Hz.
+        assert!((record.control_period_ms.mean - 50.0).abs() < 10.0, "{record:?}");
+    }
+}
+
 #[test]
 fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     let (mut server, address) = serve_lift();
