@@ -7,6 +7,10 @@
 //! steps; environment steps run in parallel with rayon. The sampling noise of each call is drawn
 //! from a generator seeded by the episode's seed and the step, so an episode depends on its seed
 //! only, not on how many environments run beside it.
+//!
+//! Environments that run their own control loop (robots in `async` mode) are driven instead by
+//! [`run_realtime`]: one thread per environment, a chunk decided whenever the robot's queue runs
+//! low, the executed steps recorded as they come (LeRobot's asynchronous inference).
 
 use std::collections::VecDeque;
 

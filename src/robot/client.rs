@@ -1,7 +1,8 @@
 //! pacl's side of the robot protocol: [`RobotEnv`], an [`Environment`] over one session in
 //! `sync` mode (each step sends a one-action chunk and waits for the observation it produced, so
-//! it steps exactly like the simulator), the client-side safety limits, the watchdog, and the
-//! robot's demonstrations as episodes.
+//! it steps exactly like the simulator) or, in `async` mode, a [`RealtimeEnvironment`] (chunks
+//! queued on the robot, executed steps read back as they come), the client-side safety limits,
+//! the watchdog, the per-address session ledger, and the robot's demonstrations as episodes.
 //!
 //! Faults, as the rollout engine sees them ([`Fault`]): no observation within the watchdog time
 //! holds the arm (a `Stop`), abandons the episode, and waits up to the grace time for the robot

@@ -7,8 +7,10 @@
 //!   demonstrator, its success check as the detector): what `pacl serve sim` serves.
 //! - [`client`] is the pacl side: [`RobotEnv`](client::RobotEnv), an
 //!   [`Environment`](crate::episode::Environment) over one session in `sync` mode (every step is
-//!   one action sent and one observation received, exactly like the native simulator), the
-//!   client-side safety limits and watchdog, and recorded demonstrations.
+//!   one action sent and one observation received, exactly like the native simulator) or a
+//!   [`RealtimeEnvironment`](crate::episode::RealtimeEnvironment) in `async` mode (the robot's
+//!   control loop executes queued chunks on its own clock), the client-side safety limits and
+//!   watchdog, the sessions shared under a robot's `max_sessions`, and recorded demonstrations.
 //!
 //! docs/robot.md describes the exchange, the limits and what is and is not built.
 
