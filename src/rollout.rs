@@ -9,7 +9,7 @@
 //! only, not on how many environments run beside it.
 //!
 //! Environments that run their own control loop (robots in `async` mode) are driven instead by
-//! [`run_realtime`]: one thread per environment, a chunk decided whenever the robot's queue runs
+//! `run_realtime`: one thread per environment, a chunk decided whenever the robot's queue runs
 //! low, the executed steps recorded as they come (LeRobot's asynchronous inference).
 
 use std::collections::VecDeque;
