@@ -1,7 +1,8 @@
 //! pacl's side of the robot protocol: [`RobotEnv`], an [`Environment`] over one session in
 //! `sync` mode (each step sends a one-action chunk and waits for the observation it produced, so
-//! it steps exactly like the simulator), the client-side safety limits, the watchdog, and the
-//! robot's demonstrations as episodes.
+//! it steps exactly like the simulator) or, in `async` mode, a [`RealtimeEnvironment`] (chunks
+//! queued on the robot, executed steps read back as they come), the client-side safety limits,
+//! the watchdog, the per-address session ledger, and the robot's demonstrations as episodes.
 //!
 //! Faults, as the rollout engine sees them ([`Fault`]): no observation within the watchdog time
 //! holds the arm (a `Stop`), abandons the episode, and waits up to the grace time for the robot
@@ -9,16 +10,19 @@
 //! the stage fails ([`RobotError::Gone`]). A lost connection (the server killed) or a broken
 //! protocol fails at once ([`Fault::Failed`]).
 
-use std::collections::VecDeque;
-use std::sync::Mutex;
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use super::wire::{self, Session, Silence};
-use super::{Capabilities, Chunk, Demonstrator, Event, Labeller, PROTOCOL_VERSION, Request, RobotError, RobotOutcome};
-use crate::config::{Backend, Experiment};
+use super::{
+    Blending, Capabilities, Chunk, ControlMode, Demonstrator, Event, Labeller, PROTOCOL_VERSION, QueueCounts, Request,
+    RobotError, RobotOutcome,
+};
+use crate::config::{Backend, ChunkBlending, Experiment, RobotMode};
 use crate::episode::{
-    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
-    RobotEpisode, Source, StepResult, Timing,
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Executed, Fault, Observation, Outcome,
+    RealtimeEnvironment, RobotEpisode, Source, StepResult, Timing,
 };
 
 /// The client-side safety limits (`[robot]`'s), applied to every action before it is sent.
@@ -72,6 +76,55 @@ fn limit_norm(v: &mut [f32], max: f64) -> bool {
     true
 }
 
+/// The sessions this process holds per robot address, so that rollouts running at once (the
+/// stages of a sweep under `--jobs`) never ask a robot for more than its `max_sessions`: a
+/// rollout that finds them all held here waits for one to be given back.
+struct SessionLedger {
+    held: Mutex<HashMap<String, u32>>,
+    given_back: Condvar,
+}
+
+fn ledger() -> &'static SessionLedger {
+    static LEDGER: OnceLock<SessionLedger> = OnceLock::new();
+    LEDGER.get_or_init(|| SessionLedger { held: Mutex::new(HashMap::new()), given_back: Condvar::new() })
+}
+
+/// One of a robot's `max_sessions`, held by this process until dropped.
+struct Lease {
+    address: String,
+}
+
+impl Lease {
+    /// A lease on one of the `max_sessions` of `address`, waiting for one if `wait`, otherwise
+    /// `None` when all are held.
+    fn take(address: &str, max_sessions: u32, wait: bool) -> Option<Lease> {
+        let ledger = ledger();
+        let mut held = ledger.held.lock().expect("lock");
+        loop {
+            let n = held.entry(address.to_string()).or_insert(0);
+            if *n < max_sessions.max(1) {
+                *n += 1;
+                return Some(Lease { address: address.to_string() });
+            }
+            if !wait {
+                return None;
+            }
+            tracing::debug!(address, max_sessions, "waiting for one of the robot's sessions");
+            held = ledger.given_back.wait(held).expect("lock");
+        }
+    }
+}
+
+impl Drop for Lease {
+    fn drop(&mut self) {
+        let ledger = ledger();
+        if let Some(n) = ledger.held.lock().expect("lock").get_mut(&self.address) {
+            *n = n.saturating_sub(1);
+        }
+        ledger.given_back.notify_all();
+    }
+}
+
 /// What the client needs of `[robot]` and the experiment.
 #[derive(Debug, Clone)]
 pub struct RobotSettings {
@@ -83,6 +136,11 @@ pub struct RobotSettings {
     pub limits: SafetyLimits,
     pub watchdog: Duration,
     pub grace: Duration,
+    /// How the robot executes chunks (`robot.mode`), and in async mode how a chunk joins the
+    /// queue and when the next is asked for.
+    pub mode: ControlMode,
+    pub blending: Blending,
+    pub queue_threshold: f64,
 }
 
 impl RobotSettings {
@@ -101,6 +159,15 @@ impl RobotSettings {
             },
             watchdog: Duration::from_millis(robot.watchdog_ms),
             grace: Duration::from_secs_f64(robot.grace_s),
+            mode: match robot.mode {
+                RobotMode::Sync => ControlMode::Sync,
+                RobotMode::Async => ControlMode::Async,
+            },
+            blending: match robot.blending {
+                ChunkBlending::Switch => Blending::Switch,
+                ChunkBlending::Average => Blending::Average,
+            },
+            queue_threshold: robot.queue_threshold,
         })
     }
 
@@ -130,13 +197,28 @@ impl RobotSettings {
         Ok(())
     }
 
-    /// Opens a session with the robot at `address`, checked.
-    fn open(&self, address: &str) -> Result<Session, RobotError> {
-        let session = Session::open(address, self.grace, PROTOCOL_VERSION)?;
-        self.check(address, &session.capabilities)?;
-        Ok(session)
+    /// Opens a session with the robot at `address`, checked. A robot that answers busy (its
+    /// sessions held by another client, or one this process just gave back and the robot has not
+    /// closed yet) is asked again until the grace time has passed, if `wait`.
+    fn open(&self, address: &str, wait: bool) -> Result<Session, RobotError> {
+        let deadline = Instant::now() + self.grace;
+        loop {
+            match Session::open(address, self.grace, PROTOCOL_VERSION) {
+                Ok(session) => {
+                    self.check(address, &session.capabilities)?;
+                    return Ok(session);
+                }
+                Err(RobotError::Busy { .. }) if wait && Instant::now() + BUSY_RETRY < deadline => {
+                    std::thread::sleep(BUSY_RETRY);
+                }
+                Err(e) => return Err(e),
+            }
+        }
     }
 }
+
+/// How long a client waits before asking a busy robot for a session again.
+const BUSY_RETRY: Duration = Duration::from_millis(100);
 
 /// The environments of a rollout of `n` episodes on the experiment's robots: as many sessions as
 /// each robot serves at once (its `max_sessions`), up to `n` in all, at least one per robot.
@@ -148,10 +230,12 @@ pub fn environments(settings: &RobotSettings, n: usize) -> Result<Vec<Box<dyn En
         let left_for_others = settings.addresses.len() - i - 1;
         let sessions = (caps.max_sessions.max(1) as usize).min(n.saturating_sub(out.len() + left_for_others).max(1));
         for k in 0..sessions {
-            match RobotEnv::open(settings.clone(), address) {
+            // The first session is waited for; more are taken only while free.
+            let Some(lease) = Lease::take(address, caps.max_sessions, k == 0) else { break };
+            match RobotEnv::open_leased(settings.clone(), address, lease, k == 0) {
                 Ok(env) => out.push(Box::new(env)),
-                // Other runs hold the robot's other sessions: run on fewer.
-                Err(RobotError::Refused { message, .. }) if k > 0 => {
+                // Other clients hold the robot's other sessions: run on fewer.
+                Err(RobotError::Refused { message, .. } | RobotError::Busy { message, .. }) if k > 0 => {
                     tracing::debug!(address, sessions = k, message, "fewer sessions than asked");
                     break;
                 }
@@ -167,6 +251,8 @@ pub struct RobotEnv {
     settings: RobotSettings,
     address: String,
     session: Option<Session>,
+    /// The robot's session this environment holds (kept across a watchdog's new session).
+    _lease: Lease,
     capabilities: Capabilities,
     horizon: usize,
     chunk: u64,
@@ -182,11 +268,21 @@ pub struct RobotEnv {
     periods_ms: Vec<f64>,
     chunks_late: u64,
     end: Option<(Outcome, Labeller, String)>,
+    /// An async episode's queue, as the robot counted it at the end.
+    queue: QueueCounts,
 }
 
 impl RobotEnv {
+    /// Opens an environment on one of the robot's sessions, waiting (as [`environments`] does)
+    /// for one that this process or another client holds.
     pub fn open(settings: RobotSettings, address: &str) -> Result<RobotEnv, RobotError> {
-        let session = settings.open(address)?;
+        let caps = wire::describe(address, settings.grace, PROTOCOL_VERSION)?;
+        let lease = Lease::take(address, caps.max_sessions, true).expect("a waiting lease");
+        RobotEnv::open_leased(settings, address, lease, true)
+    }
+
+    fn open_leased(settings: RobotSettings, address: &str, lease: Lease, wait: bool) -> Result<RobotEnv, RobotError> {
+        let session = settings.open(address, wait)?;
         let capabilities = session.capabilities.clone();
         let own = capabilities.max_steps as usize;
         let horizon = (settings.max_steps as usize).min(if own == 0 { usize::MAX } else { own });
@@ -194,6 +290,7 @@ impl RobotEnv {
             settings,
             address: address.to_string(),
             session: Some(session),
+            _lease: lease,
             capabilities,
             horizon,
             chunk: 0,
@@ -206,6 +303,7 @@ impl RobotEnv {
             periods_ms: Vec::new(),
             chunks_late: 0,
             end: None,
+            queue: QueueCounts::default(),
         })
     }
 
@@ -266,6 +364,34 @@ impl RobotEnv {
         Fault::Failed(Box::new(RobotError::Protocol { address: self.address.clone(), message: message.into() }))
     }
 
+    /// Starts an episode from `seed` in `mode`: its first observation becomes [`Self::last`].
+    fn begin(&mut self, seed: u64, mode: ControlMode) -> Result<(), Fault> {
+        self.chunk = 0;
+        self.steps = 0;
+        self.periods_ms.clear();
+        self.chunks_late = 0;
+        self.end = None;
+        self.queue = QueueCounts::default();
+        let request = Request::Reset {
+            seed,
+            prompt: String::new(),
+            max_steps: self.horizon as u32,
+            initial_state: Vec::new(),
+            initial_model: String::new(),
+            mode,
+            blending: self.settings.blending,
+        };
+        // A reset may wait for an operator: it gets the grace time, not the watchdog's.
+        match self.exchange(&request, self.settings.grace)? {
+            Event::Observation(stamped) => {
+                self.last = stamped.observation;
+                (self.started, self.last_at) = (Instant::now(), Instant::now());
+                Ok(())
+            }
+            _ => Err(self.protocol_fault("a reset was not answered by an observation")),
+        }
+    }
+
     /// The last good observation, as the result of a step that faulted.
     fn faulted(&mut self, fault: Fault) -> StepResult {
         self.fault = Some(fault);
@@ -287,20 +413,8 @@ impl Environment for RobotEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Observation {
-        self.chunk = 0;
-        self.steps = 0;
-        self.periods_ms.clear();
-        self.chunks_late = 0;
-        self.end = None;
-        let request = Request::Reset { seed, prompt: String::new(), max_steps: self.horizon as u32 };
-        // A reset may wait for an operator: it gets the grace time, not the watchdog's.
-        match self.exchange(&request, self.settings.grace) {
-            Ok(Event::Observation(stamped)) => {
-                self.last = stamped.observation;
-                (self.started, self.last_at) = (Instant::now(), Instant::now());
-            }
-            Ok(_) => self.fault = Some(self.protocol_fault("a reset was not answered by an observation")),
-            Err(fault) => self.fault = Some(fault),
+        if let Err(fault) = self.begin(seed, ControlMode::Sync) {
+            self.fault = Some(fault);
         }
         self.last.clone()
     }
@@ -362,11 +476,94 @@ impl Environment for RobotEnv {
             reason,
             control_periods_ms: std::mem::take(&mut self.periods_ms),
             control_hz: self.capabilities.control_hz,
+            mode: match self.settings.mode {
+                ControlMode::Sync => "sync",
+                ControlMode::Async => "async",
+            },
             chunks_sent: self.chunk,
-            chunks_late: self.chunks_late,
-            // In sync mode the robot waits for every chunk: none is dropped.
-            chunks_dropped: 0,
+            // In sync mode the robot waits for every chunk (none is dropped) and lateness is
+            // the client's; in async mode the robot counts both.
+            chunks_late: self.chunks_late + self.queue.chunks_late,
+            chunks_dropped: self.queue.chunks_dropped,
         })
+    }
+
+    fn realtime(&mut self) -> Option<&mut dyn RealtimeEnvironment> {
+        if self.settings.mode == ControlMode::Async { Some(self) } else { None }
+    }
+}
+
+impl RealtimeEnvironment for RobotEnv {
+    fn start(&mut self, seed: u64) -> Result<Observation, Fault> {
+        self.begin(seed, ControlMode::Async)?;
+        Ok(self.last.clone())
+    }
+
+    fn queue_chunk(&mut self, index: u64, first_step: u64, actions: &[Vec<f32>]) -> Result<(), Fault> {
+        let mut flat = Vec::with_capacity(actions.iter().map(Vec::len).sum());
+        for action in actions {
+            let mut action = action.clone();
+            // Against the latest observation: the robot may have moved on since the chunk's.
+            if self.settings.limits.clip(&mut action, &self.capabilities, &self.last) {
+                self.clipped += 1;
+            }
+            flat.extend(action);
+        }
+        let start_time = first_step as f64 / self.capabilities.control_hz;
+        let request = Request::Chunk(Chunk { index, start_time, steps: actions.len(), actions: flat });
+        self.chunk += 1;
+        let session = self.session.as_mut().ok_or_else(|| {
+            Fault::Failed(Box::new(RobotError::Lost { address: self.address.clone(), message: "no session".into() }))
+        })?;
+        session.send(&request).map_err(|e| Fault::Failed(Box::new(e)))
+    }
+
+    fn executed(&mut self, wait: bool) -> Result<Option<Executed>, Fault> {
+        let Some(session) = self.session.as_mut() else {
+            return Err(Fault::Failed(Box::new(RobotError::Lost {
+                address: self.address.clone(),
+                message: "no session".into(),
+            })));
+        };
+        let timeout = if wait { self.settings.watchdog } else { Duration::ZERO };
+        let event = match session.receive(timeout) {
+            Ok(event) => event,
+            Err(Silence::Timeout) if !wait => return Ok(None),
+            Err(Silence::Timeout) => return Err(self.watchdog_fired()),
+            Err(Silence::Closed(e)) => return Err(Fault::Failed(Box::new(e))),
+        };
+        let (stamped, success, done) = match event {
+            Event::Observation(stamped) => (stamped, false, false),
+            Event::End(end) => {
+                self.queue = end.queue;
+                self.end = Some((outcome_of(end.outcome), end.labelled_by, end.reason));
+                (end.last, end.outcome == RobotOutcome::Success, true)
+            }
+            Event::Error(refusal) => {
+                return Err(Fault::Failed(Box::new(RobotError::Rejected {
+                    address: self.address.clone(),
+                    message: refusal.message,
+                })));
+            }
+        };
+        if stamped.applied_action.len() != self.capabilities.action.dim {
+            return Err(self.protocol_fault("an async step without the action it executed"));
+        }
+        self.periods_ms.push(self.last_at.elapsed().as_secs_f64() * 1e3);
+        self.last_at = Instant::now();
+        self.steps = stamped.step;
+        self.last = stamped.observation;
+        Ok(Some(Executed {
+            steps: stamped.step,
+            action: stamped.applied_action,
+            observation: self.last.clone(),
+            success,
+            done,
+        }))
+    }
+
+    fn queue_threshold(&self) -> f64 {
+        self.settings.queue_threshold
     }
 }
 
@@ -404,9 +601,11 @@ pub fn demonstrations<E: From<RobotError> + Send>(
             .into());
         }
         for k in 0..(caps.max_sessions.max(1) as usize).min(jobs.max(1)) {
-            match settings.open(address) {
-                Ok(session) => sessions.push(session),
-                Err(RobotError::Refused { .. }) if k > 0 => break,
+            let Some(lease) = Lease::take(address, caps.max_sessions, k == 0) else { break };
+            match settings.open(address, k == 0) {
+                // The session closes before its lease is given back (a tuple drops in order).
+                Ok(session) => sessions.push((session, lease)),
+                Err(RobotError::Refused { .. } | RobotError::Busy { .. }) if k > 0 => break,
                 Err(e) => return Err(e.into()),
             }
         }
@@ -415,15 +614,16 @@ pub fn demonstrations<E: From<RobotError> + Send>(
     let results: Mutex<Vec<(u64, Episode)>> = Mutex::new(Vec::new());
     let first_error: Mutex<Option<E>> = Mutex::new(None);
     std::thread::scope(|scope| {
-        for mut session in sessions {
+        for mut leased in sessions {
             let (queue, results, first_error) = (&queue, &results, &first_error);
             scope.spawn(move || {
+                let session = &mut leased.0;
                 loop {
                     if first_error.lock().expect("lock").is_some() {
                         return;
                     }
                     let Some(i) = queue.lock().expect("lock").pop_front() else { return };
-                    let demonstrated = demonstrate(&mut session, settings, seed_of(i), i, operator, task)
+                    let demonstrated = demonstrate(session, settings, seed_of(i), i, operator, task)
                         .map_err(E::from)
                         .and_then(|episode| keep(&episode).map(|()| episode));
                     match demonstrated {
@@ -551,6 +751,9 @@ mod tests {
             limits: SafetyLimits { max_linear_speed: 10.0, max_angular_speed: 100.0, workspace: None },
             watchdog: Duration::from_millis(2000),
             grace: Duration::from_secs(5),
+            mode: ControlMode::Sync,
+            blending: Blending::Switch,
+            queue_threshold: 0.5,
         }
     }
 
@@ -583,6 +786,80 @@ mod tests {
             }
         }
         assert_eq!(robot.clipped, 0);
+    }
+
+    /// A policy whose every candidate pushes `+x` at a quarter speed, taking `think` to decide
+    /// (the stand-in for the N candidates' sampling); its chunks have 8 actions.
+    struct Slow {
+        think: Duration,
+    }
+
+    impl crate::rollout::ChunkPolicy for Slow {
+        fn prediction_horizon(&self) -> usize {
+            8
+        }
+        fn propose(&self, _obs: &[f32], batch: usize, candidates: usize, _noise: &[f32]) -> Vec<f32> {
+            std::thread::sleep(self.think);
+            [0.25, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0].repeat(batch * candidates * 8)
+        }
+    }
+
+    fn async_rollout(think: Duration, max_steps: u32) -> Vec<Episode> {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 2).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        (s.mode, s.max_steps) = (ControlMode::Async, max_steps);
+        let spec = crate::rollout::RolloutSpec {
+            obs_keys: vec!["robot0_eef_pos".into()],
+            obs_horizon: 2,
+            action_horizon: 8,
+            action_offset: 0,
+            candidates: 1,
+            choice: crate::rollout::Choice::Best,
+            task: TaskId::Lift,
+            source: Source::Rollout,
+            producer: "test".into(),
+        };
+        let envs = environments(&s, 2).unwrap();
+        assert_eq!(envs.len(), 2);
+        let (episodes, first) =
+            crate::rollout::run_episodes(envs, &[1, 2, 3], &Slow { think }, None, &spec, &|_| ()).unwrap();
+        assert!(first.is_some_and(|d| d.episode == 0 && d.step == 0));
+        episodes
+    }
+
+    /// In async mode the robot runs at its control rate while the next chunk is decided: with
+    /// inference well inside a period no step is held and no chunk is late.
+    #[test]
+    fn an_async_rollout_runs_its_chunks_at_the_control_rate() {
+        for episode in async_rollout(Duration::from_millis(5), 24) {
+            let record = episode.robot.as_ref().unwrap();
+            assert_eq!((record.mode.as_str(), episode.len()), ("async", 24));
+            assert_eq!(episode.labelled_by, Some(Labeller::Detector));
+            // Every executed action is the policy's (no hold: the gripper stayed closed at -1).
+            assert!((0..24).all(|t| episode.action(t) == [0.25, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]), "{episode:?}");
+            // A chunk is asked for with 4 of 8 actions left: one at the start, then every 4 steps.
+            assert!(record.chunks_sent >= 6 && record.chunks_sent <= 7, "{record:?}");
+            assert_eq!(record.inference_ms.count, record.chunks_sent);
+            assert_eq!((record.chunks_late, record.chunks_dropped), (0, 0), "{record:?}");
+            assert_eq!(record.control_period_ms.count, 24);
+            // 24 periods of 50 ms on a loaded machine: the mean is the rate's.
+            assert!((record.control_period_ms.mean - 50.0).abs() < 10.0, "{record:?}");
+        }
+    }
+
+    /// Inference slower than the queue lasts: the robot holds, the late chunks' past actions
+    /// are skipped, and the record says so.
+    #[test]
+    fn an_async_rollout_with_slow_inference_holds_and_counts_late_chunks() {
+        for episode in async_rollout(Duration::from_millis(260), 20) {
+            let record = episode.robot.as_ref().unwrap();
+            assert_eq!(episode.len(), 20);
+            assert!(record.chunks_late >= 1, "{record:?}");
+            let held = (0..20).filter(|&t| episode.action(t)[0] == 0.0).count();
+            assert!(held >= 5, "the first chunk alone takes 5 periods: {held} holds");
+            assert!(record.inference_ms.mean >= 250.0, "{record:?}");
+        }
     }
 
     #[test]
@@ -619,7 +896,21 @@ mod tests {
         session.send(&chunk(vec![0.0; 7])).unwrap();
         let Ok(Event::Error(Refusal { message, .. })) = session.receive(long) else { panic!("no refusal") };
         assert!(message.contains("send a Reset first"), "{message}");
-        session.send(&Request::Reset { seed: 1, prompt: String::new(), max_steps: 10 }).unwrap();
+        // A recorded start this server cannot restore: refused as unsupported, the session goes on.
+        let reset = |initial_state: Vec<f64>| Request::Reset {
+            seed: 1,
+            prompt: String::new(),
+            max_steps: 10,
+            initial_state,
+            initial_model: String::new(),
+            mode: crate::robot::ControlMode::Sync,
+            blending: crate::robot::Blending::Switch,
+        };
+        session.send(&reset(vec![0.0; 20])).unwrap();
+        let Ok(Event::Error(Refusal { kind, message })) = session.receive(long) else { panic!("no refusal") };
+        assert_eq!(kind, crate::robot::RefusalKind::Unsupported, "{message}");
+        assert!(message.contains("an initial state of 20 values"), "{message}");
+        session.send(&reset(Vec::new())).unwrap();
         assert!(matches!(session.receive(long), Ok(Event::Observation(_))));
         session.send(&chunk(vec![0.0; 5])).unwrap();
         let Ok(Event::Error(Refusal { message, .. })) = session.receive(long) else { panic!("no refusal") };
@@ -658,6 +949,70 @@ mod tests {
         robot.reset(5);
         robot.step(&[0.0; 7]);
         assert!(robot.take_fault().is_none());
+    }
+
+    /// One episode of zero actions on `env` to the horizon, checking that nothing faulted.
+    fn run_to_the_horizon(env: &mut dyn Environment, seed: u64) {
+        env.reset(seed);
+        assert!(env.take_fault().is_none());
+        for _ in 0..env.horizon() {
+            let result = env.step(&[0.0; 7]);
+            assert!(env.take_fault().is_none(), "seed {seed}");
+            if result.done {
+                return;
+            }
+        }
+        panic!("seed {seed}: the robot did not end the episode at its horizon");
+    }
+
+    /// Two evaluations at once (a sweep's stages under `--jobs`) against a one-session robot:
+    /// the second waits for the first's session instead of being refused.
+    #[test]
+    fn rollouts_at_once_share_a_one_session_robot() {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 1).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        s.max_steps = 5;
+        let finished = AtomicU32::new(0);
+        std::thread::scope(|scope| {
+            for evaluation in 0..2u64 {
+                let (s, finished) = (&s, &finished);
+                scope.spawn(move || {
+                    let mut envs = environments(s, 3).unwrap();
+                    assert_eq!(envs.len(), 1, "one session: the robot's max_sessions");
+                    for seed in 0..3 {
+                        run_to_the_horizon(envs[0].as_mut(), 10 * evaluation + seed);
+                    }
+                    finished.fetch_add(1, Ordering::SeqCst);
+                });
+            }
+        });
+        assert_eq!(finished.load(Ordering::SeqCst), 2);
+    }
+
+    /// A session held by another client (outside this process's ledger): a rollout waits for it
+    /// within the grace time, and fails as busy when it is not given back within it.
+    #[test]
+    fn a_busy_robot_is_waited_for_within_the_grace_time() {
+        let server = wire::spawn(Arc::new(SimRobot::new(TaskId::Lift, 1).unwrap()), loopback()).unwrap();
+        let address = server.address.to_string();
+        let mut s = settings(&address, "sim:lift");
+        s.grace = Duration::from_millis(1500);
+        let other = Session::open(&address, s.grace, PROTOCOL_VERSION).unwrap();
+        let started = Instant::now();
+        let refused = environments(&s, 1).err().expect("the robot is held");
+        let waited = started.elapsed();
+        assert!(matches!(refused, RobotError::Busy { .. }), "{refused}");
+        assert!(refused.to_string().contains("sessions of this server are in use"), "{refused}");
+        assert!(waited >= Duration::from_millis(1300) && waited < Duration::from_millis(4000), "{waited:?}");
+
+        let released = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            drop(other);
+        });
+        let mut envs = environments(&s, 1).expect("the session given back in time");
+        released.join().unwrap();
+        run_to_the_horizon(envs[0].as_mut(), 4);
     }
 
     /// A robot that answers its resets and then goes silent on the `silent_at`-th action; after
@@ -780,6 +1135,7 @@ mod tests {
                     outcome: RobotOutcome::Unknown,
                     labelled_by: Labeller::Nobody,
                     reason: "stopped: operator".into(),
+                    queue: Default::default(),
                 })),
                 event => send(event),
             });
