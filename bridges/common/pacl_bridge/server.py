@@ -214,6 +214,12 @@ class _Service(pb_grpc.RobotServicer):
                 kind = msg.WhichOneof("kind")
                 try:
                     if kind == "reset":
+                        if msg.reset.mode != pb.CONTROL_MODE_SYNC:
+                            # The bridges step a chunk as it arrives; pacl's async mode needs a
+                            # robot-side queue on its own clock, which they do not run.
+                            raise Refusal.unsupported(
+                                "this bridge serves robot.mode = \"sync\" only, not the async control mode"
+                            )
                         session.reset(msg.reset)
                     elif kind == "chunk":
                         session.chunk(msg.chunk)

@@ -288,6 +288,9 @@ def test_bad_messages_get_an_error_and_the_server_keeps_serving(bridge):
         assert "action value nan" in s.recv().error.message
         s.send(hello=pb.Hello(protocol_version=1))
         assert "second Hello" in s.recv().error.message
+        s.send(reset=pb.Reset(seed=0, mode=pb.CONTROL_MODE_ASYNC))
+        refused = s.recv().error
+        assert refused.code == pb.ERROR_CODE_UNSUPPORTED and "sync" in refused.message
         s.send(chunk=chunk(1, [[0.0] * 7]))
         assert s.recv().observation.step == 1
     # An oversized message: refused by gRPC, its stream ends, the server goes on.
