@@ -258,8 +258,8 @@ pub struct StageInstance {
     #[serde(default)]
     pub version: u32,
     /// The digests of the labels manifests (`pacl label`) of the collections it learns outcomes
-    /// from, by collection (`demos`, `deploy`, or `data.source` for the demos stage): part of
-    /// the key, so that a relabel runs the stage again. Empty (and absent from the key, which
+    /// from, by collection (`demos`, `deploy`): part of the key, so that a relabel runs the stage
+    /// again. (A manifest beside `data.source` is in that source's contents digest already.) Empty (and absent from the key, which
     /// is then what it was before manifests existed) without a manifest.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub relabels: BTreeMap<String, String>,
@@ -306,33 +306,25 @@ fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
 
 /// The stages a run has, in pipeline order, with their keys.
 pub fn stages_of(exp: &Experiment) -> Vec<StageInstance> {
-    stages_with_labels(exp, &|_| None)
+    stages_with_labels(exp, &|_, _| None)
 }
 
 /// The stages that read outcomes from their input collections, with those collections' labels
 /// manifests applied (`pipeline::read_labelled_episodes`).
 const READS_RELABELS: [StageKind; 3] = [StageKind::Critic, StageKind::Label, StageKind::Posttrain];
 
-/// [`stages_of`] with the labels manifests found in `store` (and beside `data.source`) in the
-/// keys of the stages that read them: what a `pacl run` on that store executes.
+/// [`stages_of`] with the labels manifests found in `store` in the keys of the stages that read
+/// them: what a `pacl run` on that store executes. A manifest beside `data.source` needs no
+/// entry: it is one of the files of the source's contents digest ([`key_value`]).
 pub fn stages_in(exp: &Experiment, store: &super::Store) -> Vec<StageInstance> {
-    stages_with_labels(exp, &|collection| {
-        let dir = match collection {
-            Collection::Stage(kind, key) => store.stage_dir(kind, key).join("episodes"),
-            Collection::Source(path) => std::path::PathBuf::from(path),
-        };
+    stages_with_labels(exp, &|kind, key| {
+        let dir = store.stage_dir(kind, key).join("episodes");
         let text = std::fs::read_to_string(dir.join(crate::episode_file::LABEL_MANIFEST)).ok()?;
         Some(stable_hash("labels", &serde_json::Value::String(text)))
     })
 }
 
-/// A collection of episodes whose labels manifest may enter a key.
-enum Collection<'a> {
-    Stage(StageKind, &'a str),
-    Source(&'a str),
-}
-
-fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(Collection) -> Option<String>) -> Vec<StageInstance> {
+fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(StageKind, &str) -> Option<String>) -> Vec<StageInstance> {
     let json = stage_view(exp);
     let mut keys: BTreeMap<StageKind, StageKey> = BTreeMap::new();
     let mut out = Vec::new();
@@ -357,15 +349,10 @@ fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(Collection) -> Option<
         let mut relabels = BTreeMap::new();
         if READS_RELABELS.contains(&spec.kind) {
             for (kind, key) in inputs.iter().filter(|(k, _)| matches!(k, StageKind::Demos | StageKind::Deploy)) {
-                if let Some(digest) = manifest(Collection::Stage(*kind, key)) {
+                if let Some(digest) = manifest(*kind, key) {
                     relabels.insert(kind.name().to_string(), digest);
                 }
             }
-        }
-        if let (StageKind::Demos, Some(source)) = (spec.kind, &exp.data.source)
-            && let Some(digest) = manifest(Collection::Source(source))
-        {
-            relabels.insert("data.source".to_string(), digest);
         }
         let mut hashed = serde_json::json!({ "reads": reads, "inputs": inputs, "version": spec.version });
         if !relabels.is_empty() {
