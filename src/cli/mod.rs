@@ -14,7 +14,9 @@ mod cancel;
 mod check;
 mod demos;
 mod expand;
+mod export;
 mod inspect;
+mod label;
 mod logging;
 mod printer;
 mod replay;
@@ -90,12 +92,18 @@ pub enum Command {
     /// Replay an episode's or a list's actions in a task and print each step's observations.
     #[command(after_help = replay::EXAMPLES)]
     Replay(replay::ReplayArgs),
+    /// Write a directory's episode files as a robomimic HDF5 file or a LeRobot v3 dataset.
+    #[command(after_help = export::EXAMPLES)]
+    Export(export::ExportArgs),
     /// Benchmarks (`bench sim`, `bench model`).
     #[command(subcommand, after_help = bench::EXAMPLES)]
     Bench(bench::BenchCommand),
     /// Serve a simulated task over the robot protocol (`serve sim`).
     #[command(subcommand, after_help = serve::EXAMPLES)]
     Serve(serve::ServeCommand),
+    /// Give a recorded episode its outcome (a labels manifest beside the episode files).
+    #[command(after_help = label::EXAMPLES)]
+    Label(label::LabelArgs),
 }
 
 /// Overrides shared by the commands that load an experiment.
@@ -183,8 +191,10 @@ pub fn run(command: Command, printer: &Printer) -> anyhow::Result<ExitStatus> {
         Command::Demos(args) => demos::run(&args, printer),
         Command::Inspect(args) => inspect::run(&args, printer),
         Command::Replay(args) => replay::run(&args, printer),
+        Command::Export(args) => export::run(&args, printer),
         Command::Bench(command) => bench::run(&command, printer),
         Command::Serve(command) => serve::run(&command, printer),
+        Command::Label(args) => label::run(&args, printer),
     }
 }
 
