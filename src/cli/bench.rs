@@ -1,18 +1,22 @@
-//! `pacl bench sim` and `pacl bench model`: the figures that speed goals are stated in. What they
-//! measure lives with what is measured (`sim::bench`, `model::bench`); this file parses the flags
-//! and prints.
+//! `pacl bench sim`, `pacl bench model` and `pacl bench robot`: the figures that speed goals are
+//! stated in. What they measure lives with what is measured (`sim::bench`, `model::bench`,
+//! `robot::bench`); this file parses the flags and prints.
+
+use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
 use super::run::ModelBackend;
 use super::tasks::parse_task;
-use super::{ExitStatus, Printer};
+use super::{ConfigArgs, ExitStatus, Printer};
 use crate::model::bench::{self as model_bench, BenchOptions};
-use crate::sim::{self, TaskId, env::SUBSTEPS};
+use crate::robot::bench::{self as robot_bench, RobotBenchOptions};
+use crate::sim::{self, Cameras, TaskId, env::SUBSTEPS};
 
 pub const EXAMPLES: &str = "Examples:
   pacl bench sim --task lift --json
-  pacl bench model --json --threads 2 --only train_step_b256,sample_n12_ddim10";
+  pacl bench model --json --threads 2 --only train_step_b256,sample_n12_ddim10
+  pacl bench robot experiments/quickstart.toml --candidates 12 --json";
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -26,6 +30,51 @@ pub enum BenchCommand {
         after_help = "Examples:\n  pacl bench model --json\n  pacl bench model --backend tch --threads 2 --shards 1 --only train_step_b256"
     )]
     Model(BenchModelArgs),
+    /// The robot protocol on loopback against a simulated robot: the async control loop at N
+    /// candidates with an experiment's networks (99th-percentile control period and inference
+    /// latency), and the protocol's overhead per step.
+    #[command(
+        after_help = "Examples:\n  pacl bench robot experiments/quickstart.toml --json\n  pacl bench robot experiments/quickstart.toml --cameras agentview,robot0_eye_in_hand   # --features render"
+    )]
+    Robot(BenchRobotArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchRobotArgs {
+    /// Experiment whose task, networks and DDIM steps are timed: its first run that ranks
+    /// candidates with a critic (else its first run).
+    #[arg(value_name = "FILE", default_value = "experiments/quickstart.toml")]
+    pub file: PathBuf,
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Candidates per decision (N).
+    #[arg(long, default_value_t = 12)]
+    pub candidates: usize,
+    /// Async episodes, one after another.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: usize,
+    /// Control steps per async episode.
+    #[arg(long, default_value_t = 200)]
+    pub steps: u32,
+    /// Sync steps timed each way (in process and over loopback) for the protocol's overhead.
+    #[arg(long, default_value_t = 400)]
+    pub protocol_steps: usize,
+    /// Cameras the simulated robot renders into every observation (comma separated; needs
+    /// `--features render`).
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels for `--cameras`.
+    #[arg(long, default_value_t = 84)]
+    pub image_size: u32,
+    /// Backend of the networks.
+    #[arg(long, value_enum, default_value_t)]
+    pub backend: ModelBackend,
+    /// Worker threads of the CPU backend (0: the machine's default).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Print the figures as one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -71,6 +120,7 @@ pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStat
     match command {
         BenchCommand::Sim(args) => bench_sim(args, printer),
         BenchCommand::Model(args) => bench_model(args, printer),
+        BenchCommand::Robot(args) => bench_robot(args, printer),
     }
 }
 
@@ -115,5 +165,67 @@ fn bench_model(args: &BenchModelArgs, printer: &Printer) -> anyhow::Result<ExitS
             )?;
         }
     }
+    Ok(ExitStatus::Success)
+}
+
+fn bench_robot(args: &BenchRobotArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    let expanded = match crate::config::load(&args.file, &args.config.overrides()) {
+        Ok(expanded) => expanded,
+        Err(invalid) => {
+            eprint!("{}", invalid.rendered);
+            return Ok(ExitStatus::Invalid);
+        }
+    };
+    let runs: Vec<_> = expanded.runs.into_iter().map(|r| r.experiment).collect();
+    let exp = runs.iter().find(|e| crate::methods::critic(e).is_some()).unwrap_or(&runs[0]);
+    if args.threads > 0 {
+        // The CPU backend runs on rayon's global pool.
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
+    }
+    let device = crate::model::BackendKind::from(args.backend).device()?;
+    let opts = RobotBenchOptions {
+        candidates: args.candidates,
+        episodes: args.episodes,
+        steps: args.steps,
+        protocol_steps: args.protocol_steps,
+        cameras: Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size },
+    };
+    let r = robot_bench::bench_robot(exp, &opts, &device)?;
+    if args.json {
+        writeln!(printer, "{}", serde_json::to_string(&r)?)?;
+        return Ok(ExitStatus::Success);
+    }
+    let a = &r.async_loop;
+    writeln!(
+        printer,
+        "{} at {} Hz ({:.0} ms), N = {}, {} DDIM steps, critic {}",
+        r.task, r.control_hz, r.period_ms, r.candidates, r.ddim_steps, r.critic
+    )?;
+    writeln!(
+        printer,
+        "async: {} episodes, {} steps: control period p99 {:.1} ms (mean {:.1}, max {:.1}); inference p99 {:.1} ms (mean {:.1}); chunks {} sent, {} late, {} dropped: {}",
+        a.episodes,
+        a.steps,
+        a.control_period_p99_ms,
+        a.control_period_mean_ms,
+        a.control_period_max_ms,
+        a.inference_p99_ms,
+        a.inference_mean_ms,
+        a.chunks_sent,
+        a.chunks_late,
+        a.chunks_dropped,
+        if a.holds_rate { "holds the rate" } else { "does not hold the rate" }
+    )?;
+    let p = &r.protocol;
+    let cameras = if r.cameras.is_empty() {
+        "no cameras".to_string()
+    } else {
+        format!("{} at {}×{}", r.cameras.join(", "), r.image_size, r.image_size)
+    };
+    writeln!(
+        printer,
+        "protocol ({cameras}, {} B per observation): step {:.3} ms over loopback, {:.3} ms in process: overhead {:.3} ms",
+        p.observation_bytes, p.loopback_step_ms, p.in_process_step_ms, p.overhead_ms
+    )?;
     Ok(ExitStatus::Success)
 }

@@ -9,11 +9,12 @@ use clap::{Args, Subcommand};
 use super::tasks::parse_task;
 use super::{ExitStatus, Printer};
 use crate::robot::{sim_server::SimRobot, wire};
-use crate::sim::TaskId;
+use crate::sim::{Cameras, TaskId};
 
 pub const EXAMPLES: &str = "Examples:
   pacl serve sim --task lift --port 50051
-  pacl serve sim --task square --port 0      # a free port, printed as `listening on 127.0.0.1:PORT`";
+  pacl serve sim --task square --port 0      # a free port, printed as `listening on 127.0.0.1:PORT`
+  pacl serve sim --task lift --cameras agentview,robot0_eye_in_hand   # needs --features render";
 
 #[derive(Debug, Subcommand)]
 pub enum ServeCommand {
@@ -37,12 +38,20 @@ pub struct SimArgs {
     /// Sessions served at once (each one simulation).
     #[arg(long, default_value_t = 256)]
     pub max_sessions: u32,
+    /// Cameras rendered into every observation sent (comma separated; `pacl tasks show T` lists
+    /// the task's). Needs pacl built with `--features render`.
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels for `--cameras`.
+    #[arg(long, default_value_t = 84)]
+    pub image_size: u32,
 }
 
 pub fn run(command: &ServeCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
     match command {
         ServeCommand::Sim(args) => {
-            let robot = SimRobot::new(args.task, args.max_sessions)?;
+            let cameras = Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
+            let robot = SimRobot::new(args.task, args.max_sessions)?.with_cameras(cameras).context("--cameras")?;
             let listener = std::net::TcpListener::bind((args.host.as_str(), args.port))
                 .with_context(|| format!("listening on {}:{}", args.host, args.port))?;
             let server = wire::spawn(Arc::new(robot), listener)?;

@@ -245,6 +245,31 @@ fn critic_options(exp: &Experiment, c: &crate::config::Critic, state_dim: usize,
     opts
 }
 
+/// The experiment's policy, and the critic that ranks its candidates (the method's, else
+/// `[critic]`'s; `None` where the run ranks with none), both freshly initialised from the run's
+/// seed, with normalisers fitted on `episodes`: what `pacl bench robot` decides chunks with.
+/// A decision's wall time does not depend on the weights, only on the networks' shapes.
+pub fn untrained_decider(
+    exp: &Experiment,
+    episodes: &[Episode],
+    device: &Device,
+) -> Result<(DiffusionChunkPolicy, Option<CriticChunkScorer>), StageError> {
+    use burn::module::Module;
+    let data = ChunkDataset::from_episodes(episodes, &exp.policy.obs_keys)?;
+    let norms = fit_normalizers(&data);
+    let opts = policy_options(exp, data.state_dim, data.action_dim);
+    let ad = device.clone().autodiff();
+    let model = seeded_init(device, exp.seed, || DiffusionPolicy::new(&opts, &ad));
+    let trainer = PolicyTrainer::from_model(opts, TrainOptions::default(), model);
+    let policy = DiffusionChunkPolicy::new(trainer, norms.clone(), exp.inference.ddim_steps.get() as usize, device);
+    let scorer = methods::critic(exp).map(|settings| {
+        let opts = critic_options(exp, &settings, data.state_dim, data.action_dim);
+        let critic = seeded_init(device, exp.seed ^ 0xC217, || Critic::new(&opts, &ad)).valid();
+        CriticChunkScorer { critic, opts, norms, device: device.clone() }
+    });
+    Ok((policy, scorer))
+}
+
 /// Refuses evaluation seeds that collection stage `kind` already used (`collected`, from its
 /// output `dir`): the evaluation's initial states must be new, unseen by the data the policy and
 /// the critic learned from.

@@ -14,6 +14,7 @@
 //!
 //! docs/robot.md describes the exchange, the limits and what is and is not built.
 
+pub mod bench;
 pub mod client;
 pub mod sim_server;
 pub mod wire;

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use super::{
-    ActionSpace, Blending, Capabilities, Chunk, ControlMode, Demonstrator, EpisodeEnd, Event, Labeller,
+    ActionSpace, Blending, CameraSpec, Capabilities, Chunk, ControlMode, Demonstrator, EpisodeEnd, Event, Labeller,
     PROTOCOL_VERSION, QueueCounts, Refusal, Request, Robot, RobotOutcome, RobotSession, Stamped,
 };
 use crate::episode::{Environment, Observation};
@@ -20,6 +20,8 @@ pub struct SimRobot {
     task: TaskId,
     compiled: Arc<CompiledTask>,
     capabilities: Capabilities,
+    /// Cameras rendered into every observation it sends (none by default).
+    cameras: sim::Cameras,
     open: Arc<AtomicU32>,
 }
 
@@ -53,7 +55,26 @@ impl SimRobot {
             max_steps: env.horizon() as u32,
             max_sessions,
         };
-        Ok(SimRobot { task, compiled, capabilities, open: Arc::new(AtomicU32::new(0)) })
+        Ok(SimRobot {
+            task,
+            compiled,
+            capabilities,
+            cameras: sim::Cameras::default(),
+            open: Arc::new(AtomicU32::new(0)),
+        })
+    }
+
+    /// Renders `cameras` into every observation it sends, and says so in its capabilities.
+    /// Refused where the task lacks a camera, or the build cannot render (`--features render`).
+    pub fn with_cameras(mut self, cameras: sim::Cameras) -> Result<SimRobot, sim::CameraError> {
+        cameras.apply(SimEnv::new(&self.compiled))?;
+        self.capabilities.cameras = cameras
+            .names
+            .iter()
+            .map(|name| CameraSpec { name: name.clone(), width: cameras.width, height: cameras.height })
+            .collect();
+        self.cameras = cameras;
+        Ok(self)
     }
 }
 
@@ -70,7 +91,7 @@ impl Robot for SimRobot {
         }
         Ok(Box::new(SimSession {
             task: self.task,
-            env: SimEnv::new(&self.compiled),
+            env: self.cameras.apply(SimEnv::new(&self.compiled)).expect("the cameras were checked at `with_cameras`"),
             running: None,
             async_ended: false,
             open: self.open.clone(),

@@ -201,7 +201,8 @@ impl Default for Cameras {
 }
 
 impl Cameras {
-    fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
+    /// `env` rendering these cameras into every observation (`env` itself when there are none).
+    pub fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
         if self.names.is_empty() {
             return Ok(env);
         }
