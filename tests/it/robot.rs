@@ -201,3 +201,56 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     assert!(log.contains("resuming: episodes finished by an earlier attempt"), "{log}");
     assert_eq!(kept(&evaluate), 0);
 }
+
+/// `pacl serve sim --cameras`: without the `render` feature refused by name; with it, every
+/// observation the client receives carries each camera's frame, exactly the frame the same
+/// simulation renders in process.
+#[test]
+fn served_cameras_need_the_render_feature_or_reach_the_client_as_rendered() {
+    use pacl::episode::Environment;
+    use pacl::robot::client::{RobotEnv, RobotSettings, SafetyLimits};
+    use pacl::robot::{Blending, ControlMode, sim_server::SimRobot, wire};
+    use pacl::sim::{self, Cameras, TaskId};
+    let names = ["agentview", "robot0_eye_in_hand"];
+    let cameras = Cameras { names: names.map(String::from).to_vec(), width: 32, height: 24 };
+    let robot = SimRobot::new(TaskId::Lift, 1).unwrap().with_cameras(cameras.clone());
+    if !cfg!(feature = "render") {
+        let err = robot.err().expect("cameras refused without the render feature").to_string();
+        assert!(err.contains("--features render"), "{err}");
+        let out =
+            pacl().args(["serve", "sim", "--task", "lift", "--port", "0", "--cameras", "agentview"]).output().unwrap();
+        assert_eq!(out.status.code(), Some(1));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--features render"));
+        return;
+    }
+    let server =
+        wire::spawn(std::sync::Arc::new(robot.unwrap()), std::net::TcpListener::bind("127.0.0.1:0").unwrap()).unwrap();
+    let address = server.address.to_string();
+    let settings = RobotSettings {
+        addresses: vec![address.clone()],
+        identity: "sim:lift".into(),
+        control_hz: 20.0,
+        max_steps: 5,
+        limits: SafetyLimits { max_linear_speed: 10.0, max_angular_speed: 100.0, workspace: None },
+        watchdog: Duration::from_secs(5),
+        grace: Duration::from_secs(5),
+        mode: ControlMode::Sync,
+        blending: Blending::Switch,
+        queue_threshold: 0.5,
+    };
+    let mut remote = RobotEnv::open(settings, &address).unwrap();
+    assert_eq!(remote.capabilities().cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(), names);
+    let compiled = sim::compile(TaskId::Lift).unwrap();
+    let mut local = cameras.apply(sim::SimEnv::new(&compiled)).unwrap();
+    let (mut got, mut want) = (remote.reset(3), local.reset(3));
+    for step in 0..4 {
+        for name in names {
+            let (g, w) = (&got.images[name], &want.images[name]);
+            assert_eq!((g.width, g.height, g.rgb.len()), (32, 24, 32 * 24 * 3), "{name} at step {step}");
+            assert!(g.rgb == w.rgb, "{name} at step {step}: the served frame is not the rendered one");
+            assert!(g.rgb.iter().any(|&b| b != g.rgb[0]), "{name} is blank");
+        }
+        let action = [0.3, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+        (got, want) = (remote.step(&action).observation, local.step(&action).observation);
+    }
+}
