@@ -7,6 +7,10 @@
 //! steps; environment steps run in parallel with rayon. The sampling noise of each call is drawn
 //! from a generator seeded by the episode's seed and the step, so an episode depends on its seed
 //! only, not on how many environments run beside it.
+//!
+//! Environments that run their own control loop (robots in `async` mode) are driven instead by
+//! `run_realtime`: one thread per environment, a chunk decided whenever the robot's queue runs
+//! low, the executed steps recorded as they come (LeRobot's asynchronous inference).
 
 use std::collections::VecDeque;
 
@@ -15,7 +19,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-use crate::episode::{EPISODE_SCHEMA_VERSION, Environment, Episode, EpisodeMeta, Fault, Observation, Outcome, Source};
+use crate::episode::{
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
+    RobotEpisode, Source, Timing,
+};
 use crate::sim::TaskId;
 
 /// Proposes action chunks for a batch of observation windows.
@@ -79,6 +86,8 @@ struct Running {
     queue: VecDeque<Vec<f32>>,
     steps: usize,
     decisions: u64,
+    /// Wall time of each decision that gave this episode a chunk (its batch's), ms.
+    inference_ms: Vec<f64>,
     ended: bool,
     /// The environment's fault after the last step, if any.
     fault: Option<Fault>,
@@ -126,13 +135,46 @@ pub fn run_episodes(
     spec: &RolloutSpec,
     on_episode: &(dyn Fn(&Episode) + Sync),
 ) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    let mut report = |episode: &Episode, _: Option<&Decision>| {
+        on_episode(episode);
+        Ok(())
+    };
+    run_remaining(envs, seeds, vec![None; seeds.len()], policy, scorer, spec, &mut report)
+}
+
+/// What [`run_remaining`] calls as each episode ends, with the first decision when the episode
+/// is episode 0 (that decision's only record): keeping it (a stage's partial directory) may
+/// fail, which stops the rollout.
+pub type OnEpisode<'a> =
+    dyn FnMut(&Episode, Option<&Decision>) -> Result<(), Box<dyn std::error::Error + Send + Sync>> + 'a;
+
+/// [`run_episodes`] resuming an interrupted rollout: `done[i]` is episode `i` if an earlier
+/// attempt finished it (kept as it ended), and only the others run. Episodes depend on their
+/// seed only, so the result is the uninterrupted rollout's; the first decision is returned only
+/// if episode 0 ran now. With nothing left to run, `envs` is not used (it may be empty).
+pub fn run_remaining(
+    envs: Vec<Box<dyn Environment>>,
+    seeds: &[u64],
+    done: Vec<Option<Episode>>,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    spec: &RolloutSpec,
+    on_episode: &mut OnEpisode,
+) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    assert_eq!(done.len(), seeds.len(), "one entry of `done` per seed");
+    let mut pending: VecDeque<usize> = (0..seeds.len()).filter(|&i| done[i].is_none()).collect();
+    let mut finished = done;
+    if pending.is_empty() {
+        return Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), None));
+    }
     assert!(!envs.is_empty(), "run_episodes needs at least one environment");
     assert!(spec.candidates >= 1 && spec.action_horizon >= 1 && spec.obs_horizon >= 1);
     let candidates = if scorer.is_some() { spec.candidates } else { 1 };
     let mut slots: Vec<Slot> = envs.into_iter().map(|env| Slot { env, current: None }).collect();
-    let mut pending: VecDeque<usize> = (0..seeds.len()).collect();
+    if slots.iter_mut().all(|s| s.env.realtime().is_some()) {
+        return run_realtime(slots, seeds, pending, finished, policy, scorer, candidates, spec, on_episode);
+    }
     let mut aborts = vec![0u32; seeds.len()];
-    let mut finished: Vec<Option<Episode>> = vec![None; seeds.len()];
     let mut first_decision = None;
     let fail = |finished: Vec<Option<Episode>>, error| RolloutFailure {
         finished: finished.into_iter().flatten().collect(),
@@ -213,7 +255,14 @@ pub fn run_episodes(
             let mut run = slot.current.take().unwrap();
             match run.fault.take() {
                 None => {
-                    on_episode(&run.episode);
+                    if let Some(end) = slot.env.episode_end() {
+                        let aborted = aborts[run.index];
+                        record_robot_end(&mut run, end, aborted);
+                    }
+                    let decision = first_decision.as_ref().filter(|d: &&Decision| d.episode == run.index);
+                    if let Err(error) = on_episode(&run.episode, decision) {
+                        return Err(fail(finished, error));
+                    }
                     finished[run.index] = Some(run.episode);
                 }
                 Some(Fault::Failed(error)) => return Err(fail(finished, error)),
@@ -223,6 +272,176 @@ pub fn run_episodes(
         }
     }
     Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision))
+}
+
+/// What a worker of [`run_realtime`] reports.
+enum Reported {
+    Finished(Box<(Episode, Option<Decision>)>),
+    Failed(Box<dyn std::error::Error + Send + Sync>),
+}
+
+/// [`run_remaining`] on environments that run their own control loop (robots in `async` mode):
+/// one thread per environment runs its episodes one after another, each by
+/// [`run_realtime_episode`]; an abandoned episode is run again on the same environment (at most
+/// [`MAX_ABORTS`] times). Episodes are handed to `on_episode` on the calling thread, as they end.
+#[allow(clippy::too_many_arguments, reason = "run_remaining's settings, passed on")]
+fn run_realtime(
+    slots: Vec<Slot>,
+    seeds: &[u64],
+    pending: VecDeque<usize>,
+    mut finished: Vec<Option<Episode>>,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    candidates: usize,
+    spec: &RolloutSpec,
+    on_episode: &mut OnEpisode,
+) -> Result<(Vec<Episode>, Option<Decision>), RolloutFailure> {
+    let pending = std::sync::Mutex::new(pending);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let (tx, rx) = std::sync::mpsc::channel::<Reported>();
+    let mut first_decision = None;
+    let mut error = None;
+    std::thread::scope(|scope| {
+        for mut slot in slots {
+            let (pending, stop, tx) = (&pending, &stop, tx.clone());
+            scope.spawn(move || {
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                    let Some(index) = pending.lock().expect("lock").pop_front() else { return };
+                    let mut aborted = 0;
+                    let reported = loop {
+                        match run_realtime_episode(&mut slot, index, seeds[index], policy, scorer, candidates, spec) {
+                            Ok((mut run, decision)) => {
+                                if let Some(end) = slot.env.episode_end() {
+                                    record_robot_end(&mut run, end, aborted);
+                                }
+                                break Reported::Finished(Box::new((run.episode, decision)));
+                            }
+                            Err(Fault::Failed(error)) => break Reported::Failed(error),
+                            Err(Fault::Aborted(reason)) => {
+                                aborted += 1;
+                                tracing::warn!(episode = index, seed = seeds[index], reason, "episode abandoned");
+                                if aborted >= MAX_ABORTS {
+                                    break Reported::Failed(
+                                        format!(
+                                            "episode {index} (seed {}) was abandoned {MAX_ABORTS} times, last: {reason}",
+                                            seeds[index]
+                                        )
+                                        .into(),
+                                    );
+                                }
+                            }
+                        }
+                    };
+                    let failed = matches!(reported, Reported::Failed(_));
+                    if tx.send(reported).is_err() || failed {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for reported in rx {
+            match reported {
+                Reported::Finished(finished_episode) => {
+                    let (episode, decision) = *finished_episode;
+                    let index = episode.meta.episode_id as usize;
+                    if index == 0 && decision.is_some() {
+                        first_decision = decision;
+                    }
+                    if error.is_none()
+                        && let Err(e) = on_episode(&episode, first_decision.as_ref().filter(|_| index == 0))
+                    {
+                        error = Some(e);
+                        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                    }
+                    finished[index] = Some(episode);
+                }
+                Reported::Failed(e) => {
+                    error.get_or_insert(e);
+                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+            }
+        }
+    });
+    if let Some(error) = error {
+        return Err(RolloutFailure { finished: finished.into_iter().flatten().collect(), total: seeds.len(), error });
+    }
+    Ok((finished.into_iter().map(|e| e.expect("every seed ran")).collect(), first_decision))
+}
+
+/// One episode on an environment that runs its own control loop, with LeRobot's asynchronous
+/// inference: a chunk is decided from the latest observation (the `N` candidates and the
+/// critic's choice) and queued to start at that observation's step whenever at most
+/// `queue_threshold · H_a` of the queued actions are left, while the robot goes on executing;
+/// the steps it executed meanwhile (its queue's, or holds) are recorded as they come. Returns
+/// the episode and its first decision.
+fn run_realtime_episode(
+    slot: &mut Slot,
+    index: usize,
+    seed: u64,
+    policy: &dyn ChunkPolicy,
+    scorer: Option<&dyn ChunkScorer>,
+    candidates: usize,
+    spec: &RolloutSpec,
+) -> Result<(Running, Option<Decision>), Fault> {
+    slot.current = None;
+    let realtime = slot.env.realtime().expect("a real-time environment");
+    let threshold = realtime.queue_threshold();
+    let observation = realtime.start(seed)?;
+    slot.current = Some(start(slot.env.as_ref(), index, seed, observation, spec));
+    let horizon = slot.env.horizon();
+    let (mut first_decision, mut chunks, mut queued_until, mut steps) = (None, 0u64, 0u64, 0u64);
+    loop {
+        let h_a = spec.action_horizon.min(policy.prediction_horizon()) as u64;
+        if queued_until.saturating_sub(steps) as f64 <= threshold * h_a as f64 {
+            let decision = decide(std::slice::from_mut(slot), &[0], policy, scorer, candidates, spec).pop();
+            first_decision = first_decision.or(decision);
+            let chunk: Vec<Vec<f32>> = slot.current.as_mut().expect("running").queue.drain(..).collect();
+            queued_until = steps + chunk.len() as u64;
+            slot.env.realtime().expect("real-time").queue_chunk(chunks, steps, &chunk)?;
+            chunks += 1;
+        }
+        // Every step executed while the chunk was decided, waiting for one.
+        let mut wait = true;
+        while let Some(executed) = slot.env.realtime().expect("real-time").executed(wait)? {
+            wait = false;
+            let run = slot.current.as_mut().expect("running");
+            run.episode.push(&run.observation, &executed.action);
+            run.steps += 1;
+            steps = executed.steps;
+            if executed.success {
+                run.episode.outcome = Outcome::Success;
+            }
+            run.observation = executed.observation;
+            let state = run.observation.concat(&spec.obs_keys).expect("observation keys checked at start");
+            run.history.pop_front();
+            run.history.push_back(state);
+            if executed.done || run.steps >= horizon {
+                return Ok((slot.current.take().expect("running"), first_decision));
+            }
+        }
+    }
+}
+
+/// Records a robot's account of the episode `run` that ended: its outcome (which overrides the
+/// steps' success flags), who labelled it, the robot and the episode's timing.
+fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u32) {
+    let period_ms = 1e3 / end.control_hz.max(1e-9);
+    let jitter: Vec<f64> = end.control_periods_ms.iter().map(|p| (p - period_ms).abs()).collect();
+    run.episode.outcome = end.outcome;
+    run.episode.labelled_by = Some(end.labelled_by);
+    run.episode.robot = Some(RobotEpisode {
+        identity: end.identity,
+        mode: end.mode.into(),
+        reason: end.reason,
+        aborted_attempts,
+        inference_ms: Timing::of(&run.inference_ms),
+        control_period_ms: Timing::of(&end.control_periods_ms),
+        jitter_ms: Timing::of(&jitter),
+        chunks_sent: end.chunks_sent,
+        chunks_late: end.chunks_late,
+        chunks_dropped: end.chunks_dropped,
+    });
 }
 
 fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observation, spec: &RolloutSpec) -> Running {
@@ -252,6 +471,7 @@ fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observatio
         queue: VecDeque::new(),
         steps: 0,
         decisions: 0,
+        inference_ms: Vec::new(),
         ended: false,
         fault: None,
     }
@@ -283,6 +503,7 @@ fn decide(
         noise.extend((0..candidates * horizon * action_dim).map(|_| rng.sample::<f32, _>(StandardNormal)));
         draws.push(rng.random::<f32>());
     }
+    let started = std::time::Instant::now();
     let proposed = policy.propose(&obs, batch, candidates, &noise);
     assert_eq!(proposed.len(), batch * candidates * horizon * action_dim, "policy output shape");
     // Keep the executed part of each chunk: [B·N, H_a, D_a].
@@ -296,6 +517,8 @@ fn decide(
         Some(s) if candidates > 1 => s.score(&obs, batch, candidates, &executed),
         _ => vec![0.0; batch * candidates],
     };
+    // The batch's latency is each of its episodes' (they waited for all of it).
+    let inference_ms = started.elapsed().as_secs_f64() * 1e3;
     let chunk_len = h_a * action_dim;
     let mut decisions = Vec::with_capacity(batch);
     for (b, &i) in needy.iter().enumerate() {
@@ -305,6 +528,7 @@ fn decide(
             Choice::Softmax { temperature } => softmax_candidate(own, temperature, draws[b]),
         };
         let run = slots[i].current.as_mut().unwrap();
+        run.inference_ms.push(inference_ms);
         let start = (b * candidates + chosen) * chunk_len;
         for action in executed[start..start + chunk_len].chunks_exact(action_dim) {
             run.queue.push_back(action.iter().map(|a| a.clamp(-1.0, 1.0)).collect());
@@ -614,5 +838,45 @@ mod tests {
         let err = run_episodes(faulty(0, Some(2)), &seeds, &SignPolicy, None, &spec(1), &|_| {}).unwrap_err();
         assert_eq!(err.finished, clean[..2].to_vec());
         assert_eq!(err.to_string(), "2 of 4 episodes finished before the rollout stopped: the robot is gone");
+    }
+
+    #[test]
+    fn a_rollout_resumed_from_its_kept_episodes_equals_an_uninterrupted_one() {
+        let seeds: Vec<u64> = (0..4).collect();
+        let (clean, _) = run_episodes(envs(1), &seeds, &SignPolicy, None, &spec(1), &|_| {}).unwrap();
+        // The first attempt fails at seed 2, having kept the episodes before it as they ended.
+        let mut kept: Vec<Option<Episode>> = vec![None; seeds.len()];
+        {
+            let mut keep = |e: &Episode, _: Option<&Decision>| {
+                kept[e.meta.episode_id as usize] = Some(e.clone());
+                Ok(())
+            };
+            let failed =
+                run_remaining(faulty(0, Some(2)), &seeds, vec![None; 4], &SignPolicy, None, &spec(1), &mut keep);
+            assert_eq!(failed.unwrap_err().finished.len(), 2);
+        }
+        assert_eq!(kept.iter().flatten().count(), 2);
+        // The rerun runs only the episodes left, and ends where the uninterrupted run did.
+        let mut ran = Vec::new();
+        let mut record = |e: &Episode, _: Option<&Decision>| {
+            ran.push(e.meta.episode_id);
+            Ok(())
+        };
+        let (resumed, decision) =
+            run_remaining(envs(1), &seeds, kept, &SignPolicy, None, &spec(1), &mut record).unwrap();
+        assert_eq!(resumed, clean);
+        assert_eq!(ran, [2, 3]);
+        assert!(decision.is_none(), "episode 0 was decided by the first attempt");
+        // Nothing left: no environment is needed.
+        let all = clean.iter().cloned().map(Some).collect();
+        let (again, _) =
+            run_remaining(Vec::new(), &seeds, all, &SignPolicy, None, &spec(1), &mut |_, _| Ok(())).unwrap();
+        assert_eq!(again, clean);
+        // A keeper that cannot keep stops the rollout.
+        let err = run_remaining(envs(1), &seeds, vec![None; 4], &SignPolicy, None, &spec(1), &mut |_, _| {
+            Err("disk full".into())
+        })
+        .unwrap_err();
+        assert!(err.to_string().ends_with("disk full"), "{err}");
     }
 }

@@ -1,6 +1,7 @@
 //! The robot backend on loopback: the quickstart's smoke profile against `pacl serve sim` gives
 //! the numbers of `backend = "sim"`, and a server killed mid-run fails the run promptly and
-//! cleanly, a rerun against a restarted server (on a new port) finishing it from the cache.
+//! cleanly, keeping the finished episodes, a rerun against a restarted server (on a new port)
+//! finishing it from the cache and the kept episodes.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -108,6 +109,49 @@ fn the_smoke_profile_against_serve_sim_gives_the_simulators_numbers() {
     assert_eq!(sim.len(), 6);
     for (s, r) in sim.iter().zip(&robot) {
         assert_eq!((s.meta.seed, s.outcome, &s.low_dim, &s.actions), (r.meta.seed, r.outcome, &r.low_dim, &r.actions));
+        // The robot's own record, read back from the file: identity, labeller, timing, chunks.
+        assert!(s.robot.is_none() && s.labelled_by.is_none(), "simulated episodes are as before");
+        let record = r.robot.as_ref().expect("a robot record");
+        assert_eq!((record.identity.as_str(), record.mode.as_str()), ("sim:lift", "sync"));
+        assert_eq!(r.labelled_by, Some(pacl::episode::Labeller::Detector));
+        assert!(r.meta.producer.starts_with("pretrain:"), "{}", r.meta.producer);
+        let steps = r.len() as u64;
+        assert_eq!((record.control_period_ms.count, record.chunks_sent, record.chunks_dropped), (steps, steps, 0));
+        assert_eq!(record.inference_ms.count, steps.div_ceil(8), "one decision per 8-step chunk");
+        assert!(record.inference_ms.p99 > 0.0 && record.inference_ms.max >= record.inference_ms.p99);
+    }
+    // The robot's evaluation episodes are kept as episode files too.
+    for entry in std::fs::read_dir(robot_out.join("stages").join("evaluate")).unwrap() {
+        let dir = entry.unwrap().path();
+        let episodes = pacl::episode_file::read_dir(&dir.join("episodes")).unwrap();
+        assert!(!episodes.is_empty() && episodes.iter().all(|e| e.robot.is_some()), "{}", dir.display());
+    }
+}
+
+/// `robot.mode = "async"`: the whole smoke run against `pacl serve sim`, the robot executing at
+/// 20 Hz on its own clock while the policy decides (default `--jobs`: the stages share the
+/// server's sessions).
+#[test]
+fn the_smoke_profile_runs_in_async_mode_at_the_control_rate() {
+    let (mut server, address) = serve_lift();
+    let out = scratch("robot-smoke-async");
+    let output = pacl().args(smoke(&out, Some(&address), &["--set", "robot.mode=\"async\""])).output().unwrap();
+    server.kill();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(measured(&out).len(), 4, "demos, deploy and two evaluations");
+    let episodes = deployed(&out);
+    assert_eq!(episodes.len(), 6);
+    for e in &episodes {
+        let record = e.robot.as_ref().expect("a robot record");
+        assert_eq!((record.identity.as_str(), record.mode.as_str()), ("sim:lift", "async"));
+        assert_eq!(e.labelled_by, Some(pacl::episode::Labeller::Detector));
+        let steps = e.len() as u64;
+        assert_eq!(record.control_period_ms.count, steps);
+        // A chunk at the start, then one whenever half of the 8 queued actions are left.
+        assert!(record.chunks_sent >= steps.div_ceil(8) && record.chunks_sent <= steps.div_ceil(4) + 1, "{record:?}");
+        assert_eq!(record.inference_ms.count, record.chunks_sent);
+        // On the robot's clock: the loop's periods average the 50 ms of 20 Hz.
+        assert!((record.control_period_ms.mean - 50.0).abs() < 10.0, "{record:?}");
     }
 }
 
@@ -118,25 +162,29 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     // More evaluation episodes, so that the server is killed while they run.
     let extra = ["--set", "eval.episodes=200"];
     let mut run = pacl().args(smoke(&out, Some(&address), &extra)).stderr(Stdio::piped()).spawn().unwrap();
-    // Kill the server once an evaluation is under way (its temporary output exists).
+    // Kill the server once an evaluation has kept a finished episode (in its partial directory).
     let evaluate = out.join("stages").join("evaluate");
+    let kept = |evaluate: &Path| -> usize {
+        let Ok(entries) = std::fs::read_dir(evaluate) else { return 0 };
+        entries
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(".partial-"))
+            .filter_map(|p| std::fs::read_dir(p.join("episodes")).ok())
+            .map(|files| files.filter(|f| f.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap")).count())
+            .sum()
+    };
     let started = Instant::now();
-    loop {
-        let running = std::fs::read_dir(&evaluate)
-            .is_ok_and(|mut entries| entries.any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".tmp-")));
-        if running {
-            break;
-        }
+    while kept(&evaluate) == 0 {
         assert!(run.try_wait().unwrap().is_none(), "the run ended before the server was killed");
-        assert!(started.elapsed() < Duration::from_secs(300), "no evaluation started");
+        assert!(started.elapsed() < Duration::from_secs(300), "no evaluation episode was kept");
         std::thread::sleep(Duration::from_millis(20));
     }
-    // Long enough for the evaluation to load its policy and connect, on a loaded machine too.
-    std::thread::sleep(Duration::from_millis(3000));
     server.kill();
     let killed = Instant::now();
     let output = run.wait_with_output().unwrap();
     assert!(killed.elapsed() < Duration::from_secs(30), "the run took {:?} to fail", killed.elapsed());
+    let finished = kept(&evaluate);
+    assert!(finished >= 1, "the finished evaluation episodes are kept");
     assert_eq!(output.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&output.stderr);
     // Killed mid-episode the connection is lost; on a machine so loaded that an evaluation had
@@ -153,6 +201,63 @@ fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     assert!(rerun.status.success(), "{}", String::from_utf8_lossy(&rerun.stderr));
     let stdout = String::from_utf8_lossy(&rerun.stdout);
     assert!(!stdout.contains(" 0 were cached"), "the new address kept the cache: {stdout}");
+    // The evaluations resumed at their next episode, and their partial directories are gone.
+    let log = std::fs::read_to_string(out.join("quickstart").join("pacl.log")).unwrap();
+    assert!(log.contains("resuming: episodes finished by an earlier attempt"), "{log}");
+    assert_eq!(kept(&evaluate), 0);
+}
+
+/// `pacl serve sim --cameras`: without the `render` feature refused by name; with it, every
+/// observation the client receives carries each camera's frame, exactly the frame the same
+/// simulation renders in process.
+#[test]
+fn served_cameras_need_the_render_feature_or_reach_the_client_as_rendered() {
+    use pacl::episode::Environment;
+    use pacl::robot::client::{RobotEnv, RobotSettings, SafetyLimits};
+    use pacl::robot::{Blending, ControlMode, sim_server::SimRobot, wire};
+    use pacl::sim::{self, Cameras, TaskId};
+    let names = ["agentview", "robot0_eye_in_hand"];
+    let cameras = Cameras { names: names.map(String::from).to_vec(), width: 32, height: 24 };
+    let robot = SimRobot::new(TaskId::Lift, 1).unwrap().with_cameras(cameras.clone());
+    if !cfg!(feature = "render") {
+        let err = robot.err().expect("cameras refused without the render feature").to_string();
+        assert!(err.contains("--features render"), "{err}");
+        let out =
+            pacl().args(["serve", "sim", "--task", "lift", "--port", "0", "--cameras", "agentview"]).output().unwrap();
+        assert_eq!(out.status.code(), Some(1));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--features render"));
+        return;
+    }
+    let server =
+        wire::spawn(std::sync::Arc::new(robot.unwrap()), std::net::TcpListener::bind("127.0.0.1:0").unwrap()).unwrap();
+    let address = server.address.to_string();
+    let settings = RobotSettings {
+        addresses: vec![address.clone()],
+        identity: "sim:lift".into(),
+        control_hz: 20.0,
+        max_steps: 5,
+        limits: SafetyLimits { max_linear_speed: 10.0, max_angular_speed: 100.0, workspace: None },
+        watchdog: Duration::from_secs(5),
+        grace: Duration::from_secs(5),
+        mode: ControlMode::Sync,
+        blending: Blending::Switch,
+        queue_threshold: 0.5,
+    };
+    let mut remote = RobotEnv::open(settings, &address).unwrap();
+    assert_eq!(remote.capabilities().cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(), names);
+    let compiled = sim::compile(TaskId::Lift).unwrap();
+    let mut local = cameras.apply(sim::SimEnv::new(&compiled)).unwrap();
+    let (mut got, mut want) = (remote.reset(3), local.reset(3));
+    for step in 0..4 {
+        for name in names {
+            let (g, w) = (&got.images[name], &want.images[name]);
+            assert_eq!((g.width, g.height, g.rgb.len()), (32, 24, 32 * 24 * 3), "{name} at step {step}");
+            assert!(g.rgb == w.rgb, "{name} at step {step}: the served frame is not the rendered one");
+            assert!(g.rgb.iter().any(|&b| b != g.rgb[0]), "{name} is blank");
+        }
+        let action = [0.3, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+        (got, want) = (remote.step(&action).observation, local.step(&action).observation);
+    }
 }
 
 /// `pacl serve sim --task transport` describes both arms over the wire: 14 action entries,
