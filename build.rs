@@ -30,6 +30,7 @@ fn main() {
     println!("cargo::rerun-if-env-changed=MUJOCO_DIR");
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     compile_protocol();
+    compile_foxglove_schemas();
     if env::var_os("DOCS_RS").is_some() {
         return;
     }
@@ -75,6 +76,25 @@ fn compile_protocol() {
     let descriptors = protox::compile([PROTO], ["proto"]).unwrap_or_else(|e| panic!("{PROTO}: {e}"));
     tonic_prost_build::configure()
         .compile_fds(descriptors)
+        .unwrap_or_else(|e| panic!("generating the code of {PROTO}: {e}"));
+}
+
+/// Compiles Foxglove's `proto/foxglove/CompressedImage.proto` into its prost message (for
+/// `foxglove`) and writes its schema, with the imported `google/protobuf/timestamp.proto`
+/// (protox's own copy), as the serialised `FileDescriptorSet` that MCAP image channels carry.
+fn compile_foxglove_schemas() {
+    const PROTO: &str = "proto/foxglove/CompressedImage.proto";
+    println!("cargo::rerun-if-changed={PROTO}");
+    let mut compiler = protox::Compiler::new(["proto"]).unwrap_or_else(|e| panic!("{PROTO}: {e}"));
+    compiler.include_imports(true).include_source_info(false);
+    compiler.open_file("foxglove/CompressedImage.proto").unwrap_or_else(|e| panic!("{PROTO}: {e}"));
+    let out = PathBuf::from(env::var_os("OUT_DIR").expect("set by cargo"));
+    fs::write(out.join("foxglove_descriptor_set.bin"), compiler.encode_file_descriptor_set())
+        .unwrap_or_else(|e| panic!("writing the descriptor set of {PROTO}: {e}"));
+    tonic_prost_build::configure()
+        .build_client(false)
+        .build_server(false)
+        .compile_fds(compiler.file_descriptor_set())
         .unwrap_or_else(|e| panic!("generating the code of {PROTO}: {e}"));
 }
 

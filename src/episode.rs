@@ -17,7 +17,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 /// Version of the episode layout written into episode files; bump on incompatible change.
-pub const EPISODE_SCHEMA_VERSION: u32 = 1;
+pub const EPISODE_SCHEMA_VERSION: u32 = 2;
 
 /// Where an episode came from: the paper's `D_h` (human / scripted demonstrator) or a rollout of a
 /// deployed policy (`D_s` or `D_f` depending on its outcome).

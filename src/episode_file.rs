@@ -5,11 +5,15 @@
 //!   control step `t` writes one message on each, at log time `t / control_hz` seconds. Messages
 //!   are JSON (`{"data": [..]}`) with a JSON Schema, so Foxglove and the official readers decode
 //!   them without our code;
-//! - camera images, when rendered, on `/obs/<camera>/image` as `foxglove.RawImage` (JSON,
-//!   `rgb8`, base64 data);
+//! - camera images, when rendered, on `/obs/<camera>/image` as Foxglove's well-known
+//!   `foxglove.CompressedImage` (protobuf, the schema a `FileDescriptorSet`, PNG data; the
+//!   `foxglove` module), one message per camera and step at the step's log time;
 //! - a metadata record `episode` (task, source `human | rollout`, seed, episode id, control rate,
 //!   schema version, producer = profile or policy checkpoint, observation dimensions, action
 //!   dimension) and a metadata record `outcome` (`label = success | failure`, `length`).
+//!
+//! Schema version 1 stored images as `foxglove.RawImage` (JSON, `rgb8`, base64 data); such
+//! files are still read.
 //!
 //! Files are written to a temporary name beside the target and renamed, so a reader never sees
 //! half a file; a truncated or foreign file fails with an error naming it.
@@ -22,6 +26,11 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Outcome, Source};
+use crate::foxglove;
+
+/// The oldest schema version this build reads: version 1 differs only in its images
+/// (`foxglove.RawImage`).
+const OLDEST_READ_SCHEMA_VERSION: u32 = 1;
 
 /// Errors reading or writing episode files; each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -36,27 +45,17 @@ pub enum EpisodeFileError {
 
 const VECTOR_SCHEMA: &str = r#"{"title":"pacl.Vector","type":"object","properties":{"data":{"type":"array","items":{"type":"number"}}},"required":["data"]}"#;
 
-const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
-
 #[derive(Serialize, Deserialize)]
 struct VectorMsg {
     data: Vec<f32>,
 }
 
-#[derive(Serialize, Deserialize)]
-struct Timestamp {
-    sec: u64,
-    nsec: u32,
-}
-
-#[derive(Serialize, Deserialize)]
+/// An image message of schema version 1 (`foxglove.RawImage` as JSON); only read.
+#[derive(Deserialize)]
 struct RawImageMsg {
-    timestamp: Timestamp,
-    frame_id: String,
     width: u32,
     height: u32,
     encoding: String,
-    step: u32,
     data: String,
 }
 
@@ -116,9 +115,10 @@ fn write_contents<W: std::io::Write + std::io::Seek>(
     let action_channel = writer.add_channel(vector, "/action", "json", &action_meta)?;
     let mut image_channels = Vec::new();
     if !episode.images.is_empty() {
-        let raw = writer.add_schema("foxglove.RawImage", "jsonschema", RAW_IMAGE_SCHEMA.as_bytes())?;
+        let schema = writer.add_schema(foxglove::SCHEMA_NAME, foxglove::ENCODING, foxglove::DESCRIPTOR_SET)?;
         for camera in episode.images.keys() {
-            let id = writer.add_channel(raw, &format!("/obs/{camera}/image"), "json", &BTreeMap::new())?;
+            let id =
+                writer.add_channel(schema, &format!("/obs/{camera}/image"), foxglove::ENCODING, &BTreeMap::new())?;
             image_channels.push((camera, id));
         }
     }
@@ -140,17 +140,7 @@ fn write_contents<W: std::io::Write + std::io::Seek>(
         let bytes = serde_json::to_vec(&VectorMsg { data: episode.action(t).to_vec() }).expect("vectors serialise");
         writer.write_to_known_channel(&header(action_channel), &bytes)?;
         for (camera, channel) in &image_channels {
-            let image = &episode.images[*camera][t];
-            let msg = RawImageMsg {
-                timestamp: Timestamp { sec: time / 1_000_000_000, nsec: (time % 1_000_000_000) as u32 },
-                frame_id: (*camera).clone(),
-                width: image.width,
-                height: image.height,
-                encoding: "rgb8".into(),
-                step: image.width * 3,
-                data: base64_encode(&image.rgb),
-            };
-            let bytes = serde_json::to_vec(&msg).expect("images serialise");
+            let bytes = foxglove::encode(&episode.images[*camera][t], camera, time);
             writer.write_to_known_channel(&header(*channel), &bytes)?;
         }
     }
@@ -166,7 +156,8 @@ fn write_contents<W: std::io::Write + std::io::Seek>(
         ("seed".to_string(), m.seed.to_string()),
         ("episode_id".to_string(), m.episode_id.to_string()),
         ("control_hz".to_string(), m.control_hz.to_string()),
-        ("schema_version".to_string(), m.schema_version.to_string()),
+        // The layout written is this build's, whichever version the episode was read from.
+        ("schema_version".to_string(), EPISODE_SCHEMA_VERSION.to_string()),
         ("producer".to_string(), m.producer.clone()),
         (producer_key.to_string(), m.producer.clone()),
         ("obs_dims".to_string(), serde_json::to_string(&episode.obs_dims).expect("map serialises")),
@@ -220,10 +211,13 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
         other => return Err(format_err(path, format!("unknown source `{other}`"))),
     };
     let schema_version: u32 = parse_num(path, e("schema_version")?, "schema_version")?;
-    if schema_version != EPISODE_SCHEMA_VERSION {
+    if !(OLDEST_READ_SCHEMA_VERSION..=EPISODE_SCHEMA_VERSION).contains(&schema_version) {
         return Err(format_err(
             path,
-            format!("schema version {schema_version}, this build reads {EPISODE_SCHEMA_VERSION}"),
+            format!(
+                "schema version {schema_version}, this build reads {OLDEST_READ_SCHEMA_VERSION} to \
+                 {EPISODE_SCHEMA_VERSION}"
+            ),
         ));
     }
     let meta = EpisodeMeta {
@@ -259,17 +253,19 @@ fn parse_episode(path: &Path, bytes: &[u8]) -> Result<Episode, EpisodeFileError>
         let message = message.map_err(|e| mcap_err(path, e))?;
         let topic = message.channel.topic.as_str();
         if let Some(camera) = topic.strip_prefix("/obs/").and_then(|t| t.strip_suffix("/image")) {
-            let msg: RawImageMsg =
-                serde_json::from_slice(&message.data).map_err(|err| format_err(path, format!("{topic}: {err}")))?;
-            let rgb = base64_decode(&msg.data).ok_or_else(|| format_err(path, format!("{topic}: bad base64")))?;
-            if rgb.len() != (msg.width * msg.height * 3) as usize {
-                return Err(format_err(path, format!("{topic}: image size does not match its data")));
-            }
-            episode.images.entry(camera.to_string()).or_default().push(Image {
-                width: msg.width,
-                height: msg.height,
-                rgb,
-            });
+            let image = match message.channel.schema.as_deref().map(|s| s.name.as_str()) {
+                Some(foxglove::SCHEMA_NAME) => {
+                    foxglove::decode(&message.data).map_err(|err| format_err(path, format!("{topic}: {err}")))?
+                }
+                Some("foxglove.RawImage") if schema_version == 1 => raw_image(path, topic, &message.data)?,
+                other => {
+                    return Err(format_err(
+                        path,
+                        format!("{topic}: image schema {other:?} in schema version {schema_version}"),
+                    ));
+                }
+            };
+            episode.images.entry(camera.to_string()).or_default().push(image);
             continue;
         }
         let msg: VectorMsg =
@@ -317,22 +313,17 @@ pub fn episode_file_name(episode: &Episode) -> String {
     format!("{}_{}_{:05}.mcap", episode.meta.task, source_name(episode.meta.source), episode.meta.episode_id)
 }
 
-const B64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-
-fn base64_encode(bytes: &[u8]) -> String {
-    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
-    for chunk in bytes.chunks(3) {
-        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
-        let n = (b[0] as u32) << 16 | (b[1] as u32) << 8 | b[2] as u32;
-        for (i, shift) in [18, 12, 6, 0].into_iter().enumerate() {
-            if i <= chunk.len() {
-                out.push(B64[(n >> shift) as usize & 63] as char);
-            } else {
-                out.push('=');
-            }
-        }
+/// An image of schema version 1: `foxglove.RawImage` JSON with `rgb8` base64 data.
+fn raw_image(path: &Path, topic: &str, bytes: &[u8]) -> Result<Image, EpisodeFileError> {
+    let msg: RawImageMsg = serde_json::from_slice(bytes).map_err(|err| format_err(path, format!("{topic}: {err}")))?;
+    if msg.encoding != "rgb8" {
+        return Err(format_err(path, format!("{topic}: encoding `{}`, expected `rgb8`", msg.encoding)));
     }
-    out
+    let rgb = base64_decode(&msg.data).ok_or_else(|| format_err(path, format!("{topic}: bad base64")))?;
+    if rgb.len() != (msg.width * msg.height * 3) as usize {
+        return Err(format_err(path, format!("{topic}: image size does not match its data")));
+    }
+    Ok(Image { width: msg.width, height: msg.height, rgb })
 }
 
 fn base64_decode(text: &str) -> Option<Vec<u8>> {
@@ -370,12 +361,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn base64_round_trips_all_lengths() {
-        for n in 0..10u8 {
-            let data: Vec<u8> = (0..n).map(|i| i.wrapping_mul(37)).collect();
-            assert_eq!(base64_decode(&base64_encode(&data)).unwrap(), data);
-        }
-        assert_eq!(base64_encode(b"Man"), "TWFu");
-        assert_eq!(base64_encode(b"Ma"), "TWE=");
+    fn base64_decodes_all_paddings() {
+        assert_eq!(base64_decode("TWFu").unwrap(), b"Man");
+        assert_eq!(base64_decode("TWE=").unwrap(), b"Ma");
+        assert_eq!(base64_decode("TQ==").unwrap(), b"M");
+        assert_eq!(base64_decode("").unwrap(), b"");
+        assert_eq!(base64_decode("TWF"), None);
+        assert_eq!(base64_decode("TW!u"), None);
     }
 }

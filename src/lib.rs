@@ -9,6 +9,7 @@ pub mod config;
 pub mod dataset;
 pub mod episode;
 pub mod episode_file;
+pub mod foxglove;
 pub mod methods;
 pub mod model;
 pub mod pipeline;

@@ -45,3 +45,51 @@ fn truncated_and_foreign_files_fail_naming_the_file() {
     assert!(read_episode(&missing).unwrap_err().to_string().contains("missing.mcap"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// An episode file of schema version 1 (images as `foxglove.RawImage` JSON with base64 data),
+/// written by pacl before version 2: still read, its frames exactly the ones it stored (3 steps,
+/// two 4×3 cameras, pixel `i` of step `t` and camera `c` = `7i + 31t + 101c` mod 256).
+#[test]
+fn episodes_of_schema_version_1_are_still_read() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/episode_v1_raw_image.mcap");
+    let episode = read_episode(&path).unwrap();
+    assert_eq!((episode.meta.schema_version, episode.len()), (1, 3));
+    assert_eq!(episode.images.keys().collect::<Vec<_>>(), ["agentview", "robot0_eye_in_hand"]);
+    for (c, frames) in episode.images.values().enumerate() {
+        for (t, image) in frames.iter().enumerate() {
+            let expected: Vec<u8> = (0..36u32).map(|i| (i * 7 + t as u32 * 31 + c as u32 * 101) as u8).collect();
+            assert_eq!((image.width, image.height, &image.rgb), (4, 3, &expected), "camera {c}, step {t}");
+        }
+    }
+    assert_eq!(episode.obs("robot0_eef_pos", 2), Some(&[0.2, 0.2, 0.3][..]));
+    // Written again, it is a file of this build's version, with the same contents.
+    let dir = tempdir("v1");
+    let again = dir.join("again.mcap");
+    write_episode(&again, &episode).unwrap();
+    let back = read_episode(&again).unwrap();
+    assert_eq!(back.meta.schema_version, pacl::episode::EPISODE_SCHEMA_VERSION);
+    assert_eq!((back.images, back.low_dim, back.actions), (episode.images, episode.low_dim, episode.actions));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The frames a demonstration rendered read back from its file exactly (PNG is lossless), both
+/// cameras on every step.
+#[cfg(feature = "render")]
+#[test]
+fn cameras_recorded_in_an_episode_read_back_exactly() {
+    let dir = tempdir("cameras");
+    let cameras = sim::Cameras { names: vec!["agentview".into(), "robot0_eye_in_hand".into()], width: 84, height: 84 };
+    let episode = sim::collect_demos_with(TaskId::Lift, 1, 5, Profile::Better, 1, &cameras, &|_| {}).unwrap().remove(0);
+    for frames in episode.images.values() {
+        assert_eq!(frames.len(), episode.len());
+    }
+    assert_eq!(episode.images.len(), 2);
+    let path = dir.join("ep.mcap");
+    write_episode(&path, &episode).unwrap();
+    assert_eq!(read_episode(&path).unwrap(), episode);
+    // PNG keeps files well below the raw frames' size.
+    let raw = episode.len() * 2 * 84 * 84 * 3;
+    let size = std::fs::metadata(&path).unwrap().len() as usize;
+    assert!(size < raw / 2, "{size} bytes for {raw} bytes of frames");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
