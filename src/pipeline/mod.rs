@@ -175,17 +175,25 @@ impl Environment for Limited {
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
 const MAX_LIVE_ENVS: usize = 64;
 
-fn environments(exp: &Experiment, n: usize) -> Result<Vec<Box<dyn Environment>>, StageError> {
+/// The cameras a stage that records episodes renders into every step: the policy's
+/// `policy.cameras` at `policy.image_size` (none for a low-dim policy).
+fn recorded_cameras(exp: &Experiment) -> sim::Cameras {
+    sim::Cameras::square(&exp.policy.cameras, exp.policy.image_size.get())
+}
+
+/// `n` environments of the experiment's backend; simulated ones render `cameras` into every
+/// observation (a robot sends what it has).
+fn environments(exp: &Experiment, n: usize, cameras: &sim::Cameras) -> Result<Vec<Box<dyn Environment>>, StageError> {
     if let Some(settings) = robot::client::RobotSettings::of(exp) {
         return Ok(robot::client::environments(&settings, n)?);
     }
     let compiled = sim::compile(sim::TaskId::try_from(exp.task)?)?;
-    Ok((0..n)
+    (0..n)
         .map(|_| {
-            Box::new(Limited { inner: sim::SimEnv::new(&compiled), horizon: exp.max_steps as usize })
-                as Box<dyn Environment>
+            let inner = cameras.apply(sim::SimEnv::new(&compiled)).map_err(sim::SimError::from)?;
+            Ok(Box::new(Limited { inner, horizon: exp.max_steps as usize }) as Box<dyn Environment>)
         })
-        .collect())
+        .collect()
 }
 
 fn policy_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> PolicyOptions {
@@ -356,6 +364,9 @@ impl PaclExecutor {
             let task = sim::TaskId::try_from(exp.task)?;
             let robot_settings = robot::client::RobotSettings::of(exp);
             let compiled = sim::compile(task)?;
+            let cameras = recorded_cameras(exp);
+            // Checked once here, so that workers cannot fail on it.
+            cameras.apply(sim::SimEnv::new(&compiled)).map_err(sim::SimError::from)?;
             let profile = sim::Profile::from(exp.data.profile);
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(self.jobs)
@@ -380,7 +391,7 @@ impl PaclExecutor {
                         (next..next + batch)
                             .into_par_iter()
                             .map_init(
-                                || sim::SimEnv::new(&compiled),
+                                || cameras.apply(sim::SimEnv::new(&compiled)).expect("cameras checked above"),
                                 |env, i| sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i),
                             )
                             .collect()
@@ -465,10 +476,13 @@ impl PaclExecutor {
         source: Source,
         producer: String,
         what: &str,
+        cameras: &sim::Cameras,
     ) -> Result<(Vec<Episode>, Option<rollout::Decision>), StageError> {
         // Many more environments than cores: their steps share the cores through rayon, and
         // every policy call then samples the chunks of up to `MAX_LIVE_ENVS` episodes at once.
-        let envs = environments(exp, seeds.len().clamp(1, MAX_LIVE_ENVS))?;
+        // Rendering is part of a step, so it runs in parallel the same way (each rayon thread
+        // keeps its own renderer, `sim::mj`).
+        let envs = environments(exp, seeds.len().clamp(1, MAX_LIVE_ENVS), cameras)?;
         let spec = RolloutSpec {
             obs_keys: exp.policy.obs_keys.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,
@@ -502,7 +516,10 @@ impl PaclExecutor {
         let n = exp.data.rollouts.get() as u64;
         let seeds: Vec<u64> = (0..n).map(|i| sim::episode_seed(exp.seed ^ DEPLOY_DOMAIN, i)).collect();
         let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
-        let (episodes, _) = self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy")?;
+        // D_s and D_f are recorded with the cameras the policy's experiment names, every step.
+        let cameras = recorded_cameras(exp);
+        let (episodes, _) =
+            self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy", &cameras)?;
         let summary = write_episodes(ctx.output_dir, &episodes, seeds)?;
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
         Ok(())
@@ -662,8 +679,21 @@ impl PaclExecutor {
             if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
             ctx.stage.key
         );
-        let (episodes, decision) =
-            self.rollouts(exp, &seeds, &policy, scorer.as_ref(), candidates, Source::Rollout, producer, "evaluate")?;
+        // Evaluation stores no episodes (episodes.json holds outcomes), so it renders only what
+        // the policy reads: nothing, while the policy is low-dim (`EncoderOptions::lowdim`;
+        // `config::supported` refuses cameras until the policy reads them).
+        let rendered = sim::Cameras::default();
+        let (episodes, decision) = self.rollouts(
+            exp,
+            &seeds,
+            &policy,
+            scorer.as_ref(),
+            candidates,
+            Source::Rollout,
+            producer,
+            "evaluate",
+            &rendered,
+        )?;
         let summary = CollectionSummary::of(&episodes, seeds);
         let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
         let metrics = EvalMetrics {
@@ -755,6 +785,43 @@ mod tests {
         let first = sim::episode_seed(eval_seed ^ EVAL_DOMAIN, 0);
         assert!(err.contains(&format!("evaluation episode 0 has seed {first}")), "{err}");
         assert!(err.contains("the demos stage"), "{err}");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// With `policy.cameras` set, demos and deploy record both cameras on every step of every
+    /// episode they write, at `policy.image_size`; evaluation renders nothing for a low-dim
+    /// policy (it reads no image).
+    #[cfg(feature = "render")]
+    #[test]
+    fn demos_and_deploy_record_the_policy_s_cameras_on_every_step() {
+        let toml = "name = \"t\"\ntask = \"lift\"\nmax_steps = 30\n[data]\nhuman = 2\nrollouts = 3\nprofile = \"better\"\n\
+                    [policy]\ndiffusion_steps = 4\ndown_dims = [8, 16]\ndiffusion_step_embed_dim = 8\n\
+                    cameras = [\"agentview\", \"robot0_eye_in_hand\"]\nimage_size = 32\n\
+                    [pretrain]\nepochs = 1\nbatch_size = 16\n[inference]\nddim_steps = 2\n";
+        let exp = Experiment::resolve(&toml::from_str::<ExperimentFile>(toml).unwrap(), 0);
+        let stages = stages_of(&exp);
+        let of = |kind| stages.iter().find(|s| s.kind == kind).unwrap();
+        let executor = PaclExecutor { progress: false, ..PaclExecutor::new(2) };
+        let root = temp_dir("cameras");
+        let mut inputs = BTreeMap::new();
+        for kind in [StageKind::Demos, StageKind::Pretrain, StageKind::Deploy] {
+            let dir = root.join(kind.to_string());
+            std::fs::create_dir_all(&dir).unwrap();
+            let ctx = StageContext { experiment: &exp, stage: of(kind), output_dir: &dir, inputs: &inputs };
+            executor.run(kind, &ctx).unwrap();
+            inputs.insert(kind, dir);
+        }
+        for (kind, count) in [(StageKind::Demos, 2), (StageKind::Deploy, 3)] {
+            let episodes = read_episodes(&inputs[&kind]).unwrap();
+            assert_eq!(episodes.len(), count, "{kind}");
+            for e in &episodes {
+                assert_eq!(e.images.keys().collect::<Vec<_>>(), ["agentview", "robot0_eye_in_hand"], "{kind}");
+                for frames in e.images.values() {
+                    assert_eq!(frames.len(), e.len(), "{kind}: one image per step");
+                    assert!(frames.iter().all(|f| (f.width, f.height, f.rgb.len()) == (32, 32, 32 * 32 * 3)));
+                }
+            }
+        }
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -170,7 +170,18 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Deploy,
         version: 5,
         runs_when: When::UsesRollouts,
-        reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
+        reads: &[
+            "task",
+            "backend",
+            "robot",
+            "max_steps",
+            "data.rollouts",
+            "inference.ddim_steps",
+            // The cameras it records (pretrain's key holds them too; named for what deploy does).
+            "policy.cameras",
+            "policy.image_size",
+            "seed",
+        ],
         inputs: &[(S::Pretrain, When::Always)],
     },
     StageSpec {
@@ -371,12 +382,14 @@ mod tests {
                 // 2: summary.json records every episode seed that decided the set (issue 10);
                 // 3: the simulator's fidelity fixes (issue 11); 4: robosuite's tool centre point,
                 // gripper inertials and Lift cube (issue 11's parity follow-ups); 5: episode files
-                // of schema version 2 (images as foxglove.CompressedImage, issue 12).
+                // of schema version 2 (images as foxglove.CompressedImage), `policy.cameras` rendered on
+                // every step (issue 12).
                 (S::Demos, 5),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
                 // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
-                // 4: the parity follow-ups (issue 11); 5: episode schema version 2 (issue 12).
+                // 4: the parity follow-ups (issue 11); 5: episode schema version 2, and the cameras
+                // of `policy.cameras` recorded on every step (issue 12).
                 (S::Deploy, 5),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
@@ -389,19 +402,20 @@ mod tests {
         // The keys of the default Square configuration (posttrain, and evaluate through it,
         // moved when posttrain began to read `[dql]`: no output changed, so no version did;
         // every key moved with the simulator stages' versions in issue 11's parity follow-ups, and
-        // again with demos' and deploy's for episode schema version 2 in issue 12).
+        // again with demos' and deploy's for episode schema version 2 in issue 12, and with
+        // deploy reading the cameras it records).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
             (S::Demos, "b9fed10ebc6b8842"),
             (S::Pretrain, "7f88e01866f396e0"),
-            (S::Deploy, "5288df2fa2680837"),
-            (S::Critic, "473a84578a199e43"),
-            (S::Label, "60e3b464c1fcd12a"),
+            (S::Deploy, "0b2942598544b36f"),
+            (S::Critic, "0ee0a2421683dc7e"),
+            (S::Label, "3d44d721a776b51d"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "53bcb69c32f73248"),
-            (S::Evaluate, "4741af576f815111"),
+            (S::Posttrain, "7571cb9356d71466"),
+            (S::Evaluate, "b7693c146d8db043"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

@@ -201,7 +201,13 @@ impl Default for Cameras {
 }
 
 impl Cameras {
-    fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
+    /// `names` at robomimic's square `size` (84 for every task pacl simulates).
+    pub fn square(names: &[String], size: u32) -> Self {
+        Self { names: names.to_vec(), width: size, height: size }
+    }
+
+    /// `env` rendering these cameras into every observation (nothing asked: `env` as it is).
+    pub fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
         if self.names.is_empty() {
             return Ok(env);
         }
