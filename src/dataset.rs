@@ -2,7 +2,8 @@
 //! method needs (SPEC.md "Notation and shapes", "Rewards", "The predictive action-chunk critic").
 //!
 //! Training never re-reads episode files: the stages decode every episode once into a
-//! [`ChunkDataset`] (all steps of all episodes as `[N_steps, D]` rows) and draw batches from it.
+//! [`ChunkDataset`] (all steps of all episodes as `[N_steps, D]` rows, and per camera the frames
+//! as `[N_steps, 3, H, W]` bytes) and draw batches from it.
 //!
 //! Conventions, the Diffusion Policy ones unless stated:
 //! - the observation window of step `t` is the states `t−H_o+1 ..= t`; history before `t = 0`
@@ -35,6 +36,35 @@ pub enum DatasetError {
     ActionDimension { episode: u64, found: usize, expected: usize },
     #[error("episode {episode} is empty")]
     Empty { episode: u64 },
+    #[error("episode {episode} (task {task}, seed {seed}) has no images of camera '{camera}' (it has: {available})")]
+    MissingCamera { episode: u64, task: String, seed: u64, camera: String, available: String },
+    #[error("episode {episode}: {found} images of camera '{camera}' for {steps} steps")]
+    ImageCount { episode: u64, camera: String, found: usize, steps: usize },
+    #[error("episode {episode}: camera '{camera}' has a {found} image, the dataset expects {expected}")]
+    ImageSize { episode: u64, camera: String, found: String, expected: String },
+}
+
+/// One camera's frames of every step of a dataset, in the dataset's row order, decoded once
+/// from the episodes' images: `[N_steps, 3, H, W]` bytes, channel-first (the image encoder's
+/// layout), so that batches are gathered without decoding or converting anything per epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraFrames {
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+    /// `[N_steps, 3, H, W]` row-major, RGB.
+    pub pixels: Vec<u8>,
+}
+
+impl CameraFrames {
+    /// Bytes of one frame, `3 · H · W`.
+    pub fn frame_len(&self) -> usize {
+        3 * self.height * self.width
+    }
+
+    fn frame(&self, row: usize) -> &[u8] {
+        &self.pixels[row * self.frame_len()..(row + 1) * self.frame_len()]
+    }
 }
 
 /// Where one episode's rows sit in the dataset and what is known of it.
@@ -114,6 +144,8 @@ pub struct ChunkDataset {
     /// `[N_steps, D_a]` row-major.
     pub actions: Vec<f32>,
     pub episodes: Vec<EpisodeSpan>,
+    /// One entry per camera the dataset was built with, in order; empty for a low-dim dataset.
+    pub cameras: Vec<CameraFrames>,
 }
 
 impl ChunkDataset {
@@ -129,6 +161,7 @@ impl ChunkDataset {
             states: Vec::new(),
             actions: Vec::new(),
             episodes: Vec::new(),
+            cameras: Vec::new(),
         };
         let mut dims: Option<Vec<usize>> = None;
         for episode in episodes {
@@ -191,6 +224,72 @@ impl ChunkDataset {
             });
         }
         Ok(data)
+    }
+
+    /// [`from_episodes`](Self::from_episodes) plus the frames of `cameras`, which every episode
+    /// must hold for every step at one size per camera. Consumes the episodes so that each one's
+    /// images are freed once converted: the peak is the frames once, not twice.
+    pub fn from_episodes_with_cameras(
+        episodes: Vec<Episode>,
+        obs_keys: &[String],
+        cameras: &[String],
+    ) -> Result<Self, DatasetError> {
+        let mut data = Self::from_episodes(&episodes, obs_keys)?;
+        let steps = data.steps();
+        for mut episode in episodes {
+            let id = episode.meta.episode_id;
+            for (c, camera) in cameras.iter().enumerate() {
+                let frames = episode.images.remove(camera).ok_or_else(|| DatasetError::MissingCamera {
+                    episode: id,
+                    task: episode.meta.task.clone(),
+                    seed: episode.meta.seed,
+                    camera: camera.clone(),
+                    available: episode.images.keys().cloned().collect::<Vec<_>>().join(", "),
+                })?;
+                if frames.len() != episode.len() {
+                    return Err(DatasetError::ImageCount {
+                        episode: id,
+                        camera: camera.clone(),
+                        found: frames.len(),
+                        steps: episode.len(),
+                    });
+                }
+                if data.cameras.len() == c {
+                    let (height, width) = (frames[0].height as usize, frames[0].width as usize);
+                    // Reserved at its final size: growing it would copy the largest array.
+                    let pixels = Vec::with_capacity(steps * 3 * height * width);
+                    data.cameras.push(CameraFrames { camera: camera.clone(), height, width, pixels });
+                }
+                let out = &mut data.cameras[c];
+                for image in &frames {
+                    if (image.height as usize, image.width as usize) != (out.height, out.width) {
+                        return Err(DatasetError::ImageSize {
+                            episode: id,
+                            camera: camera.clone(),
+                            found: format!("{}×{}", image.width, image.height),
+                            expected: format!("{}×{}", out.width, out.height),
+                        });
+                    }
+                    // [H, W, 3] -> [3, H, W].
+                    for channel in 0..3 {
+                        out.pixels.extend(image.rgb.iter().skip(channel).step_by(3));
+                    }
+                }
+            }
+        }
+        Ok(data)
+    }
+
+    /// Appends camera `camera`'s frames of the observation window of step `t`,
+    /// `[obs_horizon, 3, H, W]`, to `out`; frames before the episode start repeat the first
+    /// frame, as [`push_obs_window`](Self::push_obs_window) does for states.
+    pub fn push_image_window(&self, camera: usize, step: StepRef, obs_horizon: usize, out: &mut Vec<u8>) {
+        let t = step.t as usize;
+        let start = self.episodes[step.episode as usize].start;
+        for k in 0..obs_horizon {
+            let frame = (t + k + 1).saturating_sub(obs_horizon);
+            out.extend_from_slice(self.cameras[camera].frame(start + frame));
+        }
     }
 
     /// Total number of steps over all episodes.
@@ -352,6 +451,78 @@ mod tests {
             episode(2, 10, Source::Rollout, Outcome::Success),
         ];
         ChunkDataset::from_episodes(&eps, &keys()).unwrap()
+    }
+
+    /// `episode` with camera `camera`'s `w × h` frames: channel `c` of pixel `(y, x)` at step `t`
+    /// is `t + 10 c + 3 y + x + offset` (mod 256).
+    fn with_camera(mut ep: Episode, camera: &str, w: u32, h: u32, offset: u32) -> Episode {
+        let frames = (0..ep.len() as u32)
+            .map(|t| {
+                let mut rgb = Vec::new();
+                for y in 0..h {
+                    for x in 0..w {
+                        rgb.extend((0..3).map(|c| (t + 10 * c + 3 * y + x + offset) as u8));
+                    }
+                }
+                crate::episode::Image { width: w, height: h, rgb }
+            })
+            .collect();
+        ep.images.insert(camera.into(), frames);
+        ep
+    }
+
+    #[test]
+    fn camera_frames_become_channel_first_rows_and_windows() {
+        let eps = vec![
+            with_camera(
+                with_camera(episode(0, 3, Source::Human, Outcome::Success), "agentview", 2, 1, 0),
+                "eye",
+                1,
+                1,
+                100,
+            ),
+            with_camera(
+                with_camera(episode(1, 4, Source::Rollout, Outcome::Failure), "agentview", 2, 1, 50),
+                "eye",
+                1,
+                1,
+                200,
+            ),
+        ];
+        let cameras = ["eye".to_string(), "agentview".to_string()];
+        let data = ChunkDataset::from_episodes_with_cameras(eps.clone(), &keys(), &cameras).unwrap();
+        assert_eq!(
+            data,
+            ChunkDataset { cameras: data.cameras.clone(), ..ChunkDataset::from_episodes(&eps, &keys()).unwrap() }
+        );
+        let names: Vec<_> = data.cameras.iter().map(|c| (c.camera.as_str(), c.height, c.width)).collect();
+        assert_eq!(names, [("eye", 1, 1), ("agentview", 1, 2)]);
+        assert_eq!(data.cameras[1].pixels.len(), 7 * 6);
+        // Episode 1, step 2 of agentview: [3, 1, 2] = R(x=0) R(x=1) G G B B.
+        assert_eq!(data.cameras[1].frame(3 + 2), [52, 53, 62, 63, 72, 73]);
+        // H_o = 3 at t = 1: frames 0, 0, 1.
+        let mut out = Vec::new();
+        data.push_image_window(0, StepRef { episode: 1, t: 1 }, 3, &mut out);
+        assert_eq!(out, [200, 210, 220, 200, 210, 220, 201, 211, 221]);
+    }
+
+    #[test]
+    fn missing_short_or_resized_camera_frames_are_refused_naming_the_episode() {
+        let good = with_camera(episode(0, 3, Source::Human, Outcome::Success), "agentview", 2, 2, 0);
+        let cameras = ["agentview".to_string()];
+        let plain = episode(7, 3, Source::Human, Outcome::Success);
+        let err = ChunkDataset::from_episodes_with_cameras(vec![good.clone(), plain], &keys(), &cameras).unwrap_err();
+        assert!(
+            matches!(&err, DatasetError::MissingCamera { episode: 7, camera, .. } if camera == "agentview"),
+            "{err}"
+        );
+        let mut short = with_camera(episode(8, 3, Source::Human, Outcome::Success), "agentview", 2, 2, 0);
+        short.images.get_mut("agentview").unwrap().pop();
+        let err = ChunkDataset::from_episodes_with_cameras(vec![good.clone(), short], &keys(), &cameras).unwrap_err();
+        assert_eq!(err.to_string(), "episode 8: 2 images of camera 'agentview' for 3 steps");
+        let other = with_camera(episode(9, 3, Source::Human, Outcome::Success), "agentview", 3, 2, 0);
+        let err = ChunkDataset::from_episodes_with_cameras(vec![good, other], &keys(), &cameras).unwrap_err();
+        assert_eq!(err.to_string(), "episode 9: camera 'agentview' has a 3×2 image, the dataset expects 2×2");
     }
 
     #[test]

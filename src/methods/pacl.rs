@@ -120,6 +120,7 @@ mod tests {
             states: vec![0.0; 5],
             actions: vec![0.0; 5],
             episodes: vec![span(0, 2, Source::Human, 4, 0), span(2, 3, Source::Rollout, 7, 3)],
+            cameras: Vec::new(),
         }
     }
 

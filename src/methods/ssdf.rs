@@ -308,6 +308,7 @@ mod tests {
                 seed: 0,
                 episode_id: 0,
             }],
+            cameras: Vec::new(),
         };
         let seg = segments(&data, &data.states, &data.actions, &[StepRef { episode: 0, t: 1 }], 3);
         assert_eq!(seg, [1.0, 11.0, 2.0, 12.0, 2.0, 12.0]);

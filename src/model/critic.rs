@@ -585,6 +585,7 @@ mod tests {
                 seed: 0,
                 episode_id: 0,
             }],
+            cameras: Vec::new(),
         };
         let one_hot = |i: usize| (0..T).map(|j| if i == j { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
         // The chunks' validity flags: those of the last two steps run past the end.

@@ -318,6 +318,7 @@ mod tests {
                 seed: 0,
                 episode_id: 0,
             }],
+            cameras: Vec::new(),
         };
         let norms = fit_normalizers(&data);
         // t = 3 of T = 5 with H_a = 4: actions 3 and 4 are real, the last two pad.
