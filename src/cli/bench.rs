@@ -39,6 +39,12 @@ pub struct BenchSimArgs {
     /// Print JSON lines (the last one holds the result).
     #[arg(long)]
     pub json: bool,
+    /// Also time the episodes rendering these cameras (comma-separated; `--features render`).
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels for `--cameras`.
+    #[arg(long, default_value_t = 84)]
+    pub image_size: u32,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -75,7 +81,8 @@ pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStat
 }
 
 fn bench_sim(args: &BenchSimArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
-    let result = sim::bench::bench_sim(args.task, args.steps)?;
+    let cameras = sim::Cameras::square(&args.cameras, args.image_size);
+    let result = sim::bench::bench_sim(args.task, args.steps, &cameras)?;
     if args.json {
         writeln!(printer, "{}", serde_json::to_string(&result)?)?;
         return Ok(ExitStatus::Success);
@@ -90,6 +97,19 @@ fn bench_sim(args: &BenchSimArgs, printer: &Printer) -> anyhow::Result<ExitStatu
             printer,
             "per CPU second: {c:.0} control steps/s; bare {b:.0} physics steps/s = {:.0} control steps/s",
             b / SUBSTEPS as f64
+        )?;
+    }
+    if let Some(r) = &result.rendering {
+        writeln!(
+            printer,
+            "rendering {} at {}×{}: {:.0} control steps/s; {} frames, {:.0} frames/s{}",
+            r.cameras.join(", "),
+            r.width,
+            r.height,
+            r.control_steps_per_s,
+            r.frames,
+            r.frames_per_s,
+            r.frames_per_cpu_s.map_or(String::new(), |f| format!(", {f:.0} per CPU second"))
         )?;
     }
     Ok(ExitStatus::Success)

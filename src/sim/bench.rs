@@ -1,12 +1,13 @@
 //! `pacl bench sim`: control steps per second of a task on one thread (scripted-operator
 //! episodes: OSC at every substep, observations, success checks), beside bare MuJoCo stepping of
-//! the same scene. The command line is in `cli::bench`.
+//! the same scene; with cameras, the same episodes again rendering them, and the rendered frames
+//! per second that the difference gives. The command line is in `cli::bench`.
 
 use std::time::Instant;
 
 use anyhow::bail;
 
-use super::{Profile, TaskId, demo, env::SUBSTEPS};
+use super::{Cameras, Profile, SimEnv, TaskId, demo, env::SUBSTEPS};
 use crate::episode::Environment;
 
 /// Result of [`bench_sim`].
@@ -24,6 +25,52 @@ pub struct BenchResult {
     pub control_steps_per_cpu_s: Option<f64>,
     pub bare_physics_steps_per_cpu_s: Option<f64>,
     pub threads: usize,
+    /// With cameras: what rendering them on every observation costs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rendering: Option<RenderResult>,
+}
+
+/// The rendering part of [`BenchResult`]: the same scripted episodes with every camera rendered
+/// into every observation (the first of each episode included), timed against those without.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RenderResult {
+    pub cameras: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+    /// Frames rendered (cameras × observations).
+    pub frames: usize,
+    /// Control steps per second with the cameras rendered.
+    pub control_steps_per_s: f64,
+    /// Frames per second of the time rendering added (wall clock, then this thread's CPU time).
+    pub frames_per_s: f64,
+    pub frames_per_cpu_s: Option<f64>,
+}
+
+/// Times `steps` control steps of scripted episodes in `env`: (steps, observations, wall s,
+/// CPU s of this thread).
+fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> (usize, usize, f64, Option<f64>) {
+    let start = Instant::now();
+    let cpu_start = thread_cpu_seconds();
+    let (mut done_steps, mut observations) = (0, 0);
+    let mut episode = 0u64;
+    while done_steps < steps {
+        let mut op = demo::Operator::new(task, Profile::Okay, episode);
+        let mut obs = env.reset(episode);
+        observations += 1;
+        loop {
+            let action = op.act(&obs);
+            let r = env.step(&action);
+            obs = r.observation;
+            done_steps += 1;
+            observations += 1;
+            if r.done || done_steps >= steps {
+                break;
+            }
+        }
+        episode += 1;
+    }
+    let cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
+    (done_steps, observations, start.elapsed().as_secs_f64(), cpu)
 }
 
 /// CPU time of this thread (s), from `/proc/thread-self/stat` (Linux; `None` elsewhere). The
@@ -40,31 +87,35 @@ fn thread_cpu_seconds() -> Option<f64> {
 }
 
 /// Times `steps` control steps of scripted episodes on this thread, then bare stepping.
-pub fn bench_sim(task: TaskId, steps: usize) -> anyhow::Result<BenchResult> {
+///
+/// With `cameras` named, the same episodes run again rendering them (`--features render`).
+pub fn bench_sim(task: TaskId, steps: usize, cameras: &Cameras) -> anyhow::Result<BenchResult> {
     if steps == 0 {
         bail!("--steps must be positive");
     }
     let mut env = super::make_env(task)?;
-    let start = Instant::now();
-    let cpu_start = thread_cpu_seconds();
-    let mut done_steps = 0;
-    let mut episode = 0u64;
-    while done_steps < steps {
-        let mut op = demo::Operator::new(task, Profile::Okay, episode);
-        let mut obs = env.reset(episode);
-        loop {
-            let action = op.act(&obs);
-            let r = env.step(&action);
-            obs = r.observation;
-            done_steps += 1;
-            if r.done || done_steps >= steps {
-                break;
-            }
-        }
-        episode += 1;
-    }
-    let control_steps_per_s = done_steps as f64 / start.elapsed().as_secs_f64();
-    let control_cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
+    let (done_steps, _, wall, control_cpu) = time_episodes(&mut env, task, steps);
+    let control_steps_per_s = done_steps as f64 / wall;
+    let per_cpu = |n: f64, cpu: Option<f64>| cpu.filter(|&c| c > 0.05).map(|c| n / c);
+    let rendering = if cameras.names.is_empty() {
+        None
+    } else {
+        let mut rendering_env = cameras.apply(super::make_env(task)?)?;
+        // Renderers are made on a thread's first frame: not part of the rate.
+        rendering_env.reset(0);
+        let (with_steps, observations, with_wall, with_cpu) = time_episodes(&mut rendering_env, task, steps);
+        debug_assert_eq!(with_steps, done_steps, "the same scripted episodes");
+        let frames = observations * cameras.names.len();
+        Some(RenderResult {
+            cameras: cameras.names.clone(),
+            width: cameras.width,
+            height: cameras.height,
+            frames,
+            control_steps_per_s: with_steps as f64 / with_wall,
+            frames_per_s: frames as f64 / (with_wall - wall).max(1e-9),
+            frames_per_cpu_s: per_cpu(frames as f64, with_cpu.zip(control_cpu).map(|(w, c)| w - c)),
+        })
+    };
 
     // Bare stepping: the same scene and initial state, the controls held at the first
     // controller output (the arm holds its pose), no controller or task code in the loop.
@@ -79,7 +130,6 @@ pub fn bench_sim(task: TaskId, steps: usize) -> anyhow::Result<BenchResult> {
     }
     let bare = physics_steps as f64 / start.elapsed().as_secs_f64();
     let bare_cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
-    let per_cpu = |n: f64, cpu: Option<f64>| cpu.filter(|&c| c > 0.05).map(|c| n / c);
     Ok(BenchResult {
         task: task.name().to_string(),
         control_steps: done_steps,
@@ -89,5 +139,6 @@ pub fn bench_sim(task: TaskId, steps: usize) -> anyhow::Result<BenchResult> {
         control_steps_per_cpu_s: per_cpu(done_steps as f64, control_cpu),
         bare_physics_steps_per_cpu_s: per_cpu(physics_steps as f64, bare_cpu),
         threads: 1,
+        rendering,
     })
 }
