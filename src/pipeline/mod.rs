@@ -15,6 +15,7 @@
 
 pub mod learn;
 pub mod outputs;
+pub mod resume;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -27,6 +28,7 @@ use crate::config::{Conditioning, CriticVariant, Experiment};
 use crate::dataset::{ChunkDataset, DataPart, StepRef, TdRules};
 use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
 use crate::episode_file;
+use crate::formats;
 use crate::methods;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{self as critic_model, Critic, CriticOptions, CriticTrainer};
@@ -118,19 +120,39 @@ fn input<'a>(ctx: &'a StageContext, kind: StageKind) -> Result<&'a Path, StageEr
 /// Writes a collection's episodes and its summary, which records `seeds`, every episode seed
 /// the collection used (see [`CollectionSummary::seeds`]).
 fn write_episodes(dir: &Path, episodes: &[Episode], seeds: Vec<u64>) -> Result<CollectionSummary, StageError> {
-    let files = dir.join("episodes");
-    std::fs::create_dir_all(&files)?;
-    for episode in episodes {
-        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
-    }
+    write_episode_files(dir, episodes)?;
     let summary = CollectionSummary::of(episodes, seeds);
     summary.write(dir)?;
     Ok(summary)
 }
 
+fn write_episode_files(dir: &Path, episodes: &[Episode]) -> Result<(), StageError> {
+    let files = dir.join("episodes");
+    std::fs::create_dir_all(&files)?;
+    for episode in episodes {
+        episode_file::write_episode(&files.join(episode_file::episode_file_name(episode)), episode)?;
+    }
+    Ok(())
+}
+
 fn read_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
     let mut episodes = episode_file::read_dir(&dir.join("episodes"))?;
     episodes.sort_by_key(|e| e.meta.episode_id);
+    Ok(episodes)
+}
+
+/// A collection's episodes as the stages that learn from outcomes see them (critic, label,
+/// post-train): with its labels manifest applied (`pacl label`; its digest is in their keys),
+/// and without the episodes whose outcome is still unknown, which belong to neither `D_s` nor
+/// `D_f`.
+fn read_labelled_episodes(dir: &Path) -> Result<Vec<Episode>, StageError> {
+    let mut episodes = episode_file::read_dir_labelled(&dir.join("episodes"))?;
+    episodes.sort_by_key(|e| e.meta.episode_id);
+    let before = episodes.len();
+    episodes.retain(|e| e.outcome != Outcome::Unknown);
+    if episodes.len() < before {
+        tracing::info!(dir = %dir.display(), left_out = before - episodes.len(), "episodes of unknown outcome left out");
+    }
     Ok(episodes)
 }
 
@@ -229,6 +251,31 @@ fn critic_options(exp: &Experiment, c: &crate::config::Critic, state_dim: usize,
     opts.target_ema = c.target_ema;
     opts.lr = c.learning_rate;
     opts
+}
+
+/// The experiment's policy, and the critic that ranks its candidates (the method's, else
+/// `[critic]`'s; `None` where the run ranks with none), both freshly initialised from the run's
+/// seed, with normalisers fitted on `episodes`: what `pacl bench robot` decides chunks with.
+/// A decision's wall time does not depend on the weights, only on the networks' shapes.
+pub fn untrained_decider(
+    exp: &Experiment,
+    episodes: &[Episode],
+    device: &Device,
+) -> Result<(DiffusionChunkPolicy, Option<CriticChunkScorer>), StageError> {
+    use burn::module::Module;
+    let data = ChunkDataset::from_episodes(episodes, &exp.policy.obs_keys)?;
+    let norms = fit_normalizers(&data);
+    let opts = policy_options(exp, data.state_dim, data.action_dim);
+    let ad = device.clone().autodiff();
+    let model = seeded_init(device, exp.seed, || DiffusionPolicy::new(&opts, &ad));
+    let trainer = PolicyTrainer::from_model(opts, TrainOptions::default(), model);
+    let policy = DiffusionChunkPolicy::new(trainer, norms.clone(), exp.inference.ddim_steps.get() as usize, device);
+    let scorer = methods::critic(exp).map(|settings| {
+        let opts = critic_options(exp, &settings, data.state_dim, data.action_dim);
+        let critic = seeded_init(device, exp.seed ^ 0xC217, || Critic::new(&opts, &ad)).valid();
+        CriticChunkScorer { critic, opts, norms, device: device.clone() }
+    });
+    Ok((policy, scorer))
 }
 
 /// Refuses evaluation seeds that collection stage `kind` already used (`collected`, from its
@@ -335,12 +382,37 @@ impl PaclExecutor {
     }
 }
 
+/// The record of the first candidate ranking `d`, made in `first` (episode 0).
+fn decision_record(d: &rollout::Decision, first: &Episode) -> DecisionRecord {
+    DecisionRecord {
+        step: d.step,
+        eef_pos: first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec()),
+        candidates: d.candidates.clone(),
+        scores: d.scores.clone(),
+        chosen: d.chosen,
+        action_dim: first.action_dim,
+    }
+}
+
 impl PaclExecutor {
     fn demos(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let wanted = exp.data.human.get() as usize;
         let (episodes, seeds) = if let Some(source) = &exp.data.source {
-            let mut eps = episode_file::read_dir(Path::new(source))?;
+            // A directory of episode files, a robomimic HDF5 file (`#filter`) or a LeRobot
+            // dataset (crate::formats); the key holds a digest of its contents.
+            let dataset = formats::DatasetSource::parse(source);
+            let mut eps = formats::read_source(&dataset)?;
+            if let Some(e) = eps.iter().find(|e| e.meta.task != formats::task_name(exp.task)) {
+                return Err(fail(format!(
+                    "{source} holds episodes of task `{}`, the experiment's is `{}`",
+                    e.meta.task,
+                    formats::task_name(exp.task)
+                )));
+            }
+            if let Some(key) = exp.policy.obs_keys.iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
+                return Err(fail(format!("{source} has no observation `{key}`, which policy.obs_keys reads")));
+            }
             // Every initial state of the recording counts as seen, also of episodes not kept.
             let seeds = eps.iter().map(|e| e.meta.seed).collect();
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
@@ -372,31 +444,44 @@ impl PaclExecutor {
                 .num_threads(self.jobs)
                 .build()
                 .map_err(|e| StageError::Other(Box::new(e)))?;
+            // Attempts an earlier, interrupted execution finished: taken as they are.
+            let resumed = resume::Kept::new(ctx.partial_dir);
+            let mut finished = resumed.episodes(|i| (i < max_attempts).then(|| sim::episode_seed(exp.data.seed, i)))?;
+            let keep = |e: &Episode| resumed.keep(e).map_err(StageError::from);
             while kept.len() < wanted && next < max_attempts {
                 let batch = ((wanted - kept.len()).max(self.jobs) as u64).min(max_attempts - next);
-                let eps: Vec<Episode> = if let Some(settings) = &robot_settings {
+                let missing: Vec<u64> = (next..next + batch).filter(|i| !finished.contains_key(i)).collect();
+                let ran: Vec<Episode> = if missing.is_empty() {
+                    Vec::new()
+                } else if let Some(settings) = &robot_settings {
                     // The robot's demonstrator, from the same seeds as the simulator's.
                     let seed_of = |i| sim::episode_seed(exp.data.seed, i);
                     robot::client::demonstrations(
                         settings,
-                        next..next + batch,
+                        &missing,
                         &seed_of,
                         profile.name(),
                         task.name(),
                         self.jobs,
+                        &keep,
                     )?
                 } else {
                     use rayon::prelude::*;
                     pool.install(|| {
-                        (next..next + batch)
-                            .into_par_iter()
+                        missing
+                            .par_iter()
                             .map_init(
                                 || cameras.apply(sim::SimEnv::new(&compiled)).expect("cameras checked above"),
-                                |env, i| sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i),
+                                |env, &i| {
+                                    let e = sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i);
+                                    keep(&e).map(|()| e)
+                                },
                             )
-                            .collect()
-                    })
+                            .collect::<Result<_, _>>()
+                    })?
                 };
+                finished.extend(ran.into_iter().map(|e| (e.meta.episode_id, e)));
+                let eps: Vec<Episode> = (next..next + batch).filter_map(|i| finished.remove(&i)).collect();
                 next += batch;
                 for e in eps {
                     if e.outcome == Outcome::Success && kept.len() < wanted {
@@ -465,6 +550,9 @@ impl PaclExecutor {
         Ok(DiffusionChunkPolicy::new(loaded.trainer, loaded.normalizers, ddim_steps, &self.device))
     }
 
+    /// Runs the rollout of `seeds`, resuming from the episodes kept in `kept` and keeping each
+    /// one there as it ends; returns the episodes in seed order and the first candidate ranking
+    /// (kept as well, since a resumed rollout may not decide episode 0 again).
     #[allow(clippy::too_many_arguments, reason = "what deploy and evaluate differ in; each is used once")]
     fn rollouts(
         &self,
@@ -476,13 +564,17 @@ impl PaclExecutor {
         source: Source,
         producer: String,
         what: &str,
+        kept: resume::Kept,
         cameras: &sim::Cameras,
-    ) -> Result<(Vec<Episode>, Option<rollout::Decision>), StageError> {
+    ) -> Result<(Vec<Episode>, Option<DecisionRecord>), StageError> {
+        let done = kept.rollout_episodes(seeds)?;
+        let left = done.iter().filter(|e| e.is_none()).count();
         // Many more environments than cores: their steps share the cores through rayon, and
         // every policy call then samples the chunks of up to `MAX_LIVE_ENVS` episodes at once.
         // Rendering is part of a step, so it runs in parallel the same way (each rayon thread
-        // keeps its own renderer, `sim::mj`).
-        let envs = environments(exp, seeds.len().clamp(1, MAX_LIVE_ENVS), cameras)?;
+        // keeps its own renderer, `sim::mj`). A finished rollout needs no environment (nor its
+        // robot).
+        let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
         let spec = RolloutSpec {
             obs_keys: exp.policy.obs_keys.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,
@@ -496,17 +588,27 @@ impl PaclExecutor {
             producer,
         };
         let bar = progress_bar(self.progress, seeds.len() as u64, what);
-        let successes = std::sync::atomic::AtomicUsize::new(0);
-        let on_episode = |e: &Episode| {
-            let s = successes.fetch_add((e.outcome == Outcome::Success) as usize, std::sync::atomic::Ordering::Relaxed)
-                + (e.outcome == Outcome::Success) as usize;
+        let mut successes = done.iter().flatten().filter(|e| e.outcome == Outcome::Success).count();
+        bar.inc((seeds.len() - left) as u64);
+        let mut on_episode = |e: &Episode, decision: Option<&rollout::Decision>| {
+            kept.keep(e)?;
+            if let Some(d) = decision {
+                kept.keep_decision(&decision_record(d, e))?;
+            }
+            successes += (e.outcome == Outcome::Success) as usize;
             bar.inc(1);
-            bar.set_message(format!("{s} successes"));
+            bar.set_message(format!("{successes} successes"));
+            Ok(())
         };
         let scorer = scorer.map(|s| s as &dyn rollout::ChunkScorer);
-        let result = rollout::run_episodes(envs, seeds, policy, scorer, &spec, &on_episode);
+        let result = rollout::run_remaining(envs, seeds, done, policy, scorer, &spec, &mut on_episode);
         bar.finish_and_clear();
-        result.map_err(|failure| StageError::Other(Box::new(failure)))
+        let (episodes, decision) = result.map_err(|failure| StageError::Other(Box::new(failure)))?;
+        let record = match (decision, episodes.first()) {
+            (Some(d), Some(first)) => Some(decision_record(&d, first)),
+            _ => kept.decision()?,
+        };
+        Ok((episodes, record))
     }
 
     fn deploy(&self, ctx: &StageContext) -> Result<(), StageError> {
@@ -518,8 +620,9 @@ impl PaclExecutor {
         let producer = format!("pretrain:{}", ctx.stage.inputs[&StageKind::Pretrain]);
         // D_s and D_f are recorded with the cameras the policy's experiment names, every step.
         let cameras = recorded_cameras(exp);
+        let kept = resume::Kept::new(ctx.partial_dir);
         let (episodes, _) =
-            self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy", &cameras)?;
+            self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy", kept, &cameras)?;
         let summary = write_episodes(ctx.output_dir, &episodes, seeds)?;
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
         Ok(())
@@ -527,8 +630,8 @@ impl PaclExecutor {
 
     fn critic(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
         let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
         let norms = fit_normalizers(&data);
@@ -573,8 +676,8 @@ impl PaclExecutor {
 
     fn label(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let rollouts = read_episodes(input(ctx, StageKind::Deploy)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
+        let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
         let strategy = match exp.actor.conditioning {
             Conditioning::None => return Err(fail("label runs only for a conditioning other than none")),
@@ -645,9 +748,9 @@ impl PaclExecutor {
         let exp = ctx.experiment;
         let method = methods::of(exp.actor.method);
         let data = method.data().ok_or_else(|| fail(format!("method {:?} is not post-trained", exp.actor.method)))?;
-        let human = read_episodes(input(ctx, StageKind::Demos)?)?;
+        let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
         let rollouts = match ctx.input(StageKind::Deploy) {
-            Some(dir) => read_episodes(dir)?,
+            Some(dir) => read_labelled_episodes(dir)?,
             None => Vec::new(),
         };
         let episodes = data.select(exp, human, rollouts);
@@ -674,11 +777,11 @@ impl PaclExecutor {
             // DQL ranks by its own twin Q, saved with its policy.
             methods::Selection::SoftmaxMinQ => Some(methods::dql::load_scorer(policy_dir, &self.device)?),
         };
-        let producer = format!(
-            "{}:{}",
-            if ctx.input(StageKind::Posttrain).is_some() { "posttrain" } else { "pretrain" },
-            ctx.stage.key
-        );
+        // The checkpoint's own key (the stage that trained it).
+        let checkpoint =
+            if ctx.input(StageKind::Posttrain).is_some() { StageKind::Posttrain } else { StageKind::Pretrain };
+        let producer = format!("{checkpoint}:{}", ctx.stage.inputs[&checkpoint]);
+        let kept = resume::Kept::new(ctx.partial_dir);
         // Evaluation stores no episodes (episodes.json holds outcomes), so it renders only what
         // the policy reads: nothing, while the policy is low-dim (`EncoderOptions::lowdim`;
         // `config::supported` refuses cameras until the policy reads them).
@@ -692,35 +795,43 @@ impl PaclExecutor {
             Source::Rollout,
             producer,
             "evaluate",
+            kept,
             &rendered,
         )?;
         let summary = CollectionSummary::of(&episodes, seeds);
-        let ci = wilson_interval(summary.successes as u64, summary.episodes as u64, Z_95);
+        // Episodes of unknown outcome are reported beside the rate, not counted in it.
+        let labelled = (summary.episodes - summary.unknown) as u64;
+        let ci = wilson_interval(summary.successes as u64, labelled, Z_95);
         let metrics = EvalMetrics {
             episodes: ci.trials,
             successes: ci.successes,
             success_rate: ci.rate,
             ci_low: ci.low,
             ci_high: ci.high,
+            unknown: summary.unknown as u64,
+            aborted: episodes.iter().filter_map(|e| e.robot.as_ref()).map(|r| r.aborted_attempts as u64).sum(),
             mean_length: summary.mean_length,
             candidates: candidates as u32,
             seconds: started.elapsed().as_secs_f64(),
         };
+        if robot::client::RobotSettings::of(exp).is_some() {
+            // A robot's evaluation episodes are data too (for `pacl label`, for analysis).
+            write_episode_files(ctx.output_dir, &episodes)?;
+        }
         tracing::info!(success_rate = ci.rate, ci_low = ci.low, ci_high = ci.high, "evaluation");
         let outcomes: Vec<serde_json::Value> = episodes
             .iter()
-            .map(|e| serde_json::json!({ "seed": e.meta.seed, "success": e.outcome == Outcome::Success, "length": e.len() }))
+            .map(|e| {
+                serde_json::json!({
+                    "seed": e.meta.seed,
+                    "success": e.outcome == Outcome::Success,
+                    "outcome": e.outcome.name(),
+                    "length": e.len(),
+                })
+            })
             .collect();
         write_json(&ctx.output_dir.join("episodes.json"), &outcomes)?;
-        if let (Some(d), Some(first)) = (decision, episodes.first()) {
-            let record = DecisionRecord {
-                step: d.step,
-                eef_pos: first.obs("robot0_eef_pos", d.step).map(|p| p.to_vec()),
-                candidates: d.candidates,
-                scores: d.scores,
-                chosen: d.chosen,
-                action_dim: first.action_dim,
-            };
+        if let Some(record) = decision {
             record.write(ctx.output_dir)?;
         }
         metrics.write(ctx.output_dir)?;
@@ -770,7 +881,13 @@ mod tests {
         std::fs::create_dir_all(&demos).unwrap();
         std::fs::create_dir_all(&evaluate).unwrap();
         let none = BTreeMap::new();
-        let ctx = StageContext { experiment: &exp, stage: of(StageKind::Demos), output_dir: &demos, inputs: &none };
+        let ctx = StageContext {
+            experiment: &exp,
+            stage: of(StageKind::Demos),
+            output_dir: &demos,
+            inputs: &none,
+            partial_dir: None,
+        };
         executor.run(StageKind::Demos, &ctx).unwrap();
         let recorded = CollectionSummary::read(&demos).unwrap().seeds;
         assert!(!recorded.is_empty() && recorded[0] == sim::episode_seed(exp.data.seed, 0), "{recorded:?}");
@@ -779,8 +896,13 @@ mod tests {
         // (there is none here: the pretrain input is missing).
         assert!(of(StageKind::Evaluate).inputs.contains_key(&StageKind::Demos));
         let inputs = BTreeMap::from([(StageKind::Demos, demos.clone())]);
-        let ctx =
-            StageContext { experiment: &exp, stage: of(StageKind::Evaluate), output_dir: &evaluate, inputs: &inputs };
+        let ctx = StageContext {
+            experiment: &exp,
+            stage: of(StageKind::Evaluate),
+            output_dir: &evaluate,
+            inputs: &inputs,
+            partial_dir: None,
+        };
         let err = executor.run(StageKind::Evaluate, &ctx).unwrap_err().to_string();
         let first = sim::episode_seed(eval_seed ^ EVAL_DOMAIN, 0);
         assert!(err.contains(&format!("evaluation episode 0 has seed {first}")), "{err}");

@@ -7,11 +7,14 @@
 //!   demonstrator, its success check as the detector): what `pacl serve sim` serves.
 //! - [`client`] is the pacl side: [`RobotEnv`](client::RobotEnv), an
 //!   [`Environment`](crate::episode::Environment) over one session in `sync` mode (every step is
-//!   one action sent and one observation received, exactly like the native simulator), the
-//!   client-side safety limits and watchdog, and recorded demonstrations.
+//!   one action sent and one observation received, exactly like the native simulator) or a
+//!   [`RealtimeEnvironment`](crate::episode::RealtimeEnvironment) in `async` mode (the robot's
+//!   control loop executes queued chunks on its own clock), the client-side safety limits and
+//!   watchdog, the sessions shared under a robot's `max_sessions`, and recorded demonstrations.
 //!
 //! docs/robot.md describes the exchange, the limits and what is and is not built.
 
+pub mod bench;
 pub mod client;
 pub mod sim_server;
 pub mod wire;
@@ -81,14 +84,59 @@ pub enum Demonstrator {
 /// A message from pacl to the robot within a session (after the `Hello`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Request {
-    /// Start an episode driven by chunks; `max_steps` 0 means the robot's own limit.
-    Reset { seed: u64, prompt: String, max_steps: u32 },
+    /// Start an episode driven by chunks; `max_steps` 0 means the robot's own limit. A non-empty
+    /// `initial_state` (a flattened MuJoCo state, with `initial_model` its MJCF or empty) asks
+    /// for a recorded start instead of the seed's; a robot that cannot restore one refuses.
+    /// `mode` says how the episode's chunks are executed, `blending` how an async chunk joins
+    /// the queued actions.
+    Reset {
+        seed: u64,
+        prompt: String,
+        max_steps: u32,
+        initial_state: Vec<f64>,
+        initial_model: String,
+        mode: ControlMode,
+        blending: Blending,
+    },
     /// Start an episode driven by the robot's demonstrator.
     Demonstrate { seed: u64, operator: String, max_steps: u32 },
     /// Execute these actions.
     Chunk(Chunk),
     /// End the current episode at once (outcome unknown), then the session.
     Stop { reason: String },
+}
+
+/// How a robot executes an episode's chunks (`ControlMode` on the wire; the proto file's comments
+/// define both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ControlMode {
+    /// A chunk is executed when it arrives, an observation after each action; the robot waits.
+    #[default]
+    Sync,
+    /// The robot's control loop runs at its control rate on its own clock, executing a queue of
+    /// actions (holding when it is empty); chunks join the queue by the step they are meant for.
+    Async,
+}
+
+/// How an async chunk that overlaps queued actions joins them (LeRobot's aggregation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Blending {
+    /// The chunk's actions replace the queued ones from its first step on.
+    #[default]
+    Switch,
+    /// Overlapping actions are averaged entry by entry; beyond the overlap, the chunk's own.
+    Average,
+}
+
+/// An async episode's account of its queue (all zero in sync mode).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct QueueCounts {
+    /// Control steps held for want of a queued action.
+    pub held_steps: u64,
+    /// Chunks that arrived with some of their actions already past (those were skipped).
+    pub chunks_late: u64,
+    /// Chunks dropped whole: reordered, repeated, or every action already past.
+    pub chunks_dropped: u64,
 }
 
 /// `steps` actions of `actions.len() / steps` entries each, row-major.
@@ -131,6 +179,7 @@ pub struct EpisodeEnd {
     /// `success`, `horizon`, `stopped: ...`.
     pub reason: String,
     pub steps: u64,
+    pub queue: QueueCounts,
 }
 
 /// An episode's outcome as the robot reports it: `unknown` belongs to neither `D_s` nor `D_f`.
@@ -141,15 +190,8 @@ pub enum RobotOutcome {
     Unknown,
 }
 
-/// Who decided an outcome.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Labeller {
-    /// The robot's success detector (the simulator's success check).
-    Detector,
-    Operator,
-    /// Nobody (the outcome is unknown).
-    Nobody,
-}
+/// Who decided an outcome: the episode contract's own type, which the protocol carries.
+pub use crate::episode::Labeller;
 
 /// A request the robot could not act on; the session goes on.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -187,6 +229,15 @@ pub trait RobotSession: Send {
     /// Acts on `request`, passing each resulting event to `send` in order; `send` returns false
     /// once the client is gone, and the session then stops what it was doing.
     fn handle(&mut self, request: Request, send: &mut dyn FnMut(Event) -> bool);
+
+    /// When the session next acts without a request (an async episode's next control step);
+    /// `None`: only when a request comes.
+    fn next_tick(&self) -> Option<std::time::Instant> {
+        None
+    }
+
+    /// Acts at the time [`next_tick`](Self::next_tick) named, passing the events to `send`.
+    fn tick(&mut self, _send: &mut dyn FnMut(Event) -> bool) {}
 }
 
 /// What can go wrong between pacl and a robot.
@@ -198,6 +249,9 @@ pub enum RobotError {
     Connect { address: String, message: String },
     #[error("the robot at {address} refused the session: {message}")]
     Refused { address: String, message: String },
+    /// Every session the robot serves at once is in use (`RESOURCE_EXHAUSTED` on the wire).
+    #[error("the robot at {address} is busy: {message}")]
+    Busy { address: String, message: String },
     #[error("the robot at {address} is `{found}`, the experiment's robot.identity is `{expected}`")]
     Identity { address: String, expected: String, found: String },
     #[error("the robot at {address} does not fit the experiment: {message}")]

@@ -206,7 +206,7 @@ impl Cameras {
         Self { names: names.to_vec(), width: size, height: size }
     }
 
-    /// `env` rendering these cameras into every observation (nothing asked: `env` as it is).
+    /// `env` rendering these cameras into every observation (`env` itself when there are none).
     pub fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
         if self.names.is_empty() {
             return Ok(env);

@@ -369,31 +369,28 @@ fn transport_has_robosuites_layout_and_two_independent_arms() {
         assert!((o[29 + k] - (o[k] - eef0[k])).abs() < 1e-6);
     }
     // Actions are deltas in each robot's base frame: robot0 faces +y and robot1 −y, so the
-    // same forward (+x of the base) action takes robot0's hand to +y and robot1's to −y; an
-    // action for one arm leaves the other alone.
-    let start0 = obs.low_dim["robot0_eef_pos"].clone();
-    let start1 = obs.low_dim["robot1_eef_pos"].clone();
-    let mut action = vec![0.0f32; 14];
-    action[0] = 0.5;
-    let mut last = obs.clone();
-    for _ in 0..6 {
-        last = env.step(&action).observation;
+    // same forward (+x of the base) action takes robot0's hand to +y and robot1's to −y. An
+    // action for one arm leaves the other alone: the other arm's hand follows the path it
+    // follows in a twin environment (same seed) where neither arm is commanded (it still
+    // settles under its controller, so "alone" is "as without the action", not "still").
+    let eef = |o: &pacl::episode::Observation, arm: &str| o.low_dim[&format!("{arm}_eef_pos")].clone();
+    let delta = |a: &[f32], b: &[f32]| -> Vec<f32> { a.iter().zip(b).map(|(x, y)| x - y).collect() };
+    for (arm, other, slot, sign) in [("robot0", "robot1", 0, 1.0f32), ("robot1", "robot0", 7, -1.0)] {
+        let (mut env, mut twin) =
+            (sim::make_env(TaskId::Transport).unwrap(), sim::make_env(TaskId::Transport).unwrap());
+        let (mut moved, mut alone) = (env.reset(2), twin.reset(2));
+        let start = eef(&moved, arm);
+        let mut action = vec![0.0f32; 14];
+        action[slot] = 0.5;
+        for _ in 0..6 {
+            moved = env.step(&action).observation;
+            alone = twin.step(&[0.0; 14]).observation;
+        }
+        let d = delta(&eef(&moved, arm), &start);
+        assert!(d[1] * sign > 0.02 && d[0].abs() < 0.01, "{arm} moved {d:?}");
+        let off = delta(&eef(&moved, other), &eef(&alone, other));
+        assert!(off.iter().all(|x| x.abs() < 1e-4), "{other} moved {off:?} off its uncommanded path");
     }
-    let moved0: Vec<f32> = last.low_dim["robot0_eef_pos"].iter().zip(&start0).map(|(a, b)| a - b).collect();
-    let moved1: Vec<f32> = last.low_dim["robot1_eef_pos"].iter().zip(&start1).map(|(a, b)| a - b).collect();
-    assert!(moved0[1] > 0.02 && moved0[0].abs() < 0.01, "robot0 moved {moved0:?}");
-    assert!(moved1.iter().all(|d| d.abs() < 0.005), "robot1 moved {moved1:?} without an action");
-    let mut action = vec![0.0f32; 14];
-    action[7] = 0.5;
-    let before1 = last.low_dim["robot1_eef_pos"].clone();
-    let before0 = last.low_dim["robot0_eef_pos"].clone();
-    for _ in 0..6 {
-        last = env.step(&action).observation;
-    }
-    let moved1: Vec<f32> = last.low_dim["robot1_eef_pos"].iter().zip(&before1).map(|(a, b)| a - b).collect();
-    let moved0: Vec<f32> = last.low_dim["robot0_eef_pos"].iter().zip(&before0).map(|(a, b)| a - b).collect();
-    assert!(moved1[1] < -0.02 && moved1[0].abs() < 0.01, "robot1 moved {moved1:?}");
-    assert!(moved0.iter().all(|d| d.abs() < 0.005), "robot0 moved {moved0:?} without an action");
 }
 
 #[test]
