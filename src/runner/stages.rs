@@ -481,16 +481,16 @@ mod tests {
         // in issue 12, and with deploy reading the cameras it records).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "b9fed10ebc6b8842"),
-            (S::Pretrain, "7f88e01866f396e0"),
-            (S::Deploy, "0b2942598544b36f"),
-            (S::Critic, "0ee0a2421683dc7e"),
-            (S::Label, "3d44d721a776b51d"),
+            (S::Demos, "0a2d21f83dca4799"),
+            (S::Pretrain, "a5057c2fa1e757a5"),
+            (S::Deploy, "af062378763254cb"),
+            (S::Critic, "6c7359261b42c2d4"),
+            (S::Label, "afc91a07655eb2d0"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "7571cb9356d71466"),
-            (S::Evaluate, "b7693c146d8db043"),
+            (S::Posttrain, "5479075b2edcbcb1"),
+            (S::Evaluate, "9eabd671b9226e93"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {
