@@ -10,6 +10,7 @@ pub mod dataset;
 pub mod episode;
 pub mod episode_file;
 pub mod formats;
+pub mod foxglove;
 pub mod methods;
 pub mod model;
 pub mod pipeline;

@@ -143,7 +143,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
-        version: 5,
+        version: 6,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -168,9 +168,20 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Deploy,
-        version: 5,
+        version: 6,
         runs_when: When::UsesRollouts,
-        reads: &["task", "backend", "robot", "max_steps", "data.rollouts", "inference.ddim_steps", "seed"],
+        reads: &[
+            "task",
+            "backend",
+            "robot",
+            "max_steps",
+            "data.rollouts",
+            "inference.ddim_steps",
+            // The cameras it records (pretrain's key holds them too; named for what deploy does).
+            "policy.cameras",
+            "policy.image_size",
+            "seed",
+        ],
         inputs: &[(S::Pretrain, When::Always)],
     },
     StageSpec {
@@ -443,13 +454,16 @@ mod tests {
                 // 2: summary.json records every episode seed that decided the set (issue 10);
                 // 3: the simulator's fidelity fixes (issue 11); 4: summary.json counts unknown
                 // outcomes, robot episodes record the robot, their timing and labeller (issue 13);
-                // 5: robosuite's tool centre point, gripper inertials and Lift cube (issue 11).
-                (S::Demos, 5),
+                // 5: robosuite's tool centre point, gripper inertials and Lift cube (issue 11);
+                // 6: episode files of schema version 2 (images as foxglove.CompressedImage),
+                // `policy.cameras` rendered on every step (issue 12).
+                (S::Demos, 6),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
                 // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
-                // 4: as demos' 4 (issue 13); 5: the parity follow-ups (issue 11).
-                (S::Deploy, 5),
+                // 4: as demos' 4 (issue 13); 5: the parity follow-ups (issue 11); 6: episode schema
+                // version 2, and the cameras of `policy.cameras` recorded on every step (issue 12).
+                (S::Deploy, 6),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
                 (S::Label, 1),
@@ -462,20 +476,21 @@ mod tests {
         );
         // The keys of the default Square configuration (posttrain, and evaluate through it,
         // moved when posttrain began to read `[dql]`: no output changed, so no version did;
-        // all moved with the demos, deploy and evaluate versions of issue 13, and again with
-        // issue 11's parity follow-ups).
+        // all moved with the demos, deploy and evaluate versions of issue 13, again with issue
+        // 11's parity follow-ups, and again with demos' and deploy's for episode schema version 2
+        // in issue 12, and with deploy reading the cameras it records).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "b9fed10ebc6b8842"),
-            (S::Pretrain, "7f88e01866f396e0"),
-            (S::Deploy, "5288df2fa2680837"),
-            (S::Critic, "473a84578a199e43"),
-            (S::Label, "60e3b464c1fcd12a"),
+            (S::Demos, "0a2d21f83dca4799"),
+            (S::Pretrain, "a5057c2fa1e757a5"),
+            (S::Deploy, "af062378763254cb"),
+            (S::Critic, "6c7359261b42c2d4"),
+            (S::Label, "afc91a07655eb2d0"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "53bcb69c32f73248"),
-            (S::Evaluate, "494bea559f306e9b"),
+            (S::Posttrain, "5479075b2edcbcb1"),
+            (S::Evaluate, "9eabd671b9226e93"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

@@ -196,6 +196,11 @@ impl Default for Cameras {
 }
 
 impl Cameras {
+    /// `names` at robomimic's square `size` (84 for every task pacl simulates).
+    pub fn square(names: &[String], size: u32) -> Self {
+        Self { names: names.to_vec(), width: size, height: size }
+    }
+
     /// `env` rendering these cameras into every observation (`env` itself when there are none).
     pub fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
         if self.names.is_empty() {
