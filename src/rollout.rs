@@ -23,7 +23,6 @@ use crate::episode::{
     EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
     RobotEpisode, Source, Timing,
 };
-use crate::sim::TaskId;
 
 /// Proposes action chunks for a batch of observation windows.
 pub trait ChunkPolicy: Sync {
@@ -63,8 +62,8 @@ pub struct RolloutSpec {
     pub candidates: usize,
     /// How a decision picks among the scored candidates.
     pub choice: Choice,
-    /// Recorded as the episodes' task (its name).
-    pub task: TaskId,
+    /// Recorded as the episodes' task (a simulated task's name, or a robot's own task).
+    pub task: String,
     pub source: Source,
     /// Recorded as the episodes' producer (the checkpoint id).
     pub producer: String,
@@ -453,7 +452,7 @@ fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observatio
         )
     });
     let meta = EpisodeMeta {
-        task: spec.task.name().to_string(),
+        task: spec.task.clone(),
         source: spec.source,
         seed,
         episode_id: index as u64,
@@ -639,7 +638,7 @@ mod tests {
             action_offset: 1,
             candidates,
             choice: Choice::Best,
-            task: TaskId::Lift,
+            task: "lift".into(),
             source: Source::Rollout,
             producer: "test".into(),
         }

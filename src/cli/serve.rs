@@ -14,7 +14,8 @@ use crate::sim::{Cameras, TaskId};
 pub const EXAMPLES: &str = "Examples:
   pacl serve sim --task lift --port 50051
   pacl serve sim --task square --port 0      # a free port, printed as `listening on 127.0.0.1:PORT`
-  pacl serve sim --task lift --cameras agentview,robot0_eye_in_hand   # needs --features render";
+  pacl serve sim --task lift --cameras agentview,robot0_eye_in_hand   # needs --features render
+  pacl serve sim --task lift --serve-as pick_cup   # stands in for a robot set up for pick_cup";
 
 #[derive(Debug, Subcommand)]
 pub enum ServeCommand {
@@ -45,13 +46,25 @@ pub struct SimArgs {
     /// Square image size in pixels for `--cameras`.
     #[arg(long, default_value_t = 84)]
     pub image_size: u32,
+    /// Report the task as this name (and the identity as `sim:NAME`): rehearse an experiment
+    /// of a robot's own task (`task = "pick_cup"`) on the simulation of `--task`.
+    #[arg(long, value_name = "NAME", value_parser = parse_robot_task)]
+    pub serve_as: Option<String>,
+}
+
+/// A robot's own task name, as an experiment file's `task` accepts it.
+fn parse_robot_task(name: &str) -> Result<String, String> {
+    name.parse::<crate::config::Task>().map(|t| t.name().to_string())
 }
 
 pub fn run(command: &ServeCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
     match command {
         ServeCommand::Sim(args) => {
             let cameras = Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
-            let robot = SimRobot::new(args.task, args.max_sessions)?.with_cameras(cameras).context("--cameras")?;
+            let mut robot = SimRobot::new(args.task, args.max_sessions)?.with_cameras(cameras).context("--cameras")?;
+            if let Some(name) = &args.serve_as {
+                robot = robot.serving_as(name);
+            }
             let listener = std::net::TcpListener::bind((args.host.as_str(), args.port))
                 .with_context(|| format!("listening on {}:{}", args.host, args.port))?;
             let server = wire::spawn(Arc::new(robot), listener)?;

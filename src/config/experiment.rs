@@ -20,7 +20,7 @@ pub struct Experiment {
     pub backend: Backend,
     /// This run's training seed (one of the file's `seeds`).
     pub seed: u64,
-    /// Episode horizon `T_max` in control steps.
+    /// Episode horizon `T_max` in control steps (`max_steps`, else the task's).
     pub max_steps: u32,
     pub data: Data,
     pub policy: Policy,
@@ -65,10 +65,11 @@ impl Experiment {
         Experiment {
             name: file.name.clone(),
             description: file.description.clone(),
-            task: file.task,
+            task: file.task.clone(),
             backend: file.backend,
             seed,
-            max_steps: file.max_steps.map_or(file.task.default_max_steps(), NonZeroU32::get),
+            // 0 only for a robot's own task without `max_steps`, which `validate` refuses.
+            max_steps: file.max_steps.map(NonZeroU32::get).or(file.task.default_max_steps()).unwrap_or(0),
             data: file.data.clone(),
             policy: file.policy.clone(),
             pretrain: file.pretrain.clone(),

@@ -14,9 +14,13 @@ fn nz(n: u32) -> NonZeroU32 {
     NonZeroU32::new(n).expect("default counts are positive")
 }
 
-/// A simulated manipulation task (robomimic names).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "snake_case")]
+/// The task: a simulated manipulation task (robomimic names) or, with `backend = "robot"`, any
+/// task a robot is set up for (the paper's `pick_cup`, `stack_cup`, `move_spoon`).
+///
+/// In experiment files a name: the five robomimic tasks by their names, any other name of
+/// lower-case letters, digits and `_` (starting with a letter) a robot's task. Serialised as the
+/// name, so the robomimic tasks hash as they always did.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum Task {
     /// Lift a cube (single arm, shortest horizon).
     Lift,
@@ -28,17 +32,101 @@ pub enum Task {
     Transport,
     /// Assemble a hanging frame and hang a tool on it.
     ToolHang,
+    /// A task only a robot knows (`backend = "robot"`): its name, as the robot's capabilities
+    /// report it.
+    Robot(String),
 }
 
 impl Task {
+    /// The robomimic tasks, in the schema's order.
+    pub const ROBOMIMIC: [Task; 5] = [Task::Lift, Task::Can, Task::Square, Task::Transport, Task::ToolHang];
+
+    /// The name used in experiment files, episode metadata and on the command line.
+    pub fn name(&self) -> &str {
+        match self {
+            Task::Lift => "lift",
+            Task::Can => "can",
+            Task::Square => "square",
+            Task::Transport => "transport",
+            Task::ToolHang => "tool_hang",
+            Task::Robot(name) => name,
+        }
+    }
+
     /// The episode horizon `T_max` in control steps: robomimic's evaluation horizon for its
     /// proficient-human (`ph`) datasets, 400 for Lift, Can and Square and 700 for Transport and
     /// ToolHang (its multi-human `mh` datasets use 500 and 1100; set `max_steps` for those).
-    pub fn default_max_steps(self) -> u32 {
+    /// A robot's own task has none: its experiment sets `max_steps`.
+    pub fn default_max_steps(&self) -> Option<u32> {
         match self {
-            Task::Lift | Task::Can | Task::Square => 400,
-            Task::Transport | Task::ToolHang => 700,
+            Task::Lift | Task::Can | Task::Square => Some(400),
+            Task::Transport | Task::ToolHang => Some(700),
+            Task::Robot(_) => None,
         }
+    }
+}
+
+impl std::fmt::Display for Task {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Task {
+    type Err = String;
+
+    /// A robomimic task by its name, else a robot's task when the name is one.
+    fn from_str(name: &str) -> Result<Task, String> {
+        if let Some(task) = Task::ROBOMIMIC.into_iter().find(|t| t.name() == name) {
+            return Ok(task);
+        }
+        let mut chars = name.chars();
+        let word = chars.next().is_some_and(|c| c.is_ascii_lowercase())
+            && chars.all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_');
+        if word {
+            Ok(Task::Robot(name.to_string()))
+        } else {
+            Err(format!(
+                "`{name}` is not a task name: one of {}, or a robot's task of lower-case letters, digits and `_` (`pick_cup`)",
+                Task::ROBOMIMIC.map(|t| t.name().to_string()).join(", ")
+            ))
+        }
+    }
+}
+
+impl Serialize for Task {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for Task {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Task, D::Error> {
+        let name = String::deserialize(deserializer)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl JsonSchema for Task {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Task".into()
+    }
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "description": "A simulated manipulation task (robomimic names) or, with `backend = \"robot\"`, any task a robot is set up for (`pick_cup`).",
+            "anyOf": [
+                { "const": "lift", "type": "string", "description": "Lift a cube (single arm, shortest horizon)." },
+                { "const": "can", "type": "string", "description": "Pick a can and place it into its bin." },
+                { "const": "square", "type": "string", "description": "Pick a square nut and insert it onto its peg." },
+                { "const": "transport", "type": "string", "description": "Two arms hand over and transport an object (14-D actions)." },
+                { "const": "tool_hang", "type": "string", "description": "Assemble a hanging frame and hang a tool on it." },
+                {
+                    "type": "string",
+                    "pattern": "^[a-z][a-z0-9_]*$",
+                    "description": "A robot's own task (`backend = \"robot\"`; set `max_steps`): `pick_cup`, `stack_cup`, `move_spoon`."
+                }
+            ]
+        })
     }
 }
 

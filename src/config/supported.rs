@@ -16,11 +16,11 @@ use super::sections::{Backend, Task};
 use super::validate::Problem;
 
 /// Whether `task` has a simulated scene and scripted demonstrator in this build
-/// (`sim::TaskId::try_from` succeeds exactly for these).
-pub fn simulated(task: Task) -> bool {
+/// (`sim::TaskId::try_from` succeeds exactly for these). A robot's own task never has.
+pub fn simulated(task: &Task) -> bool {
     match task {
         Task::Lift | Task::Can | Task::Square | Task::Transport => true,
-        Task::ToolHang => false,
+        Task::ToolHang | Task::Robot(_) => false,
     }
 }
 
@@ -41,15 +41,27 @@ fn names<T: serde::de::DeserializeOwned>(field: &str, keep: impl Fn(T) -> bool) 
 /// Everything `exp` asks for that this build cannot run, each blamed on the field that asks.
 pub fn check(exp: &Experiment) -> Vec<Problem> {
     let mut out = Vec::new();
-    if !simulated(exp.task) {
+    // A robot serves whatever task it is set up for (its capabilities name it; the client
+    // refuses a robot set up for another); the simulator only its own.
+    if exp.backend == Backend::Sim && !simulated(&exp.task) {
+        let simulated_names = names("task", |t: Task| simulated(&t));
+        let note = match &exp.task {
+            Task::Robot(name) => {
+                let known =
+                    Task::ROBOMIMIC.into_iter().filter(simulated).map(|t| t.name().to_string()).collect::<Vec<_>>();
+                match super::diagnostic::closest(name, known.iter().map(String::as_str)) {
+                    Some(best) => {
+                        format!("did you mean `{best}`? (a task of your own runs with `backend = \"robot\"`)")
+                    }
+                    None => "a task of your own runs with `backend = \"robot\"` against a robot set up for it".into(),
+                }
+            }
+            _ => format!("not built yet: {}", names("task", |t: Task| !simulated(&t))),
+        };
         out.push(Problem {
             path: "task",
-            message: format!(
-                "task `{}` is not simulated in this build (simulated: {})",
-                super::validate::enum_name(&exp.task),
-                names("task", simulated)
-            ),
-            note: Some(format!("not built yet: {}", names("task", |t| !simulated(t)))),
+            message: format!("task `{}` is not simulated in this build (simulated: {simulated_names})", exp.task),
+            note: Some(note),
         });
     }
     if !exp.policy.cameras.is_empty() {
@@ -66,7 +78,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
     }
     // The observation keys the simulated task has (a typo would fail the pretrain stage).
     if exp.backend == Backend::Sim
-        && let Ok(task) = crate::sim::TaskId::try_from(exp.task)
+        && let Ok(task) = crate::sim::TaskId::try_from(exp.task.clone())
     {
         let known = task.low_dim_keys();
         for key in exp.policy.obs_keys.iter().filter(|k| !known.contains(k)) {
@@ -129,14 +141,14 @@ fn source_problems(exp: &Experiment) -> Vec<Problem> {
         Err(e) => return vec![problem(e.to_string(), None)],
     };
     let mut out = Vec::new();
-    if summary.task != Some(exp.task) {
+    if summary.task.as_ref() != Some(&exp.task) {
         out.push(problem(
             format!(
                 "`{source}` records {}, not task `{}`",
                 summary.task_name.map_or("no task".to_string(), |n| format!("`{n}`")),
-                formats::task_name(exp.task)
+                exp.task
             ),
-            Some(format!("robomimic's env_name for it is `{}`", formats::robosuite_env(exp.task))),
+            formats::robosuite_env(&exp.task).map(|env| format!("robomimic's env_name for it is `{env}`")),
         ));
     }
     for key in exp.policy.obs_keys.iter().filter(|k| !summary.obs_keys.contains(k)) {
@@ -187,6 +199,26 @@ mod tests {
         assert_eq!(paths(robot), Vec::<&str>::new(), "sync mode runs");
         assert_eq!(paths(&format!("{robot}\nmode = \"async\"")), Vec::<&str>::new(), "async mode runs");
         assert_eq!(paths("task = \"lift\"\n[policy]\ncameras = [\"agentview\"]"), ["policy.cameras"]);
+    }
+
+    /// The simulator runs its own tasks only; a robot whatever it is set up for (its client
+    /// checks the robot's task at connect).
+    #[test]
+    fn a_robots_own_task_runs_on_a_robot_only() {
+        let robot = "backend = \"robot\"\nmax_steps = 300\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"fr3-1\"";
+        assert_eq!(paths(&format!("task = \"pick_cup\"\n{robot}")), Vec::<&str>::new());
+        assert_eq!(paths(&format!("task = \"tool_hang\"\n{robot}")), Vec::<&str>::new(), "a robot may serve it");
+        let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"squre\"\nmax_steps = 300").unwrap();
+        let problems = check(&Experiment::resolve(&file, 0));
+        assert_eq!(problems.iter().map(|p| p.path).collect::<Vec<_>>(), ["task"]);
+        assert_eq!(
+            problems[0].message,
+            "task `squre` is not simulated in this build (simulated: lift, can, square, transport)"
+        );
+        assert_eq!(
+            problems[0].note.as_deref(),
+            Some("did you mean `square`? (a task of your own runs with `backend = \"robot\"`)")
+        );
     }
 
     #[test]

@@ -97,6 +97,16 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         (Backend::Sim, _) => {}
     }
 
+    // A robot's own task has no default horizon (`Experiment::resolve` leaves 0; with the
+    // simulator, `config::supported` refuses the task itself).
+    if exp.max_steps == 0 && exp.backend == Backend::Robot {
+        push(Problem {
+            path: "task",
+            message: format!("task `{}` is a robot's own task: it has no default episode horizon", exp.task),
+            note: Some("set `max_steps`, the episode's length in control steps (400 at 20 Hz is 20 s)".into()),
+        });
+    }
+
     // Data composition against what is collected.
     let data = &exp.data;
     if let Count::Exactly(n) = data.use_human
@@ -316,5 +326,26 @@ mod tests {
             paths("[actor]\nmethod = \"self-imitation\"\n[data]\nuse_human = 0\nuse_failure = 0"),
             Vec::<&str>::new()
         );
+    }
+
+    /// A robot's own task: any lower-case name; its horizon is the file's `max_steps`, and
+    /// without one the task is blamed (nothing would know how long an episode lasts).
+    #[test]
+    fn a_robots_own_task_needs_max_steps() {
+        let robot = "backend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"fr3-1\"";
+        let file = |extra: &str| -> ExperimentFile {
+            toml::from_str(&format!("name = \"t\"\ntask = \"pick_cup\"\n{extra}\n{robot}")).unwrap()
+        };
+        let with = Experiment::resolve(&file("max_steps = 300"), 0);
+        assert_eq!((with.task.name(), with.max_steps), ("pick_cup", 300));
+        assert_eq!(check(&with), vec![]);
+        let without = check(&Experiment::resolve(&file(""), 0));
+        assert_eq!(without.iter().map(|p| p.path).collect::<Vec<_>>(), ["task"]);
+        assert_eq!(without[0].message, "task `pick_cup` is a robot's own task: it has no default episode horizon");
+        let err = toml::from_str::<ExperimentFile>("name = \"t\"\ntask = \"Pick Cup\"").unwrap_err().to_string();
+        assert!(err.contains("`Pick Cup` is not a task name"), "{err}");
+        // Serialised as its name, like the robomimic tasks (whose stage keys did not move).
+        assert_eq!(serde_json::to_value(&with.task).unwrap(), "pick_cup");
+        assert_eq!(serde_json::to_value(crate::config::Task::ToolHang).unwrap(), "tool_hang");
     }
 }

@@ -249,7 +249,7 @@ pub fn inspect(dir: &Path) -> Result<Summary, FormatError> {
     let names: Vec<&str> = tasks.values().map(String::as_str).collect();
     let mapped: Vec<_> = names.iter().map(|n| task_of(n)).collect();
     let task = match mapped.as_slice() {
-        [first, rest @ ..] if rest.iter().all(|t| t == first) => *first,
+        [first, rest @ ..] if rest.iter().all(|t| t == first) => first.clone(),
         _ => None,
     };
     Ok(Summary {
@@ -316,7 +316,7 @@ fn read_episode_rows(dir: &Path) -> Result<Vec<EpisodeRow>, FormatError> {
                     .downcast_ref::<StringArray>()
                     .and_then(|s| (!s.is_empty()).then(|| s.value(0).to_string()))
                     .ok_or_else(|| bad(&path, "column `tasks`", format!("episode {} names no task", index[row])))?;
-                let task = task_of(&first).map(super::task_name).unwrap_or(first);
+                let task = task_of(&first).map(|t| t.name().to_string()).unwrap_or(first);
                 let pacl = match &pacl {
                     None => None,
                     Some((seeds, ids, hz, sources, producers, outcomes)) => {

@@ -180,25 +180,21 @@ fn inspect_robomimic(file: &Path, _filter: Option<&str>) -> Result<Summary, Form
 }
 
 /// robosuite's environment name of a task (robomimic's `env_args.env_name`).
-pub fn robosuite_env(task: Task) -> &'static str {
+pub fn robosuite_env(task: &Task) -> Option<&'static str> {
     match task {
-        Task::Lift => "Lift",
-        Task::Can => "PickPlaceCan",
-        Task::Square => "NutAssemblySquare",
-        Task::Transport => "TwoArmTransport",
-        Task::ToolHang => "ToolHang",
+        Task::Lift => Some("Lift"),
+        Task::Can => Some("PickPlaceCan"),
+        Task::Square => Some("NutAssemblySquare"),
+        Task::Transport => Some("TwoArmTransport"),
+        Task::ToolHang => Some("ToolHang"),
+        Task::Robot(_) => None,
     }
 }
 
-/// A task's name in experiment files and episode metadata (`lift`, `tool_hang`).
-pub fn task_name(task: Task) -> String {
-    serde_json::to_value(task).ok().and_then(|v| v.as_str().map(str::to_string)).expect("tasks serialise to names")
-}
-
-/// The task of a robosuite environment name, or of a pacl task name.
+/// The task of a robosuite environment name, or of a pacl task name (a robot's own task
+/// included: `pick_cup`).
 pub fn task_of(name: &str) -> Option<Task> {
-    const ALL: [Task; 5] = [Task::Lift, Task::Can, Task::Square, Task::Transport, Task::ToolHang];
-    ALL.into_iter().find(|&task| robosuite_env(task) == name || task_name(task) == name)
+    Task::ROBOMIMIC.into_iter().find(|task| robosuite_env(task) == Some(name)).or_else(|| name.parse().ok())
 }
 
 /// A digest (SHA-256, hex) of the contents `data.source` names: a file's bytes, or every file
@@ -311,11 +307,13 @@ mod tests {
 
     #[test]
     fn robosuite_names_map_both_ways() {
-        for task in [Task::Lift, Task::Can, Task::Square, Task::Transport, Task::ToolHang] {
-            assert_eq!(task_of(robosuite_env(task)), Some(task));
+        for task in Task::ROBOMIMIC {
+            assert_eq!(task_of(robosuite_env(&task).unwrap()), Some(task));
         }
         assert_eq!(task_of("can"), Some(Task::Can));
         assert_eq!(task_of("tool_hang"), Some(Task::ToolHang));
+        assert_eq!(task_of("pick_cup"), Some(Task::Robot("pick_cup".into())));
+        assert_eq!(robosuite_env(&Task::Robot("pick_cup".into())), None);
         assert_eq!(task_of("Stack"), None);
     }
 

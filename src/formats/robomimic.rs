@@ -181,7 +181,7 @@ pub fn read(path: &Path, filter: Option<&str>) -> Result<Vec<Episode>, FormatErr
     let args = env_args(path, &file)?;
     let task = task_of(&args.env_name)
         .ok_or_else(|| bad(path, "data/env_args", format!("env_name `{}` is not a task pacl knows", args.env_name)))?;
-    let task_name = super::task_name(task);
+    let task_name = task.name().to_string();
     let control_hz = args.env_kwargs.get("control_freq").and_then(|v| v.as_f64()).unwrap_or(20.0);
     let (selected, masks) = select(path, &file, filter)?;
     let mut episodes = Vec::with_capacity(selected.len());
@@ -332,7 +332,7 @@ fn write_to(tmp: &Path, episodes: &[Episode], states: &[States]) -> hdf5::Result
     let file = hdf5::File::create(tmp)?;
     let data = file.create_group("data")?;
     let task = episodes.first().map(|e| e.meta.task.clone()).unwrap_or_default();
-    let env_name = task_of(&task).map(robosuite_env).unwrap_or(&task);
+    let env_name = task_of(&task).as_ref().and_then(robosuite_env).unwrap_or(&task);
     let control_hz = episodes.first().map_or(20.0, |e| e.meta.control_hz);
     let env_args = serde_json::json!({
         "env_name": env_name,

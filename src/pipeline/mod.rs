@@ -209,7 +209,7 @@ fn environments(exp: &Experiment, n: usize, cameras: &sim::Cameras) -> Result<Ve
     if let Some(settings) = robot::client::RobotSettings::of(exp) {
         return Ok(robot::client::environments(&settings, n)?);
     }
-    let compiled = sim::compile(sim::TaskId::try_from(exp.task)?)?;
+    let compiled = sim::compile(sim::TaskId::try_from(exp.task.clone())?)?;
     (0..n)
         .map(|_| {
             let inner = cameras.apply(sim::SimEnv::new(&compiled)).map_err(sim::SimError::from)?;
@@ -403,11 +403,10 @@ impl PaclExecutor {
             // dataset (crate::formats); the key holds a digest of its contents.
             let dataset = formats::DatasetSource::parse(source);
             let mut eps = formats::read_source(&dataset)?;
-            if let Some(e) = eps.iter().find(|e| e.meta.task != formats::task_name(exp.task)) {
+            if let Some(e) = eps.iter().find(|e| e.meta.task != exp.task.name()) {
                 return Err(fail(format!(
                     "{source} holds episodes of task `{}`, the experiment's is `{}`",
-                    e.meta.task,
-                    formats::task_name(exp.task)
+                    e.meta.task, exp.task
                 )));
             }
             if let Some(key) = exp.policy.obs_keys.iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
@@ -433,12 +432,20 @@ impl PaclExecutor {
             let mut kept = Vec::new();
             let mut next = 0u64;
             let max_attempts = 4 * wanted as u64 + 16;
-            let task = sim::TaskId::try_from(exp.task)?;
             let robot_settings = robot::client::RobotSettings::of(exp);
-            let compiled = sim::compile(task)?;
-            let cameras = recorded_cameras(exp);
-            // Checked once here, so that workers cannot fail on it.
-            cameras.apply(sim::SimEnv::new(&compiled)).map_err(sim::SimError::from)?;
+            // The simulated task, its scene and cameras; none for a robot, whose own
+            // demonstrator runs there (its task may be one only the robot knows).
+            let simulated = match robot_settings {
+                Some(_) => None,
+                None => {
+                    let task = sim::TaskId::try_from(exp.task.clone())?;
+                    let compiled = sim::compile(task)?;
+                    let cameras = recorded_cameras(exp);
+                    // Checked once here, so that workers cannot fail on it.
+                    cameras.apply(sim::SimEnv::new(&compiled)).map_err(sim::SimError::from)?;
+                    Some((task, compiled, cameras))
+                }
+            };
             let profile = sim::Profile::from(exp.data.profile);
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(self.jobs)
@@ -461,17 +468,19 @@ impl PaclExecutor {
                         &missing,
                         &seed_of,
                         profile.name(),
-                        task.name(),
+                        exp.task.name(),
                         self.jobs,
                         &keep,
                     )?
                 } else {
                     use rayon::prelude::*;
+                    let (task, compiled, cameras) = simulated.as_ref().expect("a simulated task without a robot");
+                    let task = *task;
                     pool.install(|| {
                         missing
                             .par_iter()
                             .map_init(
-                                || cameras.apply(sim::SimEnv::new(&compiled)).expect("cameras checked above"),
+                                || cameras.apply(sim::SimEnv::new(compiled)).expect("cameras checked above"),
                                 |env, &i| {
                                     let e = sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i);
                                     keep(&e).map(|()| e)
@@ -583,7 +592,7 @@ impl PaclExecutor {
             candidates,
             // Deploy samples one chunk per decision (and reads no method).
             choice: if candidates > 1 { methods::choice(exp) } else { rollout::Choice::Best },
-            task: sim::TaskId::try_from(exp.task)?,
+            task: exp.task.name().to_string(),
             source,
             producer,
         };

@@ -131,7 +131,7 @@ pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
         out.push(ResultRow {
             experiment: e.name.clone(),
             run_id: run.run_id.clone(),
-            task: kebab(e.task),
+            task: e.task.name().to_string(),
             method: kebab(e.actor.method),
             critic: crate::methods::critic(e).map_or_else(|| "-".into(), |c| kebab(c.variant)),
             conditioning: kebab(e.actor.conditioning),

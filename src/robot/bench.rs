@@ -108,7 +108,7 @@ pub enum RobotBenchError {
 
 /// Times the robot protocol with `exp`'s task, networks and DDIM steps, at `opts.candidates`.
 pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) -> Result<RobotBench, RobotBenchError> {
-    let task = TaskId::try_from(exp.task)?;
+    let task = TaskId::try_from(exp.task.clone())?;
     let compiled = sim::compile(task)?;
     let demo = sim::run_demo(&mut SimEnv::new(&compiled), task, Profile::Better, exp.seed, 0);
     let (policy, scorer) = crate::pipeline::untrained_decider(exp, &[demo], device)?;
@@ -136,7 +136,7 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
         action_offset: policy.opts.action_start(),
         candidates: opts.candidates,
         choice: Choice::Best,
-        task,
+        task: task.name().to_string(),
         source: Source::Rollout,
         producer: "bench".into(),
     };

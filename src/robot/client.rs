@@ -130,6 +130,8 @@ impl Drop for Lease {
 pub struct RobotSettings {
     pub addresses: Vec<String>,
     pub identity: String,
+    /// The experiment's task: the robot must be set up for it (its capabilities' `task`).
+    pub task: String,
     pub control_hz: f64,
     /// The episodes' horizon (`max_steps`).
     pub max_steps: u32,
@@ -150,6 +152,7 @@ impl RobotSettings {
         Some(RobotSettings {
             addresses: robot.address.list().into_iter().map(str::to_string).collect(),
             identity: robot.identity.clone(),
+            task: exp.task.name().to_string(),
             control_hz: robot.control_rate_hz,
             max_steps: exp.max_steps,
             limits: SafetyLimits {
@@ -181,6 +184,9 @@ impl RobotSettings {
             });
         }
         let mismatch = |message: String| Err(RobotError::Mismatch { address: address.into(), message });
+        if caps.task != self.task {
+            return mismatch(format!("it is set up for task `{}`, the experiment's is `{}`", caps.task, self.task));
+        }
         if (caps.control_hz - self.control_hz).abs() > 1e-9 {
             return mismatch(format!(
                 "it runs at {} Hz, robot.control_rate_hz is {}",
@@ -745,6 +751,8 @@ mod tests {
         RobotSettings {
             addresses: vec![address.to_string()],
             identity: identity.to_string(),
+            // The sim server's task (`sim:<task>`).
+            task: identity.strip_prefix("sim:").unwrap_or("lift").to_string(),
             control_hz: 20.0,
             max_steps: 30,
             // Loose enough never to bind on the simulator's actions.
@@ -816,7 +824,7 @@ mod tests {
             action_offset: 0,
             candidates: 1,
             choice: crate::rollout::Choice::Best,
-            task: TaskId::Lift,
+            task: TaskId::Lift.name().into(),
             source: Source::Rollout,
             producer: "test".into(),
         };

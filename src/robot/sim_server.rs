@@ -64,6 +64,15 @@ impl SimRobot {
         })
     }
 
+    /// Reports its task as `name` and its identity as `sim:<name>`: the simulation stands in for
+    /// a robot set up for a task of its own (`task = "pick_cup"`, `backend = "robot"`), so that
+    /// such an experiment can be rehearsed before the robot is there.
+    pub fn serving_as(mut self, name: &str) -> SimRobot {
+        self.capabilities.task = name.to_string();
+        self.capabilities.identity = format!("sim:{name}");
+        self
+    }
+
     /// Renders `cameras` into every observation it sends, and says so in its capabilities.
     /// Refused where the task lacks a camera, or the build cannot render (`--features render`).
     pub fn with_cameras(mut self, cameras: sim::Cameras) -> Result<SimRobot, sim::CameraError> {
@@ -140,8 +149,10 @@ struct Realtime {
 
 impl Realtime {
     /// Queues `chunk` (actions of `dim` entries, the first meant for control step `start`),
-    /// with `next` the next step to execute.
-    fn join(&mut self, index: u64, start: u64, actions: &[f32], dim: usize, next: u64) {
+    /// with `next` the next step to execute. Actions meant for steps at or past `horizon` are
+    /// not kept (the episode ends before them): the queue never outgrows the episode, whatever
+    /// `start_time` a client sends.
+    fn join(&mut self, index: u64, start: u64, actions: &[f32], dim: usize, next: u64, horizon: u64) {
         if self.last_index.is_some_and(|last| index <= last) {
             // Reordered or repeated: a later chunk is already queued.
             self.counts.chunks_dropped += 1;
@@ -157,6 +168,11 @@ impl Realtime {
         if skip > 0 {
             self.counts.chunks_late += 1;
         }
+        if start >= horizon {
+            return;
+        }
+        let steps = steps.min((horizon - start) as usize);
+        let actions = &actions[..steps * dim];
         let offset = (start + skip as u64 - next) as usize;
         if self.blending == Blending::Switch {
             self.queue.truncate(offset);
@@ -260,7 +276,7 @@ impl SimSession {
         };
         if let Some(realtime) = running.realtime.as_mut() {
             let start = (start_time * self.env.control_hz()).round().max(0.0) as u64;
-            realtime.join(index, start, actions, dim, running.steps);
+            realtime.join(index, start, actions, dim, running.steps, running.horizon);
             return;
         }
         for action in actions.chunks_exact(dim) {
@@ -395,30 +411,39 @@ mod tests {
     #[test]
     fn chunks_join_the_queue_by_step_switching_or_averaging() {
         let mut switch = realtime(Blending::Switch);
-        switch.join(0, 0, &[1.0; 4 * 7], 7, 0);
-        switch.join(1, 2, &[0.0; 4 * 7], 7, 0);
+        switch.join(0, 0, &[1.0; 4 * 7], 7, 0, 400);
+        switch.join(1, 2, &[0.0; 4 * 7], 7, 0, 400);
         assert_eq!(queue_of(&switch), [Some(1.0), Some(1.0), Some(0.0), Some(0.0), Some(0.0), Some(0.0)]);
         let mut average = realtime(Blending::Average);
-        average.join(0, 0, &[1.0; 4 * 7], 7, 0);
-        average.join(1, 2, &[0.0; 4 * 7], 7, 0);
+        average.join(0, 0, &[1.0; 4 * 7], 7, 0, 400);
+        average.join(1, 2, &[0.0; 4 * 7], 7, 0, 400);
         assert_eq!(queue_of(&average), [Some(1.0), Some(1.0), Some(0.5), Some(0.5), Some(0.0), Some(0.0)]);
         // A chunk beyond the queue leaves a gap that holds; one of an older index is dropped.
-        average.join(2, 8, &[0.25; 7], 7, 0);
+        average.join(2, 8, &[0.25; 7], 7, 0, 400);
         assert_eq!(queue_of(&average)[6..], [None, None, Some(0.25)]);
-        average.join(1, 0, &[0.75; 7], 7, 0);
+        average.join(1, 0, &[0.75; 7], 7, 0, 400);
         assert_eq!(average.counts, QueueCounts { held_steps: 0, chunks_late: 0, chunks_dropped: 1 });
         // Late: with steps 0..3 executed, the first 3 of 4 actions are past; all 4 of the next.
         let mut late = realtime(Blending::Switch);
-        late.join(0, 0, &rows(0.1, 0, 4), 7, 3);
+        late.join(0, 0, &rows(0.1, 0, 4), 7, 3, 400);
         assert_eq!(queue_of(&late), [Some(0.13)]);
-        late.join(1, 0, &rows(0.1, 0, 2), 7, 3);
+        late.join(1, 0, &rows(0.1, 0, 2), 7, 3, 400);
         assert_eq!(late.counts, QueueCounts { held_steps: 0, chunks_late: 1, chunks_dropped: 1 });
         // Executing: the queued action, then the hold (zero motion, the gripper kept).
         let mut hold = realtime(Blending::Switch);
-        hold.join(0, 0, &[0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0], 7, 0);
+        hold.join(0, 0, &[0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0], 7, 0, 400);
         assert_eq!(hold.next_action(), [0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0]);
         assert_eq!(hold.next_action(), [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
         assert_eq!(hold.counts.held_steps, 1);
+        // Nothing is kept past the horizon: a chunk meant for step 2^60 leaves the queue as it
+        // was (it used to fill the gap up to it, without bound), one across it is cut there.
+        let mut far = realtime(Blending::Switch);
+        far.join(0, 1 << 60, &[1.0; 7], 7, 0, 400);
+        far.join(1, u64::MAX, &[1.0; 7], 7, 0, 400);
+        assert!(queue_of(&far).is_empty());
+        far.join(2, 398, &[1.0; 4 * 7], 7, 0, 400);
+        assert_eq!(queue_of(&far).len(), 400);
+        assert_eq!(far.counts, QueueCounts::default());
     }
 
     fn async_reset(max_steps: u32) -> Request {

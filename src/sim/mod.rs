@@ -146,7 +146,7 @@ impl TryFrom<crate::config::Task> for TaskId {
             Task::Can => Ok(TaskId::Can),
             Task::Square => Ok(TaskId::Square),
             Task::Transport => Ok(TaskId::Transport),
-            Task::ToolHang => Err(SimError::NotSimulated(task)),
+            Task::ToolHang | Task::Robot(_) => Err(SimError::NotSimulated(task)),
         }
     }
 }
@@ -158,7 +158,7 @@ pub enum SimError {
     UnknownTask { name: String, known: String },
     #[error(
         "task `{}` is not simulated in this version (simulated: {})",
-        experiment_name(*.0),
+        .0,
         TaskId::ALL.map(TaskId::name).join(", ")
     )]
     NotSimulated(crate::config::Task),
@@ -166,18 +166,6 @@ pub enum SimError {
     MuJoCo(#[from] mj::MjError),
     #[error(transparent)]
     Camera(#[from] env::CameraError),
-}
-
-/// The name of a task in experiment files (`config::Task`'s serde name).
-fn experiment_name(task: crate::config::Task) -> &'static str {
-    use crate::config::Task;
-    match task {
-        Task::Lift => "lift",
-        Task::Can => "can",
-        Task::Square => "square",
-        Task::Transport => "transport",
-        Task::ToolHang => "tool_hang",
-    }
 }
 
 /// Camera images to record with each observation (none by default: low-dim runs render
@@ -346,7 +334,7 @@ mod tests {
         let err = "stack".parse::<TaskId>().unwrap_err().to_string();
         assert_eq!(err, "unknown task `stack` (known: lift, can, square, transport)");
         for task in [Task::Lift, Task::Can, Task::Square, Task::Transport] {
-            assert_eq!(TaskId::try_from(task).unwrap().name(), serde_name(&task));
+            assert_eq!(TaskId::try_from(task.clone()).unwrap().name(), serde_name(&task));
         }
         let err = TaskId::try_from(Task::ToolHang).unwrap_err().to_string();
         assert_eq!(err, "task `tool_hang` is not simulated in this version (simulated: lift, can, square, transport)");
@@ -359,8 +347,10 @@ mod tests {
         // Every task an experiment file can name, from the schema.
         for name in &crate::config::fields::get("task").unwrap().allowed {
             let task: Task = serde_json::from_value(serde_json::Value::String(name.clone())).unwrap();
-            assert_eq!(crate::config::supported::simulated(task), TaskId::try_from(task).is_ok(), "{name}");
+            assert_eq!(crate::config::supported::simulated(&task), TaskId::try_from(task).is_ok(), "{name}");
         }
+        let robots = Task::Robot("pick_cup".into());
+        assert!(!crate::config::supported::simulated(&robots) && TaskId::try_from(robots).is_err());
     }
 
     /// The simulated task's horizon is the experiment's default `max_steps`: robomimic's `ph`
@@ -369,8 +359,8 @@ mod tests {
     fn task_horizons_are_the_ph_ones_the_config_defaults_to() {
         for name in &crate::config::fields::get("task").unwrap().allowed {
             let task: Task = serde_json::from_value(serde_json::Value::String(name.clone())).unwrap();
-            if let Ok(id) = TaskId::try_from(task) {
-                assert_eq!(make_env(id).unwrap().horizon(), task.default_max_steps() as usize, "{name}");
+            if let Ok(id) = TaskId::try_from(task.clone()) {
+                assert_eq!(Some(make_env(id).unwrap().horizon() as u32), task.default_max_steps(), "{name}");
             }
         }
     }

@@ -155,6 +155,45 @@ fn the_smoke_profile_runs_in_async_mode_at_the_control_rate() {
     }
 }
 
+/// `task` may be a robot's own task (`pick_cup`): the whole smoke run against the Lift
+/// simulation standing in for a robot set up for it (`pacl serve sim --serve-as pick_cup`),
+/// nothing in the pipeline asking the simulator for the task; a robot set up for another task
+/// is refused by name.
+#[test]
+fn a_robots_own_task_runs_against_a_robot_set_up_for_it() {
+    let mut child = pacl()
+        .args(["serve", "sim", "--task", "lift", "--serve-as", "pick_cup", "--port", "0"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let mut server = Server(child);
+    let address = line.trim().strip_prefix("listening on ").unwrap().to_string();
+    let out = scratch("robot-own-task");
+    let own = |task: &str| {
+        let mut args = smoke(&out, Some(&address), &[]);
+        for set in [format!("task=\"{task}\""), "robot.identity=\"sim:pick_cup\"".into()] {
+            args.extend(["--set".to_string(), set]);
+        }
+        args
+    };
+    let refused = pacl().args(own("stack_cup")).output().unwrap();
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("it is set up for task `pick_cup`, the experiment's is `stack_cup`"), "{stderr}");
+    let output = pacl().args(own("pick_cup")).output().unwrap();
+    server.kill();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(measured(&out).len(), 4, "demos, deploy and two evaluations");
+    let episodes = deployed(&out);
+    assert_eq!(episodes.len(), 6);
+    for e in &episodes {
+        assert_eq!(e.meta.task, "pick_cup");
+        assert_eq!(e.robot.as_ref().expect("a robot record").identity, "sim:pick_cup");
+    }
+}
+
 #[test]
 fn a_server_killed_mid_run_fails_it_promptly_and_a_restarted_one_finishes_it() {
     let (mut server, address) = serve_lift();
@@ -234,6 +273,7 @@ fn served_cameras_need_the_render_feature_or_reach_the_client_as_rendered() {
     let settings = RobotSettings {
         addresses: vec![address.clone()],
         identity: "sim:lift".into(),
+        task: "lift".into(),
         control_hz: 20.0,
         max_steps: 5,
         limits: SafetyLimits { max_linear_speed: 10.0, max_angular_speed: 100.0, workspace: None },
