@@ -14,8 +14,10 @@ semantics of pacl's own server (`src/robot/wire.rs`):
   is answered with an `Error` and the session goes on; one that does not decode ends its own
   stream; garbage on the port closes that connection. None of these stops the server.
 
-A session may send on its own (a watchdog's episode end) through the `send` it is opened with:
-messages go out in the order they are sent, from any thread.
+A session may send on its own (a watchdog's episode end, async mode's control loop) through
+the `send` it is opened with: messages go out in the order they are sent, from any thread. A
+`Reset`'s `mode` is the session's to serve (`sync`: a chunk executed as it arrives; `async`:
+`realtime.RealtimeEpisode`).
 """
 
 import logging
@@ -125,9 +127,19 @@ def message(**kind):
     return pb.ServerMessage(**kind)
 
 
-def episode_end(last, outcome, labelled_by, reason):
+def episode_end(last, outcome, labelled_by, reason, held_steps=0, chunks_late=0, chunks_dropped=0):
+    """The `EpisodeEnd` after `last`; the counts are async mode's (`realtime`)."""
     return message(
-        episode_end=pb.EpisodeEnd(last=last, outcome=outcome, labelled_by=labelled_by, reason=reason, steps=last.step)
+        episode_end=pb.EpisodeEnd(
+            last=last,
+            outcome=outcome,
+            labelled_by=labelled_by,
+            reason=reason,
+            steps=last.step,
+            held_steps=held_steps,
+            chunks_late=chunks_late,
+            chunks_dropped=chunks_dropped,
+        )
     )
 
 
@@ -214,12 +226,10 @@ class _Service(pb_grpc.RobotServicer):
                 kind = msg.WhichOneof("kind")
                 try:
                     if kind == "reset":
-                        if msg.reset.mode != pb.CONTROL_MODE_SYNC:
-                            # The bridges step a chunk as it arrives; pacl's async mode needs a
-                            # robot-side queue on its own clock, which they do not run.
-                            raise Refusal.unsupported(
-                                "this bridge serves robot.mode = \"sync\" only, not the async control mode"
-                            )
+                        if msg.reset.mode not in (pb.CONTROL_MODE_SYNC, pb.CONTROL_MODE_ASYNC):
+                            raise Refusal(f"control mode {msg.reset.mode}")
+                        if msg.reset.blending not in (pb.CHUNK_BLENDING_SWITCH, pb.CHUNK_BLENDING_AVERAGE):
+                            raise Refusal(f"chunk blending {msg.reset.blending}")
                         session.reset(msg.reset)
                     elif kind == "chunk":
                         session.chunk(msg.chunk)

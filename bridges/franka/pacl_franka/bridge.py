@@ -15,6 +15,14 @@ the operator), stops it (`x`: `unknown`, labelled by the operator), the horizon 
 action within `watchdog_s` of the last observation sent holds the arm and ends the episode
 `unknown` with the reason `watchdog: ...`. Every end holds the arm; so does a session that
 closes or breaks.
+
+A policy's episode in `async` mode (`Reset.mode`) runs on `pacl_bridge.realtime`'s control
+loop instead: one step per control period on the bridge's clock, the queued action through the
+same limits or the hold (`Controller.hold` once the arm was moving; the gripper as it was). Its
+watchdog: with no queued action left, no chunk accepted within `watchdog_s` of the queue
+running out (the observation after its last action, or the reset's) ends the episode at that
+tick, held, `unknown`. An operator's key halts the arm at once; the episode's end goes out at
+the next tick, as that step's message (a hold).
 """
 
 import logging
@@ -24,6 +32,7 @@ import time
 from dataclasses import dataclass, field
 
 from pacl_bridge.protocol import pb
+from pacl_bridge.realtime import Actuator, End, Executed, RealtimeEpisode
 from pacl_bridge.server import Busy, Refusal, Robot, Session, check_chunk, episode_end, message, observation
 
 from .safety import SafetyLimits
@@ -118,6 +127,51 @@ class _Episode:
         self.actions = queue.Queue()
         self.over = False
         self.thread = None
+        # An async episode's control loop (None in sync mode and for demonstrations).
+        self.realtime = None
+
+
+def _operator_asked(asked):
+    """The end the operator's `asked` (`Operator.take`) means."""
+    what, label = asked
+    if what == "stop":
+        return End(pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_OPERATOR, "stopped by the operator")
+    return End(OUTCOMES[label], pb.LABELLER_OPERATOR, f"operator: {label}")
+
+
+class _ArmActuator(Actuator):
+    """The arm under async mode's control loop: an action through the bridge's limits, or the
+    hold."""
+
+    def __init__(self, session, ep):
+        self.session = session
+        self.robot = session.robot
+        self.ep = ep
+        self._moving = False
+
+    def execute(self, action):
+        applied = self.session._apply(action)
+        self._moving = True
+        return Executed(self.robot.observe(0, self.ep.t0), applied)
+
+    def hold(self, action):
+        # Stopped once; after that the arm stays where it is (franky's stop motion blocks, so it
+        # is not sent every period). The gripper keeps its last command.
+        if self._moving:
+            self.robot.controller.hold()
+            self._moving = False
+        return Executed(self.robot.observe(0, self.ep.t0), action)
+
+    def poll(self):
+        asked = self.robot.operator.take()
+        return None if asked is None else _operator_asked(asked)
+
+    def halt(self):
+        self.robot.controller.hold()
+        self._moving = False
+
+    def observe(self):
+        return self.robot.observe(0, self.ep.t0)
 
 
 class FrankaSession(Session):
@@ -133,7 +187,8 @@ class FrankaSession(Session):
     # -- requests ------------------------------------------------------------------------------
 
     def reset(self, msg):
-        self._begin("policy", msg.max_steps, msg.prompt or f"set up `{self.robot.config.task}` (seed {msg.seed})")
+        prompt = msg.prompt or f"set up `{self.robot.config.task}` (seed {msg.seed})"
+        self._begin("policy", msg.max_steps, prompt, msg.mode, msg.blending)
 
     def demonstrate(self, msg):
         if self.robot.teleop is None:
@@ -144,6 +199,11 @@ class FrankaSession(Session):
     def chunk(self, msg):
         rows = check_chunk(msg, len(AXES))
         ep = self._episode
+        if ep is not None and ep.realtime is not None:
+            # After the episode's end, ignored until the next reset (it was decided before the
+            # client saw the end).
+            ep.realtime.chunk(msg.index, msg.start_time, rows)
+            return
         if ep is None or ep.kind != "policy" or ep.over:
             raise Refusal("no episode is running: send a Reset first")
         for row in rows:
@@ -153,6 +213,9 @@ class FrankaSession(Session):
         ep = self._episode
         if ep is None:
             return
+        if ep.realtime is not None:
+            ep.realtime.stop(msg.reason)
+            return
         self._finish(ep, pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, f"stopped: {msg.reason}")
         self._join(ep)
 
@@ -160,9 +223,7 @@ class FrankaSession(Session):
         self._closing.set()
         ep = self._episode
         if ep is not None:
-            with self._lock:
-                ep.over = True
-            self._join(ep)
+            self._abandon(ep)
         self.robot.controller.hold()
         if not self._released:
             self._released = True
@@ -170,13 +231,19 @@ class FrankaSession(Session):
 
     # -- episodes ------------------------------------------------------------------------------
 
-    def _begin(self, kind, max_steps, prompt):
+    def _abandon(self, ep):
+        """Ends `ep`'s thread without a message: the client no longer reads it."""
+        if ep.realtime is not None:
+            ep.realtime.abandon()
+        with self._lock:
+            ep.over = True
+        self._join(ep)
+
+    def _begin(self, kind, max_steps, prompt, mode=pb.CONTROL_MODE_SYNC, blending=pb.CHUNK_BLENDING_SWITCH):
         old = self._episode
         if old is not None:
-            # The client abandoned it: no end is sent for an episode it no longer reads.
-            with self._lock:
-                old.over = True
-            self._join(old)
+            self._abandon(old)
+            self._episode = None
         robot = self.robot
         robot.controller.hold()
         robot.controller.home()
@@ -187,6 +254,22 @@ class FrankaSession(Session):
         horizon = robot.config.max_steps if max_steps == 0 else min(max_steps, robot.config.max_steps)
         ep = _Episode(kind, horizon, robot.clock())
         self._episode = ep
+        if kind == "policy" and mode == pb.CONTROL_MODE_ASYNC:
+            c = robot.config
+            ep.realtime = RealtimeEpisode(
+                _ArmActuator(self, ep),
+                dim=len(AXES),
+                control_hz=c.control_hz,
+                horizon=horizon,
+                horizon_end=End(pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, "horizon: not labelled by the operator"),
+                blending=blending,
+                send=self.send,
+                clock=robot.clock,
+                sleep=robot.sleep,
+                watchdog_s=c.watchdog_s,
+            )
+            ep.realtime.start(robot.observe(0, ep.t0))
+            return
         if kind == "policy":
             self.send(message(observation=robot.observe(0, ep.t0)))
             ep.thread = threading.Thread(target=self._run_policy, args=(ep,), daemon=True)
@@ -211,10 +294,8 @@ class FrankaSession(Session):
         return True
 
     def _operator_end(self, ep, asked):
-        what, label = asked
-        if what == "stop":
-            return self._finish(ep, pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_OPERATOR, "stopped by the operator")
-        return self._finish(ep, OUTCOMES[label], pb.LABELLER_OPERATOR, f"operator: {label}")
+        end = _operator_asked(asked)
+        return self._finish(ep, end.outcome, end.labelled_by, end.reason)
 
     def _apply(self, row):
         """Sends one action to the arm through the limits; returns the action applied."""

@@ -288,9 +288,11 @@ def test_bad_messages_get_an_error_and_the_server_keeps_serving(bridge):
         assert "action value nan" in s.recv().error.message
         s.send(hello=pb.Hello(protocol_version=1))
         assert "second Hello" in s.recv().error.message
-        s.send(reset=pb.Reset(seed=0, mode=pb.CONTROL_MODE_ASYNC))
+        s.send(reset=pb.Reset(seed=0, mode=7))
         refused = s.recv().error
-        assert refused.code == pb.ERROR_CODE_UNSUPPORTED and "sync" in refused.message
+        assert (refused.code, refused.message) == (pb.ERROR_CODE_INVALID, "control mode 7")
+        s.send(reset=pb.Reset(seed=0, mode=pb.CONTROL_MODE_ASYNC, blending=5))
+        assert s.recv().error.message == "chunk blending 5"
         s.send(chunk=chunk(1, [[0.0] * 7]))
         assert s.recv().observation.step == 1
     # An oversized message: refused by gRPC, its stream ends, the server goes on.
@@ -312,3 +314,189 @@ def test_recv_times_out_rather_than_hanging(bridge):
     with SessionClient(server.address) as s:
         with pytest.raises(queue.Empty):
             s.recv(0.2)
+
+
+# -- async mode: the bridge's own control loop (pacl_bridge.realtime) ----------------------------
+
+
+def async_reset(**fields):
+    return pb.Reset(seed=0, mode=pb.CONTROL_MODE_ASYNC, **fields)
+
+
+def executed(observations, end):
+    """`(step, applied action)` of each async observation after the reset's, the end's too:
+    the observation of step `k + 1` carries the action executed at step `k`."""
+    return [(o.step, list(o.applied_action)) for o in [*observations, end.last]]
+
+
+def after_last_move(controller):
+    """The index of the command after the last `move_delta`."""
+    return max(i for i, c in enumerate(controller.commands) if c[0] == "move_delta") + 1
+
+
+def dx_rows(n, base=0.01):
+    """`n` actions moving in x, row `k` by `base · (k + 1)` units, the gripper open."""
+    return [[base * (k + 1), 0.0, 0.0, 0.0, 0.0, 0.0, -1.0] for k in range(n)]
+
+
+def test_async_with_no_chunk_the_arm_holds_at_the_control_rate(bridge):
+    server, _, controller, _ = bridge(watchdog_s=2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset(max_steps=6))
+        first = s.recv().observation
+        started = time.monotonic()
+        assert (first.step, first.timestamp, list(first.applied_action)) == (0, 0.0, [])
+        observations, end = until_end(s)
+        took = time.monotonic() - started
+        steps = executed(observations, end)
+        assert [k for k, _ in steps] == [1, 2, 3, 4, 5, 6]
+        assert all(a == [0.0] * 7 for _, a in steps), steps
+        assert (end.outcome, end.labelled_by, end.reason) == (
+            pb.EPISODE_OUTCOME_UNKNOWN,
+            pb.LABELLER_NONE,
+            "horizon: not labelled by the operator",
+        )
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (6, 6, 0, 0)
+        # Six periods of 50 ms, on the bridge's clock and ours.
+        stamps = [o.timestamp for o in observations] + [end.last.timestamp]
+        assert all(t >= 0.05 * (k + 1) - 1e-6 for k, t in enumerate(stamps)), stamps
+        assert 0.3 - 0.01 <= took < 3.0, took
+        # The arm never moved: held at the reset, homed, held at the end.
+        assert controller.commands == [("hold",), ("home",), ("hold",)]
+
+
+def test_async_a_chunk_runs_in_order_and_the_fake_records_every_command(bridge):
+    server, robot, controller, _ = bridge(watchdog_s=2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset(max_steps=12))
+        s.recv()
+        rows = [[0.1, 0.0, 0.0, 0.0, 0.0, 0.05, 1.0 if k >= 4 else -1.0] for k in range(8)]
+        # Meant for steps 1..8: step 1's tick is 100 ms after the reset's observation.
+        s.send(chunk=chunk(0, rows, start_time=1 / 20))
+        observations, end = until_end(s)
+        steps = executed(observations, end)
+        assert [k for k, _ in steps] == list(range(1, 13))
+        assert steps[0][1] == [0.0] * 7
+        for (_, action), row in zip(steps[1:9], rows):
+            assert action == pytest.approx(row)
+        # After the chunk: the hold, the gripper kept closed.
+        assert all(a == [0.0] * 6 + [1.0] for _, a in steps[9:]), steps[9:]
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (12, 4, 0, 0)
+        moves = controller.named("move_delta")
+        assert len(moves) == 8
+        for (_, dp, dr, duration), row in zip(moves, rows):
+            assert dp == pytest.approx([row[0] * 0.05, 0.0, 0.0])
+            assert dr == pytest.approx([0.0, 0.0, 0.05 * 0.5])
+            assert duration == pytest.approx(0.05)
+        # The arm stopped once when the queue ran out, and again at the end.
+        assert controller.commands[after_last_move(controller) :] == [("hold",), ("hold",)]
+        assert controller.named("set_gripper") == [("set_gripper", True)]
+        assert end.last.low_dim["robot0_eef_pos"].values[0] == pytest.approx(0.5 + 8 * 0.005)
+        assert robot.clipped == 0
+
+
+def test_async_a_late_chunk_skips_its_past_steps_and_a_reordered_one_is_dropped(bridge):
+    server, _, controller, _ = bridge(watchdog_s=2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset(max_steps=14))
+        assert s.recv().observation.step == 0
+        while s.recv().observation.step < 3:
+            pass
+        # Meant for steps 0..9, arriving with at least 0..2 executed.
+        s.send(chunk=chunk(1, dx_rows(10), start_time=0.0))
+        # An older index, after it: dropped whole though its steps are ahead.
+        s.send(chunk=chunk(0, dx_rows(3, base=-0.02), start_time=12 / 20))
+        observations, end = until_end(s)
+        steps = executed(observations, end)
+        ran = [(k - 1, a) for k, a in steps if a != [0.0] * 6 + [-1.0] and a != [0.0] * 7]
+        assert ran, steps
+        for k, action in ran:
+            assert 3 <= k < 10, (k, action)
+            assert action == pytest.approx(dx_rows(10)[k]), k
+        assert [k for k, _ in ran] == list(range(ran[0][0], 10))
+        assert (end.steps, end.chunks_late, end.chunks_dropped) == (14, 1, 1)
+        assert end.held_steps == 14 - len(ran)
+        assert len(controller.named("move_delta")) == len(ran)
+
+
+@pytest.mark.parametrize(
+    "blending, steps_4_5, step_6",
+    [(pb.CHUNK_BLENDING_SWITCH, 0.2, 0.0), (pb.CHUNK_BLENDING_AVERAGE, 0.15, 0.1)],
+)
+def test_async_chunks_blend_by_switching_or_averaging(bridge, blending, steps_4_5, step_6):
+    server, _, controller, _ = bridge(watchdog_s=2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset(max_steps=8, blending=blending))
+        s.recv()
+        # Both meant for steps ahead (2..6 and 4..5): step 2's tick is 150 ms away.
+        s.send(chunk=chunk(0, [[0.1, 0, 0, 0, 0, 0, -1.0]] * 5, start_time=2 / 20))
+        s.send(chunk=chunk(1, [[0.2, 0, 0, 0, 0, 0, -1.0]] * 2, start_time=4 / 20))
+        observations, end = until_end(s)
+        dx = [a[0] for _, a in executed(observations, end)]
+        assert dx == pytest.approx([0.0, 0.0, 0.1, 0.1, steps_4_5, steps_4_5, step_6, 0.0]), dx
+        moved = [m[1][0] / 0.05 for m in controller.named("move_delta")]
+        assert moved == pytest.approx([v for v in dx if v != 0.0])
+        assert (end.chunks_late, end.chunks_dropped) == (0, 0)
+
+
+def test_async_the_watchdog_holds_the_arm_a_watchdog_time_after_the_queue_ran_out(bridge):
+    server, _, controller, _ = bridge()
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset())
+        s.recv()
+        s.send(chunk=chunk(0, dx_rows(2), start_time=1 / 20))
+        observations, end = until_end(s, timeout=3.0)
+        # Steps 1 and 2 ran; the queue was empty from step 2's tick (150 ms) on, and the first
+        # tick 300 ms after it (450 ms, step 8) ended the episode.
+        assert (end.outcome, end.labelled_by) == (pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE)
+        assert end.reason == "watchdog: no chunk within 300 ms of the queue running out; held"
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (9, 7, 0, 0)
+        assert len(controller.named("move_delta")) == 2
+        assert controller.commands[-1] == ("hold",)
+        # A chunk decided before the client saw the end is ignored (no Error); a reset goes on.
+        s.send(chunk=chunk(1, dx_rows(2), start_time=9 / 20))
+        with pytest.raises(queue.Empty):
+            s.recv(0.3)
+        s.send(reset=pb.Reset(seed=1))
+        assert s.recv().observation.step == 0
+        s.send(chunk=chunk(0, [[0.0] * 7]))
+        assert s.recv().observation.step == 1
+
+
+def test_async_the_operator_stop_halts_at_once_and_the_client_stop_ends_the_session(bridge):
+    server, _, controller, operator = bridge(watchdog_s=2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset())
+        s.recv()
+        s.send(chunk=chunk(0, dx_rows(40, base=0.001), start_time=1 / 20))
+        while s.recv().observation.step < 3:
+            pass
+        operator.press("x")
+        moves_then = len(controller.named("move_delta"))
+        observations, end = until_end(s)
+        assert (end.outcome, end.labelled_by, end.reason) == (
+            pb.EPISODE_OUTCOME_UNKNOWN,
+            pb.LABELLER_OPERATOR,
+            "stopped by the operator",
+        )
+        # Held at once: at most the step already under way moved after the key; the ending
+        # step is a hold (step 0 was one too).
+        moves = controller.named("move_delta")
+        assert len(moves) <= moves_then + 1
+        assert end.steps < 40 and end.held_steps == 2 and len(moves) == end.steps - 2
+        assert list(end.last.applied_action) == [0.0] * 6 + [-1.0]
+        assert controller.commands[after_last_move(controller)] == ("hold",)
+        # The next episode, stopped by the client: at once, then the session ends.
+        s.send(reset=async_reset())
+        assert s.recv().observation.step == 0
+        s.recv()
+        s.send(stop=pb.Stop(reason="test"))
+        observations, end = until_end(s)
+        assert (end.outcome, end.labelled_by, end.reason) == (pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, "stopped: test")
+        assert end.steps == end.held_steps >= 1
+        with pytest.raises(EOFError):
+            s.recv(2.0)
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset(max_steps=1))
+        assert s.recv().observation.step == 0
+        assert s.recv().episode_end.steps == 1

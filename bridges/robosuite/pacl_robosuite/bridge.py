@@ -13,6 +13,11 @@ tasks use: per arm `robotK_eef_pos` (3), `robotK_eef_quat` (4, x y z w), `robotK
 (2), and `object` (robosuite's `object-state`). Images go out as `{camera}` RGB8, top row
 first (robosuite renders bottom-up; the rows are flipped).
 
+In `async` mode (`Reset.mode`) the episode runs on `pacl_bridge.realtime`'s control loop: one
+robosuite step per control period on the bridge's clock, the queued action or the hold (zero
+motion, the grippers kept), the detector checked after each; robosuite has no operator and no
+watchdog, as in `sync` mode.
+
 A reset takes a seed (which seeds robosuite's generator, so the same seed gives the same start)
 or an initial MuJoCo state, with the MJCF model it belongs to where the scene varies (robomimic's
 `states` row and `model_file`), restored the way robomimic's `EnvRobosuite.reset_to` does.
@@ -26,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pacl_bridge.protocol import pb
+from pacl_bridge.realtime import Actuator, End, Executed, RealtimeEpisode
 from pacl_bridge.server import Busy, Refusal, Robot, Session, check_chunk, episode_end, message, observation
 
 log = logging.getLogger("pacl_robosuite")
@@ -168,6 +174,26 @@ class RobosuiteRobot(Robot):
         return observation(step, step / CONTROL_HZ, self._low_dim(obs), images, applied_action)
 
 
+class RobosuiteActuator(Actuator):
+    """One robosuite step per control tick, for `RealtimeEpisode`."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.env = robot.env
+
+    def execute(self, action):
+        applied = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        obs, _, _, _ = self.env.step(applied)
+        end = End(pb.EPISODE_OUTCOME_SUCCESS, pb.LABELLER_DETECTOR, "success") if self.env._check_success() else None
+        return Executed(self.robot.observe(obs, 0), [float(v) for v in applied], end)
+
+    # The hold is a step of zero motion: the simulation goes on under it.
+    hold = execute
+
+    def observe(self):
+        return self.robot.observe(self.env._get_observations(force_update=True), 0)
+
+
 class RobosuiteSession(Session):
     def __init__(self, robot, send):
         self.robot = robot
@@ -175,7 +201,14 @@ class RobosuiteSession(Session):
         self.env = robot.env
         self.steps = None
         self.horizon = 0
+        # The running or last async episode (its late chunks are ignored until the next reset).
+        self.realtime = None
         self._released = False
+
+    def _leave_realtime(self):
+        if self.realtime is not None:
+            self.realtime.abandon()
+            self.realtime = None
 
     def reset(self, msg):
         env = self.env
@@ -185,6 +218,8 @@ class RobosuiteSession(Session):
                 f"an initial state of {len(state)} values: {self.robot.spec.env_name}'s flattened MuJoCo state has "
                 f"{self.robot.state_size}"
             )
+        self._leave_realtime()
+        self.steps = None
         # Seed robosuite's generator in place: the placement samplers and robots hold it.
         env.rng.bit_generator.state = np.random.default_rng(msg.seed).bit_generator.state
         obs = env.reset()
@@ -196,12 +231,29 @@ class RobosuiteSession(Session):
             env.sim.forward()
         if msg.initial_model or state:
             obs = env._get_observations(force_update=True)
+        horizon = self.robot.max_steps if msg.max_steps == 0 else min(msg.max_steps, self.robot.max_steps)
+        first = self.robot.observe(obs, 0)
+        if msg.mode == pb.CONTROL_MODE_ASYNC:
+            self.realtime = RealtimeEpisode(
+                RobosuiteActuator(self.robot),
+                dim=7 * self.robot.spec.robots,
+                control_hz=CONTROL_HZ,
+                horizon=horizon,
+                horizon_end=End(pb.EPISODE_OUTCOME_FAILURE, pb.LABELLER_DETECTOR, "horizon"),
+                blending=msg.blending,
+                send=self.send,
+            )
+            self.realtime.start(first)
+            return
         self.steps = 0
-        self.horizon = self.robot.max_steps if msg.max_steps == 0 else min(msg.max_steps, self.robot.max_steps)
-        self.send(message(observation=self.robot.observe(obs, 0)))
+        self.horizon = horizon
+        self.send(message(observation=first))
 
     def chunk(self, msg):
         rows = check_chunk(msg, 7 * self.robot.spec.robots)
+        if self.realtime is not None:
+            self.realtime.chunk(msg.index, msg.start_time, rows)
+            return
         if self.steps is None:
             raise Refusal("no episode is running: send a Reset first")
         for row in rows:
@@ -222,6 +274,9 @@ class RobosuiteSession(Session):
                 return
 
     def stop(self, msg):
+        if self.realtime is not None:
+            self.realtime.stop(msg.reason)
+            return
         if self.steps is None:
             return
         obs = self.env._get_observations(force_update=True)
@@ -230,6 +285,7 @@ class RobosuiteSession(Session):
         self.send(episode_end(last, pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, f"stopped: {msg.reason}"))
 
     def close(self):
+        self._leave_realtime()
         if not self._released:
             self._released = True
             self.steps = None
