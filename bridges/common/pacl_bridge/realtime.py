@@ -63,8 +63,8 @@ class Executed:
 
 
 class Actuator:
-    """The bridge-specific part of the loop. Called from the loop's thread, one call at a time,
-    except `observe` and `halt`, which a client's `Stop` calls while no step is running."""
+    """The bridge-specific part of the loop. Never called concurrently: the loop's thread calls
+    it, and a client's `Stop` (`observe`, `halt`) waits for the step under way."""
 
     def execute(self, action):
         """Executes one queued action (a list of `dim` floats) as one control step; returns
@@ -178,8 +178,9 @@ class RealtimeEpisode:
 
     `horizon`: steps after which it ends with `horizon_end`. `watchdog_s` (None: none): with no
     queued action left, no chunk accepted within this long of the queue running out (the
-    observation after its last action, or the reset's) ends the episode at that tick, held,
-    `unknown`, labelled by nobody.
+    observation after its last action, or the reset's) ends the episode at the first tick that
+    late, as a hold, `unknown`, labelled by nobody. Its times are the ticks' slots on the
+    loop's schedule (step `s` at `t0 + (s + 1) / control_hz`), not when the thread woke.
     """
 
     def __init__(
@@ -250,12 +251,13 @@ class RealtimeEpisode:
     def watch(self):
         """Asks the actuator whether its operator ended the episode: if so the robot is halted
         at once, and the end goes out at the next tick as that step's message (a hold)."""
-        if self._asked is not None or self._over:
-            return
-        asked = self.actuator.poll()
-        if asked is not None:
-            self._asked = asked
-            self.actuator.halt()
+        with self._acting:
+            if self._asked is not None or self._over:
+                return
+            asked = self.actuator.poll()
+            if asked is not None:
+                self._asked = asked
+                self.actuator.halt()
 
     def tick(self):
         """Executes the next step (a queued action or the hold) and sends what followed."""
@@ -296,7 +298,8 @@ class RealtimeEpisode:
             obs.applied_action[:] = [float(v) for v in done.applied]
             if end is None:
                 if not self.send(message(observation=obs)):
-                    self._over = True
+                    with self._lock:
+                        self._over = True
                 return
             with self._lock:
                 self._over = True
