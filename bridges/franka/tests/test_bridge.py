@@ -368,20 +368,21 @@ def test_async_with_no_chunk_the_arm_holds_at_the_control_rate(bridge):
 def test_async_a_chunk_runs_in_order_and_the_fake_records_every_command(bridge):
     server, robot, controller, _ = bridge(watchdog_s=2.0)
     with SessionClient(server.address) as s:
-        s.send(reset=async_reset(max_steps=12))
+        s.send(reset=async_reset(max_steps=13))
         s.recv()
         rows = [[0.1, 0.0, 0.0, 0.0, 0.0, 0.05, 1.0 if k >= 4 else -1.0] for k in range(8)]
-        # Meant for steps 1..8: step 1's tick is 100 ms after the reset's observation.
-        s.send(chunk=chunk(0, rows, start_time=1 / 20))
+        # Meant for steps 2..9: step 2's tick is 150 ms after the reset's observation (a margin
+        # for a loaded machine).
+        s.send(chunk=chunk(0, rows, start_time=2 / 20))
         observations, end = until_end(s)
         steps = executed(observations, end)
-        assert [k for k, _ in steps] == list(range(1, 13))
-        assert steps[0][1] == [0.0] * 7
-        for (_, action), row in zip(steps[1:9], rows):
+        assert [k for k, _ in steps] == list(range(1, 14))
+        assert steps[0][1] == steps[1][1] == [0.0] * 7
+        for (_, action), row in zip(steps[2:10], rows):
             assert action == pytest.approx(row)
         # After the chunk: the hold, the gripper kept closed.
-        assert all(a == [0.0] * 6 + [1.0] for _, a in steps[9:]), steps[9:]
-        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (12, 4, 0, 0)
+        assert all(a == [0.0] * 6 + [1.0] for _, a in steps[10:]), steps[10:]
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (13, 5, 0, 0)
         moves = controller.named("move_delta")
         assert len(moves) == 8
         for (_, dp, dr, duration), row in zip(moves, rows):
@@ -420,20 +421,20 @@ def test_async_a_late_chunk_skips_its_past_steps_and_a_reordered_one_is_dropped(
 
 
 @pytest.mark.parametrize(
-    "blending, steps_4_5, step_6",
+    "blending, steps_5_6, step_7",
     [(pb.CHUNK_BLENDING_SWITCH, 0.2, 0.0), (pb.CHUNK_BLENDING_AVERAGE, 0.15, 0.1)],
 )
-def test_async_chunks_blend_by_switching_or_averaging(bridge, blending, steps_4_5, step_6):
+def test_async_chunks_blend_by_switching_or_averaging(bridge, blending, steps_5_6, step_7):
     server, _, controller, _ = bridge(watchdog_s=2.0)
     with SessionClient(server.address) as s:
-        s.send(reset=async_reset(max_steps=8, blending=blending))
+        s.send(reset=async_reset(max_steps=9, blending=blending))
         s.recv()
-        # Both meant for steps ahead (2..6 and 4..5): step 2's tick is 150 ms away.
-        s.send(chunk=chunk(0, [[0.1, 0, 0, 0, 0, 0, -1.0]] * 5, start_time=2 / 20))
-        s.send(chunk=chunk(1, [[0.2, 0, 0, 0, 0, 0, -1.0]] * 2, start_time=4 / 20))
+        # Both meant for steps ahead (3..7 and 5..6): step 3's tick is 200 ms away.
+        s.send(chunk=chunk(0, [[0.1, 0, 0, 0, 0, 0, -1.0]] * 5, start_time=3 / 20))
+        s.send(chunk=chunk(1, [[0.2, 0, 0, 0, 0, 0, -1.0]] * 2, start_time=5 / 20))
         observations, end = until_end(s)
         dx = [a[0] for _, a in executed(observations, end)]
-        assert dx == pytest.approx([0.0, 0.0, 0.1, 0.1, steps_4_5, steps_4_5, step_6, 0.0]), dx
+        assert dx == pytest.approx([0.0, 0.0, 0.0, 0.1, 0.1, steps_5_6, steps_5_6, step_7, 0.0]), dx
         moved = [m[1][0] / 0.05 for m in controller.named("move_delta")]
         assert moved == pytest.approx([v for v in dx if v != 0.0])
         assert (end.chunks_late, end.chunks_dropped) == (0, 0)
@@ -444,17 +445,17 @@ def test_async_the_watchdog_holds_the_arm_a_watchdog_time_after_the_queue_ran_ou
     with SessionClient(server.address) as s:
         s.send(reset=async_reset())
         s.recv()
-        s.send(chunk=chunk(0, dx_rows(2), start_time=1 / 20))
+        s.send(chunk=chunk(0, dx_rows(2), start_time=3 / 20))
         observations, end = until_end(s, timeout=3.0)
-        # Steps 1 and 2 ran; the queue was empty from step 2's tick (150 ms) on, and the first
-        # tick 300 ms after it (450 ms, step 8) ended the episode.
+        # Steps 3 and 4 ran; the queue was empty from step 4's tick (250 ms) on, and the first
+        # tick 300 ms after it (550 ms, step 10) ended the episode.
         assert (end.outcome, end.labelled_by) == (pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE)
         assert end.reason == "watchdog: no chunk within 300 ms of the queue running out; held"
-        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (9, 7, 0, 0)
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (11, 9, 0, 0)
         assert len(controller.named("move_delta")) == 2
         assert controller.commands[-1] == ("hold",)
         # A chunk decided before the client saw the end is ignored (no Error); a reset goes on.
-        s.send(chunk=chunk(1, dx_rows(2), start_time=9 / 20))
+        s.send(chunk=chunk(1, dx_rows(2), start_time=11 / 20))
         with pytest.raises(queue.Empty):
             s.recv(0.3)
         s.send(reset=pb.Reset(seed=1))
@@ -468,8 +469,8 @@ def test_async_the_operator_stop_halts_at_once_and_the_client_stop_ends_the_sess
     with SessionClient(server.address) as s:
         s.send(reset=async_reset())
         s.recv()
-        s.send(chunk=chunk(0, dx_rows(40, base=0.001), start_time=1 / 20))
-        while s.recv().observation.step < 3:
+        s.send(chunk=chunk(0, dx_rows(40, base=0.001), start_time=3 / 20))
+        while s.recv().observation.step < 5:
             pass
         operator.press("x")
         moves_then = len(controller.named("move_delta"))
@@ -480,10 +481,10 @@ def test_async_the_operator_stop_halts_at_once_and_the_client_stop_ends_the_sess
             "stopped by the operator",
         )
         # Held at once: at most the step already under way moved after the key; the ending
-        # step is a hold (step 0 was one too).
+        # step is a hold (steps 0 to 2 were holds too).
         moves = controller.named("move_delta")
         assert len(moves) <= moves_then + 1
-        assert end.steps < 40 and end.held_steps == 2 and len(moves) == end.steps - 2
+        assert end.steps < 40 and end.held_steps == 4 and len(moves) == end.steps - 4
         assert list(end.last.applied_action) == [0.0] * 6 + [-1.0]
         assert controller.commands[after_last_move(controller)] == ("hold",)
         # The next episode, stopped by the client: at once, then the session ends.

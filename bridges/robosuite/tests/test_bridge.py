@@ -140,12 +140,13 @@ def test_an_async_episode_runs_on_the_bridges_clock_to_its_end_with_the_counts(l
         s.send(reset=pb.Reset(seed=7, max_steps=12, mode=pb.CONTROL_MODE_ASYNC))
         first = s.recv().observation
         assert (first.step, list(first.applied_action)) == (0, [])
-        # For steps 2..4: step 2's tick is 150 ms after the reset's observation.
-        s.send(chunk=chunk(0, [up] * 3, start_time=2 / 20))
+        # For steps 3..5: step 3's tick is 200 ms after the reset's observation (a margin for a
+        # loaded machine).
+        s.send(chunk=chunk(0, [up] * 3, start_time=3 / 20))
         seen = [first]
-        while seen[-1].step < 6:
+        while seen[-1].step < 7:
             seen.append(s.recv().observation)
-        # Meant for steps 0..9, with at least 0..5 executed: late. Then an older index: dropped.
+        # Meant for steps 0..9, with at least 0..6 executed: late. Then an older index: dropped.
         s.send(chunk=chunk(1, late, start_time=0.0))
         s.send(chunk=chunk(0, [[-1.0] * 7] * 4, start_time=8 / 20))
         while True:
@@ -158,16 +159,16 @@ def test_an_async_episode_runs_on_the_bridges_clock_to_its_end_with_the_counts(l
         assert [o.step for o in seen] == list(range(13))
         # The observation of step k + 1 carries the action executed at step k.
         ran = {o.step - 1: list(o.applied_action) for o in seen[1:]}
-        assert ran[0] == ran[1] == [0.0] * 7
-        for k in (2, 3, 4):
+        assert ran[0] == ran[1] == ran[2] == [0.0] * 7
+        for k in (3, 4, 5):
             assert ran[k] == up
-        from_late = [k for k in range(5, 12) if ran[k][0] != 0.0]
+        from_late = [k for k in range(6, 12) if ran[k][0] != 0.0]
         assert from_late and from_late == list(range(from_late[0], 10)), ran
         for k in from_late:
             assert ran[k] == pytest.approx(late[k])
-        assert all(ran[k] == [0.0] * 6 + [1.0] for k in range(5, 12) if k not in from_late)
+        assert all(ran[k] == [0.0] * 6 + [1.0] for k in range(6, 12) if k not in from_late)
         z = [o.low_dim["robot0_eef_pos"].values[2] for o in seen]
-        assert z[5] > z[2], z  # the queued actions moved the arm up
+        assert z[6] > z[3], z  # the queued actions moved the arm up
         assert (end.outcome, end.labelled_by, end.reason, end.steps) == (
             pb.EPISODE_OUTCOME_FAILURE,
             pb.LABELLER_DETECTOR,
