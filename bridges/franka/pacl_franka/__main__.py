@@ -21,7 +21,13 @@ def main(argv=None):
     p.add_argument("--listen", default="127.0.0.1", help="address to serve on (default loopback)")
     p.add_argument("--port", type=int, default=50051, help="0 picks a free port")
     p.add_argument("--max-steps", type=int, default=400)
-    p.add_argument("--watchdog-ms", type=float, default=500.0)
+    p.add_argument(
+        "--watchdog-ms",
+        type=float,
+        default=500.0,
+        help="hold the arm and end the episode when no action comes this long after an observation (sync), "
+        "or no chunk this long after the queue ran out (async)",
+    )
     p.add_argument("--workspace-min", type=float, nargs=3, default=list(SafetyLimits.workspace_min))
     p.add_argument("--workspace-max", type=float, nargs=3, default=list(SafetyLimits.workspace_max))
     p.add_argument("--max-linear-speed", type=float, default=SafetyLimits.max_linear_speed, help="m/s")

@@ -55,7 +55,8 @@ class BridgeConfig:
     translation_scale_m: float = 0.05
     rotation_scale_rad: float = 0.5
     max_steps: int = 400
-    # No action within this long after an observation went out: hold the arm, end the episode.
+    # Sync: no action within this long after an observation went out; async: no chunk within
+    # this long of the queue running out. Either holds the arm and ends the episode.
     watchdog_s: float = 0.5
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     # Wait for the operator's Enter after the arm is home (off only for tests and dry runs).
