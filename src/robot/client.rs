@@ -11,9 +11,10 @@
 //! protocol fails at once ([`Fault::Failed`]).
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::{Condvar, Mutex, OnceLock};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+use super::prompt;
 use super::wire::{self, Session, Silence};
 use super::{
     Blending, Capabilities, Chunk, ControlMode, Demonstrator, Event, Labeller, PROTOCOL_VERSION, QueueCounts, Request,
@@ -143,6 +144,26 @@ pub struct RobotSettings {
     pub mode: ControlMode,
     pub blending: Blending,
     pub queue_threshold: f64,
+    /// Who is asked the outcome of an episode the robot ended without a verdict (the terminal,
+    /// when pacl runs at one: [`prompt::terminal`]); `None` keeps such episodes `unknown`.
+    pub ask: Option<Arc<dyn prompt::OutcomeAsker>>,
+}
+
+impl RobotSettings {
+    /// The outcome and labeller of an episode the robot ended with `outcome` by `labelled_by`:
+    /// the operator's answer where the robot gave no verdict and someone can be asked
+    /// ([`prompt::wants_an_answer`]), else the robot's.
+    fn settle(&self, episode: prompt::Unlabelled<'_>, outcome: Outcome, labelled_by: Labeller) -> (Outcome, Labeller) {
+        let asked = self
+            .ask
+            .as_ref()
+            .filter(|_| prompt::wants_an_answer(outcome, labelled_by == Labeller::Nobody, episode.reason))
+            .and_then(|asker| asker.ask(&episode));
+        match asked {
+            Some(answer) => (answer, Labeller::Operator),
+            None => (outcome, labelled_by),
+        }
+    }
 }
 
 impl RobotSettings {
@@ -171,6 +192,7 @@ impl RobotSettings {
                 ChunkBlending::Average => Blending::Average,
             },
             queue_threshold: robot.queue_threshold,
+            ask: prompt::terminal(),
         })
     }
 
@@ -276,6 +298,8 @@ pub struct RobotEnv {
     end: Option<(Outcome, Labeller, String)>,
     /// An async episode's queue, as the robot counted it at the end.
     queue: QueueCounts,
+    /// The current episode's seed (for the operator's question).
+    seed: u64,
 }
 
 impl RobotEnv {
@@ -310,6 +334,7 @@ impl RobotEnv {
             chunks_late: 0,
             end: None,
             queue: QueueCounts::default(),
+            seed: 0,
         })
     }
 
@@ -372,6 +397,7 @@ impl RobotEnv {
 
     /// Starts an episode from `seed` in `mode`: its first observation becomes [`Self::last`].
     fn begin(&mut self, seed: u64, mode: ControlMode) -> Result<(), Fault> {
+        self.seed = seed;
         self.chunk = 0;
         self.steps = 0;
         self.periods_ms.clear();
@@ -475,6 +501,9 @@ impl Environment for RobotEnv {
             Labeller::Nobody,
             "the robot did not end the episode at pacl's horizon".into(),
         ));
+        let identity = &self.capabilities.identity;
+        let asked = prompt::Unlabelled { robot: identity, seed: self.seed, steps: self.steps, reason: &reason };
+        let (outcome, labelled_by) = self.settings.settle(asked, outcome, labelled_by);
         Some(EnvironmentEnd {
             outcome,
             labelled_by,
@@ -710,8 +739,15 @@ fn demonstrate(
                 let mut ep =
                     episode.ok_or_else(|| protocol("a demonstration that ended before its first step".into()))?;
                 periods_ms.push(last_at.elapsed().as_secs_f64() * 1e3);
-                ep.outcome = outcome_of(end.outcome);
-                ep.labelled_by = Some(end.labelled_by);
+                let asked = prompt::Unlabelled {
+                    robot: &session.capabilities.identity,
+                    seed,
+                    steps: ep.len() as u64,
+                    reason: &end.reason,
+                };
+                let (outcome, labelled_by) = settings.settle(asked, outcome_of(end.outcome), end.labelled_by);
+                ep.outcome = outcome;
+                ep.labelled_by = Some(labelled_by);
                 let period_ms = 1e3 / session.capabilities.control_hz;
                 let jitter: Vec<f64> = periods_ms.iter().map(|p| (p - period_ms).abs()).collect();
                 ep.robot = Some(RobotEpisode {
@@ -740,7 +776,6 @@ mod tests {
     use crate::robot::sim_server::SimRobot;
     use crate::robot::{Refusal, Robot as _, RobotSession};
     use crate::sim::{SimEnv, TaskId};
-    use std::sync::Arc;
     use std::sync::atomic::{AtomicU32, Ordering};
 
     fn loopback() -> std::net::TcpListener {
@@ -762,6 +797,7 @@ mod tests {
             mode: ControlMode::Sync,
             blending: Blending::Switch,
             queue_threshold: 0.5,
+            ask: None,
         }
     }
 
@@ -1121,12 +1157,14 @@ mod tests {
     }
 
     /// A robot whose operator stops every episode at its 4th action (as a bridge's stop key
-    /// does): the episode ends with outcome `unknown`.
-    struct StoppingRobot(SimRobot);
+    /// does), or that ends it there without a verdict for the reason given: the episode ends
+    /// with outcome `unknown`, labelled by nobody.
+    struct StoppingRobot(SimRobot, &'static str);
 
     struct StoppingSession {
         inner: Box<dyn RobotSession>,
         actions: u32,
+        reason: &'static str,
     }
 
     impl crate::robot::Robot for StoppingRobot {
@@ -1134,7 +1172,7 @@ mod tests {
             self.0.capabilities()
         }
         fn open(&self) -> Result<Box<dyn RobotSession>, String> {
-            Ok(Box::new(StoppingSession { inner: self.0.open()?, actions: 0 }))
+            Ok(Box::new(StoppingSession { inner: self.0.open()?, actions: 0, reason: self.1 }))
         }
     }
 
@@ -1148,7 +1186,7 @@ mod tests {
                     last,
                     outcome: RobotOutcome::Unknown,
                     labelled_by: Labeller::Nobody,
-                    reason: "stopped: operator".into(),
+                    reason: self.reason.into(),
                     queue: Default::default(),
                 })),
                 event => send(event),
@@ -1160,7 +1198,7 @@ mod tests {
     /// run again), with the robot's identity, its periods and chunks.
     #[test]
     fn an_operators_stop_ends_the_episode_as_unknown() {
-        let robot = StoppingRobot(SimRobot::new(TaskId::Lift, 2).unwrap());
+        let robot = StoppingRobot(SimRobot::new(TaskId::Lift, 2).unwrap(), "stopped: operator");
         let server = wire::spawn(Arc::new(robot), loopback()).unwrap();
         let address = server.address.to_string();
         let mut env = RobotEnv::open(settings(&address, "sim:lift"), &address).unwrap();
@@ -1179,6 +1217,43 @@ mod tests {
         env.reset(8);
         env.step(&[0.0; 7]);
         assert!(env.take_fault().is_none());
+    }
+
+    /// Answers every question with its outcome and counts the questions.
+    #[derive(Debug)]
+    struct Answering(Option<Outcome>, AtomicU32);
+
+    impl prompt::OutcomeAsker for Answering {
+        fn ask(&self, episode: &prompt::Unlabelled<'_>) -> Option<Outcome> {
+            assert_eq!((episode.robot, episode.seed, episode.steps), ("sim:lift", 7, 4));
+            self.1.fetch_add(1, Ordering::SeqCst);
+            self.0
+        }
+    }
+
+    /// An episode the robot ended without a verdict gets the operator's answer (labelled by
+    /// the operator); one the operator stopped is not asked about and stays `unknown`.
+    #[test]
+    fn the_operator_is_asked_the_outcome_the_robot_did_not_give() {
+        for (reason, answer, expected) in [
+            ("horizon: not labelled by the operator", Some(Outcome::Failure), (Outcome::Failure, Labeller::Operator)),
+            ("horizon: not labelled by the operator", None, (Outcome::Unknown, Labeller::Nobody)),
+            ("stopped: operator", Some(Outcome::Success), (Outcome::Unknown, Labeller::Nobody)),
+        ] {
+            let robot = StoppingRobot(SimRobot::new(TaskId::Lift, 2).unwrap(), reason);
+            let server = wire::spawn(Arc::new(robot), loopback()).unwrap();
+            let address = server.address.to_string();
+            let asker = Arc::new(Answering(answer, AtomicU32::new(0)));
+            let mut s = settings(&address, "sim:lift");
+            s.ask = Some(asker.clone());
+            let mut env = RobotEnv::open(s, &address).unwrap();
+            env.reset(7);
+            while !env.step(&[0.0; 7]).done {}
+            let end = env.episode_end().unwrap();
+            assert_eq!((end.outcome, end.labelled_by), expected, "{reason}");
+            let asked = asker.1.load(Ordering::SeqCst);
+            assert_eq!(asked, u32::from(!reason.starts_with("stopped")), "{reason}");
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@
 
 pub mod bench;
 pub mod client;
+pub mod prompt;
 pub mod sim_server;
 pub mod wire;
 

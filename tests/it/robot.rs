@@ -282,6 +282,7 @@ fn served_cameras_need_the_render_feature_or_reach_the_client_as_rendered() {
         mode: ControlMode::Sync,
         blending: Blending::Switch,
         queue_threshold: 0.5,
+        ask: None,
     };
     let mut remote = RobotEnv::open(settings, &address).unwrap();
     assert_eq!(remote.capabilities().cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(), names);
