@@ -35,8 +35,13 @@ fn serve_lift() -> (Server, String) {
 
 /// `pacl serve sim --task TASK --port 0`, and the address it printed.
 fn serve(task: &str) -> (Server, String) {
+    serve_with(&["--task", task])
+}
+
+/// `pacl serve sim ARGS --port 0`, and the address it printed.
+fn serve_with(args: &[&str]) -> (Server, String) {
     let mut child =
-        pacl().args(["serve", "sim", "--task", task, "--port", "0"]).stdout(Stdio::piped()).spawn().unwrap();
+        pacl().args(["serve", "sim"]).args(args).args(["--port", "0"]).stdout(Stdio::piped()).spawn().unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
     let address = line.trim().strip_prefix("listening on ").unwrap_or_else(|| panic!("printed {line:?}")).to_string();
@@ -161,15 +166,7 @@ fn the_smoke_profile_runs_in_async_mode_at_the_control_rate() {
 /// is refused by name.
 #[test]
 fn a_robots_own_task_runs_against_a_robot_set_up_for_it() {
-    let mut child = pacl()
-        .args(["serve", "sim", "--task", "lift", "--serve-as", "pick_cup", "--port", "0"])
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let mut server = Server(child);
-    let address = line.trim().strip_prefix("listening on ").unwrap().to_string();
+    let (mut server, address) = serve_with(&["--task", "lift", "--serve-as", "pick_cup"]);
     let out = scratch("robot-own-task");
     let own = |task: &str| {
         let mut args = smoke(&out, Some(&address), &[]);
