@@ -88,7 +88,9 @@ pub struct RobotEpisode {
     /// Per decision: wall time from asking for a chunk to having it (the `N` candidates and the
     /// critic's choice), ms. Empty for a demonstration.
     pub inference_ms: Timing,
-    /// Per control step: wall time between successive observations, ms.
+    /// Per control step, ms: in `sync` mode the wall time between successive observations as
+    /// the client receives them; in `async` mode the time between successive executed steps on
+    /// the robot's clock (their observations' timestamps), the period the robot kept.
     pub control_period_ms: Timing,
     /// Per control step: `|period − 1 / control_hz|`, ms.
     pub jitter_ms: Timing,
@@ -97,6 +99,10 @@ pub struct RobotEpisode {
     pub chunks_late: u64,
     /// Chunks the robot did not execute (none in `sync` mode: the robot waits for each).
     pub chunks_dropped: u64,
+    /// `async` mode: control steps the robot held for want of a queued action (none in `sync`
+    /// mode). Absent from records written before it was added (read as 0).
+    #[serde(default)]
+    pub held_steps: u64,
 }
 
 /// A summary of durations, ms.
@@ -242,6 +248,8 @@ pub struct EnvironmentEnd {
     pub chunks_sent: u64,
     pub chunks_late: u64,
     pub chunks_dropped: u64,
+    /// Steps the robot held with no action queued (`async` mode).
+    pub held_steps: u64,
 }
 
 /// What went wrong with an environment's last `reset` or `step`.

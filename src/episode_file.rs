@@ -15,7 +15,8 @@
 //! - for an episode run on a robot, a metadata record `robot`: its `identity`, `mode`, the end's
 //!   `reason`, `aborted_attempts`, the per-episode timing (`inference_ms_*`,
 //!   `control_period_ms_*`, `jitter_ms_*` as `count`, `mean`, `p99`, `max`) and
-//!   `chunks_sent`, `chunks_late`, `chunks_dropped`.
+//!   `chunks_sent`, `chunks_late`, `chunks_dropped`, `held_steps` (absent from records written
+//!   before it: read as 0).
 //!
 //! Beside the files of a collection, never in them, its labels manifest ([`LabelManifest`],
 //! `outcome-labels.json`): outcomes given after recording (`pacl label`), which the stages that
@@ -198,6 +199,7 @@ fn robot_record(r: &RobotEpisode) -> BTreeMap<String, String> {
         ("chunks_sent".to_string(), r.chunks_sent.to_string()),
         ("chunks_late".to_string(), r.chunks_late.to_string()),
         ("chunks_dropped".to_string(), r.chunks_dropped.to_string()),
+        ("held_steps".to_string(), r.held_steps.to_string()),
     ]);
     for (name, t) in
         [("inference_ms", r.inference_ms), ("control_period_ms", r.control_period_ms), ("jitter_ms", r.jitter_ms)]
@@ -236,6 +238,8 @@ fn parse_robot(path: &Path, m: &BTreeMap<String, String>) -> Result<RobotEpisode
         chunks_sent: parse_num(path, text("chunks_sent")?, "chunks_sent")?,
         chunks_late: parse_num(path, text("chunks_late")?, "chunks_late")?,
         chunks_dropped: parse_num(path, text("chunks_dropped")?, "chunks_dropped")?,
+        // Records from before `held_steps` lack it.
+        held_steps: m.get("held_steps").map_or(Ok(0), |v| parse_num(path, v, "held_steps"))?,
     })
 }
 
@@ -545,6 +549,7 @@ mod tests {
             chunks_sent: 3,
             chunks_late: 1,
             chunks_dropped: 0,
+            held_steps: 2,
         });
         ep
     }

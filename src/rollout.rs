@@ -440,6 +440,7 @@ fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u3
         chunks_sent: end.chunks_sent,
         chunks_late: end.chunks_late,
         chunks_dropped: end.chunks_dropped,
+        held_steps: end.held_steps,
     });
 }
 

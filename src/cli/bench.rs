@@ -223,7 +223,7 @@ fn bench_robot(args: &BenchRobotArgs, printer: &Printer) -> anyhow::Result<ExitS
     )?;
     writeln!(
         printer,
-        "async: {} episodes, {} steps: control period p99 {:.1} ms (mean {:.1}, max {:.1}); inference p99 {:.1} ms (mean {:.1}); chunks {} sent, {} late, {} dropped: {}",
+        "async: {} episodes, {} steps: control period p99 {:.1} ms (mean {:.1}, max {:.1}); inference p99 {:.1} ms (mean {:.1}); chunks {} sent, {} late, {} dropped; {} steps held: {}",
         a.episodes,
         a.steps,
         a.control_period_p99_ms,
@@ -234,6 +234,7 @@ fn bench_robot(args: &BenchRobotArgs, printer: &Printer) -> anyhow::Result<ExitS
         a.chunks_sent,
         a.chunks_late,
         a.chunks_dropped,
+        a.held_steps,
         if a.holds_rate { "holds the rate" } else { "does not hold the rate" }
     )?;
     let p = &r.protocol;

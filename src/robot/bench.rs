@@ -59,8 +59,8 @@ pub struct RobotBench {
 pub struct AsyncLoop {
     pub episodes: usize,
     pub steps: u64,
-    /// The periods between successive observations: the worst episode's 99th percentile, the
-    /// mean over every step, the longest.
+    /// The periods between successive executed steps on the robot's clock (the observations'
+    /// timestamps): the worst episode's 99th percentile, the mean over every step, the longest.
     pub control_period_p99_ms: f64,
     pub control_period_mean_ms: f64,
     pub control_period_max_ms: f64,
@@ -71,8 +71,12 @@ pub struct AsyncLoop {
     pub chunks_sent: u64,
     pub chunks_late: u64,
     pub chunks_dropped: u64,
-    /// Whether the loop held the rate: the 99th-percentile period within 10% of the period and
-    /// no chunk late or dropped.
+    /// Steps the robot held with no action queued.
+    pub held_steps: u64,
+    /// Whether the loop held the rate: the robot's 99th-percentile period within 10% of the
+    /// period, no step held and no chunk dropped. A late chunk (decided from the observation
+    /// of a step the robot has since executed, its first actions skipped: any decision longer
+    /// than a period) does not break the rate: the robot executed a policy action every period.
     pub holds_rate: bool,
 }
 
@@ -159,7 +163,7 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
     };
     let (period, infer) = (pool(|r| r.control_period_ms), pool(|r| r.inference_ms));
     let sum = |f: fn(&RobotEpisode) -> u64| records.iter().map(f).sum::<u64>();
-    let (late, dropped) = (sum(|r| r.chunks_late), sum(|r| r.chunks_dropped));
+    let (late, dropped, held) = (sum(|r| r.chunks_late), sum(|r| r.chunks_dropped), sum(|r| r.held_steps));
     let period_ms = 1e3 / control_hz;
     let async_loop = AsyncLoop {
         episodes: episodes.len(),
@@ -172,7 +176,8 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
         chunks_sent: sum(|r| r.chunks_sent),
         chunks_late: late,
         chunks_dropped: dropped,
-        holds_rate: period.p99 <= 1.1 * period_ms && late == 0 && dropped == 0,
+        held_steps: held,
+        holds_rate: period.p99 <= 1.1 * period_ms && held == 0 && dropped == 0,
     };
 
     let horizon = SimEnv::new(&compiled).horizon() as u32;

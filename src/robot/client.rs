@@ -300,6 +300,8 @@ pub struct RobotEnv {
     queue: QueueCounts,
     /// The current episode's seed (for the operator's question).
     seed: u64,
+    /// The robot's timestamp of the last observation (async mode's periods).
+    last_stamp: f64,
 }
 
 impl RobotEnv {
@@ -335,6 +337,7 @@ impl RobotEnv {
             end: None,
             queue: QueueCounts::default(),
             seed: 0,
+            last_stamp: 0.0,
         })
     }
 
@@ -398,6 +401,7 @@ impl RobotEnv {
     /// Starts an episode from `seed` in `mode`: its first observation becomes [`Self::last`].
     fn begin(&mut self, seed: u64, mode: ControlMode) -> Result<(), Fault> {
         self.seed = seed;
+        self.last_stamp = 0.0;
         self.chunk = 0;
         self.steps = 0;
         self.periods_ms.clear();
@@ -520,6 +524,7 @@ impl Environment for RobotEnv {
             // the client's; in async mode the robot counts both.
             chunks_late: self.chunks_late + self.queue.chunks_late,
             chunks_dropped: self.queue.chunks_dropped,
+            held_steps: self.queue.held_steps,
         })
     }
 
@@ -584,7 +589,10 @@ impl RealtimeEnvironment for RobotEnv {
         if stamped.applied_action.len() != self.capabilities.action.dim {
             return Err(self.protocol_fault("an async step without the action it executed"));
         }
-        self.periods_ms.push(self.last_at.elapsed().as_secs_f64() * 1e3);
+        // The robot's own period: its clock stamps each executed step (the client may read
+        // several at once after a decision).
+        self.periods_ms.push((stamped.timestamp - self.last_stamp) * 1e3);
+        self.last_stamp = stamped.timestamp;
         self.last_at = Instant::now();
         self.steps = stamped.step;
         self.last = stamped.observation;
@@ -762,6 +770,7 @@ fn demonstrate(
                     chunks_sent: 0,
                     chunks_late: 0,
                     chunks_dropped: 0,
+                    held_steps: 0,
                 });
                 return Ok(ep);
             }
