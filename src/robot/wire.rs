@@ -438,10 +438,20 @@ pub fn spawn(robot: Arc<dyn Robot>, listener: TcpListener) -> Result<ServerHandl
     let service = RobotServer::new(Service { robot })
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    // Nagle off on every accepted connection, as the client's side is: with it on, an
+    // observation larger than one segment (camera images) waited for the peer's delayed ACK,
+    // about 40 ms a step. `Server::tcp_nodelay` applies only to connections tonic accepts itself.
+    let incoming = tokio_stream::StreamExt::map(TcpListenerStream::new(listener), |stream| {
+        stream.inspect(|s| {
+            if let Err(e) = s.set_nodelay(true) {
+                tracing::warn!(error = %e, "TCP_NODELAY on an accepted connection");
+            }
+        })
+    });
     rt.spawn(async move {
         let result = tonic::transport::Server::builder()
             .add_service(service)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+            .serve_with_incoming_shutdown(incoming, async {
                 let _ = rx.await;
             })
             .await;
