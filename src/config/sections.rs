@@ -203,6 +203,26 @@ pub struct Policy {
     pub cameras: Vec<String>,
     /// Side length in pixels of the square camera images (robomimic: 84).
     pub image_size: NonZeroU32,
+    /// Side length of the square random crop in training (a centre crop at run time); unset:
+    /// Diffusion Policy's ratio, 76 of 84, of `image_size`, rounded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub crop_size: Option<NonZeroU32>,
+    /// Channels of the first ResNet stage of each camera's encoder (the later stages double it);
+    /// unset: 64, ResNet-18's. 8 or a multiple of 16 (GroupNorm's groups of 16 channels).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_encoder_width: Option<NonZeroU32>,
+}
+
+impl Policy {
+    /// The training crop's side length: `crop_size`, else 76/84 of `image_size` (76 at 84).
+    pub fn crop(&self) -> u32 {
+        self.crop_size.map_or_else(|| (self.image_size.get() as f64 * 76.0 / 84.0).round() as u32, NonZeroU32::get)
+    }
+
+    /// The first ResNet stage's width of the image encoders (64 unless set).
+    pub fn encoder_width(&self) -> u32 {
+        self.image_encoder_width.map_or(64, NonZeroU32::get)
+    }
 }
 
 impl Default for Policy {
@@ -219,6 +239,8 @@ impl Default for Policy {
             obs_keys: ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"].map(String::from).to_vec(),
             cameras: Vec::new(),
             image_size: nz(84),
+            crop_size: None,
+            image_encoder_width: None,
         }
     }
 }

@@ -164,6 +164,18 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             format!("`n_groups = {}` does not divide the U-Net width {d} (GroupNorm)", policy.n_groups),
         ));
     }
+    if policy.crop() > policy.image_size.get() {
+        push(problem(
+            "policy.crop_size",
+            format!("`crop_size = {}` exceeds `image_size = {}`", policy.crop(), policy.image_size),
+        ));
+    }
+    if let Some(w) = policy.image_encoder_width.filter(|w| w.get() != 8 && w.get() % 16 != 0) {
+        push(problem(
+            "policy.image_encoder_width",
+            format!("`image_encoder_width = {w}` is neither 8 nor a multiple of 16 (GroupNorm groups of 16 channels)"),
+        ));
+    }
     if policy.obs_keys.is_empty() {
         push(problem("policy.obs_keys", "`obs_keys` is empty: the policy would observe nothing"));
     }

@@ -33,7 +33,7 @@ use serde::{Deserialize, Serialize};
 use super::{PostTraining, Posttrain, Selection, TrainingData};
 use crate::config::validate::Problem;
 use crate::config::{Experiment, Method};
-use crate::dataset::{ChunkDataset, RewardScheme, TdRules};
+use crate::dataset::{RewardScheme, TdRules};
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{Critic, CriticBatch, CriticOptions, CriticTarget, CriticTrainer, CriticVariant, td_target};
 use crate::model::diffusion::{NoiseSchedule, denoising_denominator, normal_tensor};
@@ -551,7 +551,7 @@ fn posttrain(p: &Posttrain<'_>) -> Result<(), StageError> {
     let exp = p.experiment();
     let (exec, device) = (p.exec, &p.exec.device);
     let settings = exp.dql.clone();
-    let data = ChunkDataset::from_episodes(&p.episodes, &exp.policy.obs_keys)?;
+    let data = crate::pipeline::chunk_dataset(exp, &p.episodes)?;
     let refs = data.step_refs(|_| true);
     let pretrain = p.input(StageKind::Pretrain)?;
     let loaded = load_policy(&pretrain.join("policy"), device, None)?;
@@ -821,7 +821,7 @@ mod tests {
             episode(2, Source::Rollout, Outcome::Failure, 8, &mut rng),
         ];
         let device = Device::flex();
-        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).unwrap();
+        let data = crate::dataset::ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).unwrap();
         let pretrain = root.join("pretrain");
         let trainer = PolicyTrainer::from_model(
             tiny(None),

@@ -274,7 +274,7 @@ pub(crate) struct Supervision<'a> {
 pub(crate) fn fine_tune(p: &Posttrain<'_>, how: Supervision<'_>) -> Result<(), StageError> {
     let exp = p.experiment();
     let (exec, device) = (p.exec, &p.exec.device);
-    let data = ChunkDataset::from_episodes(&p.episodes, &exp.policy.obs_keys)?;
+    let data = crate::pipeline::chunk_dataset(exp, &p.episodes)?;
     let mut refs = data.step_refs(|_| true);
     let weights = match how.weights {
         Some(weigh) => {

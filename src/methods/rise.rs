@@ -569,7 +569,7 @@ fn posttrain(p: &Posttrain<'_>) -> Result<(), StageError> {
     let exp = p.experiment();
     let s = &exp.rise;
     let (exec, device) = (p.exec, &p.exec.device);
-    let data = ChunkDataset::from_episodes(&p.episodes, &exp.policy.obs_keys)?;
+    let data = crate::pipeline::chunk_dataset(exp, &p.episodes)?;
     let refs = data.step_refs(|_| true);
     if refs.is_empty() {
         return Err(StageError::Failed("post-training would see no data".into()));

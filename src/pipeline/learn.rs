@@ -17,7 +17,7 @@ use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use crate::model::rng::Rng;
 use crate::model::shard::sum_grads;
 use crate::model::trainer::{PolicyTrainer, adamw};
-use crate::model::{Device, tensor_from_vec, tensor_to_vec};
+use crate::model::{Device, Tensor, tensor_from_vec, tensor_to_vec};
 use crate::rollout::{ChunkPolicy, ChunkScorer};
 
 /// Names of the normalisers stored with every checkpoint.
@@ -40,6 +40,46 @@ fn obs_windows(data: &ChunkDataset, refs: &[StepRef], obs_horizon: usize, state:
     state.normalize(&obs)
 }
 
+/// The camera windows of `refs`, one tensor per camera: `[B, H_o, 3, H, W]`, the dataset's `u8`
+/// frames scaled to `[0, 1]` (frames before an episode's start repeat its first, as states do).
+/// Empty for `cameras = 0`; the encoder crops them (randomly in training).
+fn image_windows(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    obs_horizon: usize,
+    cameras: usize,
+    device: &Device,
+) -> Vec<Tensor<5>> {
+    assert_eq!(data.cameras.len(), cameras, "the dataset holds the frames of every camera the encoder reads");
+    data.cameras
+        .iter()
+        .enumerate()
+        .map(|(c, frames)| {
+            let mut pixels = Vec::with_capacity(refs.len() * obs_horizon * frames.frame_len());
+            for &r in refs {
+                data.push_image_window(c, r, obs_horizon, &mut pixels);
+            }
+            let values = pixels.into_iter().map(|v| v as f32 / 255.0).collect();
+            tensor_from_vec(values, [refs.len(), obs_horizon, 3, frames.height, frames.width], device)
+        })
+        .collect()
+}
+
+/// The encoder's input for `refs`: normalised states `[B, H_o, D_o]` and, when the encoder reads
+/// `cameras`, their image windows.
+fn obs_input(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    obs_horizon: usize,
+    cameras: usize,
+    state: &MinMaxNormalizer,
+    device: &Device,
+) -> ObsInput {
+    let lowdim =
+        tensor_from_vec(obs_windows(data, refs, obs_horizon, state), [refs.len(), obs_horizon, data.state_dim], device);
+    ObsInput { lowdim: Some(lowdim), images: image_windows(data, refs, obs_horizon, cameras, device) }
+}
+
 /// A policy training batch: observations `[B, H_o, D_o]`, the predicted sequence
 /// `[B, H_p, D_a]` starting `H_o − 1` steps back (Chi et al.), normalised, with optional
 /// conditions. Padding is not masked: the DP convention trains on the repeated last action.
@@ -52,14 +92,14 @@ pub fn policy_batch(
     device: &Device,
 ) -> PolicyBatch {
     let (b, h_o, h_p) = (refs.len(), opts.encoder.obs_horizon, opts.horizon);
-    let obs = obs_windows(data, refs, h_o, &norms[STATE]);
+    let obs = obs_input(data, refs, h_o, opts.encoder.cameras.len(), &norms[STATE], device);
     let (mut actions, mut mask) = (Vec::with_capacity(b * h_p * data.action_dim), Vec::new());
     for &r in refs {
         data.push_action_chunk(r, h_p, opts.action_start(), &mut actions, &mut mask);
     }
     let actions = norms[ACTION].normalize(&actions);
     PolicyBatch {
-        obs: ObsInput::lowdim(tensor_from_vec(obs, [b, h_o, data.state_dim], device)),
+        obs,
         actions: tensor_from_vec(actions, [b, h_p, data.action_dim], device),
         conditions,
         action_mask: None,
@@ -97,19 +137,18 @@ pub fn critic_batch(
         data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
     }
     let state = &norms[STATE];
-    let lowdim = |refs: &[StepRef]| {
-        ObsInput::lowdim(tensor_from_vec(obs_windows(data, refs, h_o, state), [b, h_o, data.state_dim], device))
-    };
+    let cameras = opts.encoder.cameras.len();
+    let observe = |refs: &[StepRef]| obs_input(data, refs, h_o, cameras, state, device);
     let actions = norms[ACTION].normalize(&actions);
     CriticBatch {
-        obs: lowdim(refs),
+        obs: observe(refs),
         actions: tensor_from_vec(actions, [b, slots, data.action_dim], device),
         action_valid: tensor_from_vec(mask, [b, slots], device),
         reward,
         k,
         done,
-        next_obs: lowdim(&next),
-        dyn_obs: opts.variant.has_dynamics().then(|| lowdim(&dyn_refs)),
+        next_obs: observe(&next),
+        dyn_obs: opts.variant.has_dynamics().then(|| observe(&dyn_refs)),
         h,
     }
 }
@@ -129,11 +168,7 @@ pub fn critic_values(
     let (h_o, slots) = (opts.encoder.obs_horizon, opts.action_slots());
     for chunk in refs.chunks(512) {
         let b = chunk.len();
-        let obs = ObsInput::lowdim(tensor_from_vec(
-            obs_windows(data, chunk, h_o, &norms[STATE]),
-            [b, h_o, data.state_dim],
-            device,
-        ));
+        let obs = obs_input(data, chunk, h_o, opts.encoder.cameras.len(), &norms[STATE], device);
         let (mut actions, mut mask) = (Vec::new(), Vec::new());
         for &r in chunk {
             data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
@@ -338,6 +373,116 @@ mod tests {
         let valid = tensor_from_vec(vec![1.0, 1.0, 0.0, 0.0], [1, 4], &device);
         let other = tensor_to_vec(critic.score(&obs, tensor_from_vec(actions, [1, 4, 2], &device), Some(valid), 4));
         assert!((q[0] - other[0]).abs() < 1e-6, "{} vs {}", q[0], other[0]);
+    }
+
+    /// Two episodes (3 and 2 steps) of 2-d states, 1-d actions and one 40×40 camera whose frame
+    /// at dataset row `i` is `i` everywhere but pixel (0, 0) of the red channel, which is 255.
+    fn camera_dataset() -> ChunkDataset {
+        use crate::dataset::{CameraFrames, EpisodeSpan};
+        use crate::episode::{Outcome, Source};
+        let span = |start, len, episode_id| EpisodeSpan {
+            start,
+            len,
+            source: Source::Human,
+            outcome: Outcome::Success,
+            terminal_reward: 1.0,
+            seed: episode_id,
+            episode_id,
+        };
+        let (steps, frame) = (5, 3 * 40 * 40);
+        let mut pixels = Vec::with_capacity(steps * frame);
+        for i in 0..steps {
+            pixels.push(255);
+            pixels.extend(std::iter::repeat_n(i as u8, frame - 1));
+        }
+        ChunkDataset {
+            obs_keys: Vec::new(),
+            state_dim: 2,
+            action_dim: 1,
+            states: (0..steps * 2).map(|i| i as f32).collect(),
+            actions: (0..steps).map(|i| (i as f32).cos()).collect(),
+            episodes: vec![span(0, 3, 0), span(3, 2, 1)],
+            cameras: vec![CameraFrames { camera: "agentview".into(), height: 40, width: 40, pixels }],
+        }
+    }
+
+    fn camera_options() -> crate::model::encoder::CameraOptions {
+        crate::model::encoder::CameraOptions {
+            channels: 3,
+            height: 40,
+            width: 40,
+            crop: [36, 36],
+            base_width: 4,
+            keypoints: 4,
+            feature_dim: 6,
+        }
+    }
+
+    #[test]
+    fn batches_carry_each_cameras_frames_scaled_to_unit_range() {
+        let device = Device::flex();
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut opts = PolicyOptions::chi(encoder.clone(), 1);
+        opts.horizon = 4;
+        // Episode 1 at t = 0 (its first frame twice) and episode 0 at t = 2 (frames 1, 2).
+        let refs = [StepRef { episode: 1, t: 0 }, StepRef { episode: 0, t: 2 }];
+        let batch = policy_batch(&data, &refs, &opts, &norms, None, &device);
+        assert_eq!(batch.obs.images.len(), 1);
+        assert_eq!(batch.obs.images[0].dims(), [2, 2, 3, 40, 40]);
+        let pixels = tensor_to_vec(batch.obs.images[0].clone());
+        assert!(pixels.iter().all(|v| (0.0..=1.0).contains(v)));
+        let frame = 3 * 40 * 40;
+        // Each frame's first value is the red 255, its second the row index over 255.
+        let rows: Vec<(f32, f32)> = pixels.chunks(frame).map(|f| (f[0], f[1] * 255.0)).collect();
+        let expected = [(1.0, 3.0), (1.0, 3.0), (1.0, 1.0), (1.0, 2.0)];
+        for (got, want) in rows.iter().zip(expected) {
+            assert!((got.0 - want.0).abs() < 1e-6 && (got.1 - want.1).abs() < 1e-4, "{rows:?}");
+        }
+        // The critic's o_t, o_{t+K} and o_{t+h} carry the camera as well.
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder, 1, 2);
+        copts.hidden_dim = 16;
+        let rules = TdRules { timeout_is_terminal: true, rewards: crate::dataset::RewardScheme::Terminal };
+        let cb = critic_batch(&data, &refs, &copts, &norms, rules, &mut Rng::new(0), &device);
+        for obs in [&cb.obs, &cb.next_obs, cb.dyn_obs.as_ref().unwrap()] {
+            assert_eq!(obs.images.iter().map(|t| t.dims()).collect::<Vec<_>>(), [[2, 2, 3, 40, 40]]);
+        }
+    }
+
+    #[test]
+    fn a_policy_and_a_critic_with_an_image_encoder_train_one_step() {
+        use crate::model::critic::CriticTrainer;
+        use crate::model::trainer::TrainOptions;
+        let device = Device::flex();
+        device.seed(5);
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut opts = PolicyOptions::chi(encoder.clone(), 1);
+        (opts.horizon, opts.down_dims, opts.n_groups, opts.step_embed_dim) = (4, vec![8, 16], 4, 8);
+        let mut trainer = PolicyTrainer::new(opts, TrainOptions::default(), &device);
+        let refs = data.step_refs(|_| true);
+        let batch = policy_batch(&data, &refs, &trainer.opts, &norms, None, &device.clone().autodiff());
+        let features = |t: &PolicyTrainer| tensor_to_vec(t.model.encoder.forward(&batch.obs, None));
+        let before = features(&trainer);
+        let loss = trainer.step(&batch, Some(1e-3), &mut Rng::new(1));
+        assert!(loss.is_finite(), "{loss}");
+        let after = features(&trainer);
+        assert_eq!(before.len(), refs.len() * (4 + 2 * 6));
+        assert!(before.iter().zip(&after).any(|(a, b)| a != b), "the encoder's weights moved");
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder, 1, 2);
+        copts.hidden_dim = 16;
+        let ad = device.clone().autodiff();
+        let mut critic = CriticTrainer::from_model(copts.clone(), Critic::new(&copts, &ad));
+        let rules = TdRules { timeout_is_terminal: true, rewards: crate::dataset::RewardScheme::Terminal };
+        let cb = critic_batch(&data, &refs, &copts, &norms, rules, &mut Rng::new(2), &ad);
+        let losses = critic.step(&cb, None, &mut Rng::new(3));
+        assert!(losses.total.is_finite(), "{losses:?}");
+        let (q, v) = critic_values(&critic.model.valid(), &copts, &data, &refs, &norms, &device);
+        assert_eq!((q.len(), v.len()), (refs.len(), refs.len()));
     }
 
     #[test]

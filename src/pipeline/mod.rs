@@ -32,7 +32,7 @@ use crate::formats;
 use crate::methods;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{self as critic_model, Critic, CriticOptions, CriticTrainer};
-use crate::model::encoder::EncoderOptions;
+use crate::model::encoder::{CameraOptions, EncoderOptions};
 use crate::model::labels::{self, ChunkScore, ChunkSource};
 use crate::model::policy::{DiffusionPolicy, PolicyOptions};
 use crate::model::rng::Rng;
@@ -218,10 +218,49 @@ fn environments(exp: &Experiment, n: usize, cameras: &sim::Cameras) -> Result<Ve
         .collect()
 }
 
+/// Spatial-softmax keypoints of each camera's encoder and its feature width (Chi et al.: 32
+/// keypoints projected to 64 features).
+const IMAGE_KEYPOINTS: usize = 32;
+const IMAGE_FEATURE: usize = 64;
+
+/// The observation encoder of the experiment's policy and critic: an MLP over the `state_dim`
+/// low-dimensional keys and one image encoder per camera of `policy.cameras`, in that order
+/// (RGB at `image_size`, random crops of `crop()` in training).
+fn encoder_options(exp: &Experiment, state_dim: usize) -> EncoderOptions {
+    let p = &exp.policy;
+    let mut encoder = EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    let (size, crop) = (p.image_size.get() as usize, p.crop() as usize);
+    encoder.cameras = p
+        .cameras
+        .iter()
+        .map(|_| CameraOptions {
+            channels: 3,
+            height: size,
+            width: size,
+            crop: [crop, crop],
+            base_width: p.encoder_width() as usize,
+            keypoints: IMAGE_KEYPOINTS,
+            feature_dim: IMAGE_FEATURE,
+        })
+        .collect();
+    encoder
+}
+
+/// The chunk dataset of `episodes` over `policy.obs_keys`, with the frames of `policy.cameras`
+/// decoded into `u8` arrays when the policy reads cameras.
+pub(crate) fn chunk_dataset(exp: &Experiment, episodes: &[Episode]) -> Result<ChunkDataset, StageError> {
+    let p = &exp.policy;
+    Ok(if p.cameras.is_empty() {
+        ChunkDataset::from_episodes(episodes, &p.obs_keys)?
+    } else {
+        ChunkDataset::from_episodes_with_cameras(episodes.to_vec(), &p.obs_keys, &p.cameras)?
+    })
+}
+
 fn policy_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> PolicyOptions {
     let p = &exp.policy;
     PolicyOptions {
-        encoder: EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE),
+        encoder: encoder_options(exp, state_dim),
         action_dim,
         horizon: p.prediction_horizon.get() as usize,
         action_steps: p.action_horizon.get() as usize,
@@ -241,8 +280,8 @@ fn critic_options(exp: &Experiment, c: &crate::config::Critic, state_dim: usize,
         CriticVariant::Chunk => critic_model::CriticVariant::Chunk,
         CriticVariant::Pacl => critic_model::CriticVariant::Pacl,
     };
-    let encoder =
-        EncoderOptions::lowdim(exp.policy.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    // f_ξ: its own network of the policy encoder's kind (SPEC).
+    let encoder = encoder_options(exp, state_dim);
     let mut opts = CriticOptions::new(variant, encoder, action_dim, exp.policy.action_horizon.get() as usize);
     opts.gamma = c.gamma;
     opts.expectile = c.expectile;
@@ -263,7 +302,7 @@ pub fn untrained_decider(
     device: &Device,
 ) -> Result<(DiffusionChunkPolicy, Option<CriticChunkScorer>), StageError> {
     use burn::module::Module;
-    let data = ChunkDataset::from_episodes(episodes, &exp.policy.obs_keys)?;
+    let data = chunk_dataset(exp, episodes)?;
     let norms = fit_normalizers(&data);
     let opts = policy_options(exp, data.state_dim, data.action_dim);
     let ad = device.clone().autodiff();
@@ -511,7 +550,7 @@ impl PaclExecutor {
     fn pretrain(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let demos = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys)?;
+        let data = chunk_dataset(exp, &demos)?;
         let norms = fit_normalizers(&data);
         let opts = policy_options(exp, data.state_dim, data.action_dim);
         let train = TrainOptions {
@@ -633,7 +672,7 @@ impl PaclExecutor {
         let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
         let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
-        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
+        let data = chunk_dataset(exp, &episodes)?;
         let norms = fit_normalizers(&data);
         // The method's own critic settings, else `[critic]`'s (what the stage key hashed).
         let settings = methods::critic(exp).ok_or_else(|| fail("this run trains no critic"))?;
@@ -686,8 +725,7 @@ impl PaclExecutor {
             Conditioning::QMinusV => labels::Conditioning::QMinusV,
             Conditioning::Q => labels::Conditioning::Q,
         };
-        let keys = &exp.policy.obs_keys;
-        let data = ChunkDataset::from_episodes(&episodes, keys)?;
+        let data = chunk_dataset(exp, &episodes)?;
         let refs = data.step_refs(|_| true);
         let (q, v) = match ctx.input(StageKind::Critic) {
             Some(dir) => {
@@ -929,7 +967,13 @@ mod tests {
         for kind in [StageKind::Demos, StageKind::Pretrain, StageKind::Deploy] {
             let dir = root.join(kind.to_string());
             std::fs::create_dir_all(&dir).unwrap();
-            let ctx = StageContext { experiment: &exp, stage: of(kind), output_dir: &dir, inputs: &inputs };
+            let ctx = StageContext {
+                experiment: &exp,
+                stage: of(kind),
+                output_dir: &dir,
+                inputs: &inputs,
+                partial_dir: None,
+            };
             executor.run(kind, &ctx).unwrap();
             inputs.insert(kind, dir);
         }
