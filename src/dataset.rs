@@ -71,6 +71,14 @@ impl CameraFrames {
     }
 }
 
+/// Appends `image` (`[H, W, 3]`, as cameras give it) to `out` channel-first, `[3, H, W]`: the
+/// layout of [`CameraFrames`] and of the image encoder's input.
+pub fn push_channel_first(image: &crate::episode::Image, out: &mut Vec<u8>) {
+    for channel in 0..3 {
+        out.extend(image.rgb.iter().skip(channel).step_by(3));
+    }
+}
+
 /// Where one episode's rows sit in the dataset and what is known of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSpan {
@@ -280,10 +288,7 @@ impl ChunkDataset {
                             expected: format!("{}×{}", out.width, out.height),
                         });
                     }
-                    // [H, W, 3] -> [3, H, W].
-                    for channel in 0..3 {
-                        out.pixels.extend(image.rgb.iter().skip(channel).step_by(3));
-                    }
+                    push_channel_first(image, &mut out.pixels);
                 }
             }
         }

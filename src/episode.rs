@@ -177,6 +177,12 @@ pub trait Environment: Send {
     fn reset(&mut self, seed: u64) -> Observation;
     /// Applies one action (`action_dim` values in `[-1, 1]`) for one control step.
     fn step(&mut self, action: &[f32]) -> StepResult;
+    /// The images of the cameras the environment was built with, rendered now for its current
+    /// state, by camera name: for an environment that does not render into every observation
+    /// (an evaluation renders only the frames its policy reads). None by default.
+    fn render(&mut self) -> BTreeMap<String, Image> {
+        BTreeMap::new()
+    }
     /// Why the last `reset` or `step` did not give a real observation, if it did not (a robot
     /// that stopped answering); taken once, so the caller must look after every call. A
     /// simulated environment never faults.

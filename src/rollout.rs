@@ -8,6 +8,11 @@
 //! from a generator seeded by the episode's seed and the step, so an episode depends on its seed
 //! only, not on how many environments run beside it.
 //!
+//! A policy that reads cameras gets their images of the same `H_o` frames beside the states
+//! ([`ObsWindows`]): taken from the observations where the environment renders every step (a
+//! deployment, which records them), else rendered on demand for only the frames a decision
+//! reads (an evaluation, [`Environment::render`]). A low-dim policy renders nothing.
+//!
 //! Environments that run their own control loop (robots in `async` mode) are driven instead by
 //! `run_realtime`: one thread per environment, a chunk decided whenever the robot's queue runs
 //! low, the executed steps recorded as they come (LeRobot's asynchronous inference).
@@ -19,26 +24,38 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
+use crate::dataset::{CameraFrames, push_channel_first};
 use crate::episode::{
-    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Observation, Outcome,
+    EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Fault, Image, Observation, Outcome,
     RobotEpisode, Source, Timing,
 };
 use crate::sim::TaskId;
+
+/// The observation windows of one batched decision: what [`ChunkPolicy`] and [`ChunkScorer`]
+/// read.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ObsWindows {
+    /// `[B, H_o, D_o]` raw (unnormalised) states, oldest frame first.
+    pub states: Vec<f32>,
+    /// One per camera of [`RolloutSpec::cameras`], in that order: the same frames' images,
+    /// `[B·H_o, 3, H, W]` bytes, channel-first like the dataset's; empty for a low-dim policy.
+    pub images: Vec<CameraFrames>,
+}
 
 /// Proposes action chunks for a batch of observation windows.
 pub trait ChunkPolicy: Sync {
     /// Length of the predicted chunk `H_p` (the first `H_a` actions are executed).
     fn prediction_horizon(&self) -> usize;
-    /// `obs`: `[B, H_o, D_o]` raw (unnormalised) states; `noise`: `[B·N, H_p, D_a]` standard
-    /// normal initial noise (candidates of one environment are consecutive).
+    /// `obs`: `B` windows ([`ObsWindows`]); `noise`: `[B·N, H_p, D_a]` standard normal initial
+    /// noise (candidates of one environment are consecutive).
     /// Returns `[B·N, H_p, D_a]` actions in the environment's action space.
-    fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32>;
+    fn propose(&self, obs: &ObsWindows, batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32>;
 }
 
 /// Scores candidate chunks (the critic's `min_j Q_j`).
 pub trait ChunkScorer: Sync {
-    /// `obs`: `[B, H_o, D_o]`; `chunks`: `[B·N, H_a, D_a]`. Returns `[B·N]` scores.
-    fn score(&self, obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32>;
+    /// `obs`: `B` windows; `chunks`: `[B·N, H_a, D_a]`. Returns `[B·N]` scores.
+    fn score(&self, obs: &ObsWindows, batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32>;
 }
 
 /// How a decision picks among its `N` scored candidates.
@@ -55,6 +72,8 @@ pub enum Choice {
 #[derive(Debug, Clone)]
 pub struct RolloutSpec {
     pub obs_keys: Vec<String>,
+    /// Cameras the policy reads, in its encoder's order; empty for a low-dim policy.
+    pub cameras: Vec<String>,
     pub obs_horizon: usize,
     pub action_horizon: usize,
     /// Index of the first executed action in the predicted sequence (Chi et al.: `H_o − 1`).
@@ -82,6 +101,9 @@ struct Running {
     episode: Episode,
     /// The last `H_o` states, oldest first.
     history: VecDeque<Vec<f32>>,
+    /// The images of `history`'s frames, one per camera of the spec; `None` for a frame that no
+    /// decision reads (not rendered). Empty for a low-dim policy.
+    frames: VecDeque<Option<Vec<Image>>>,
     observation: Observation,
     queue: VecDeque<Vec<f32>>,
     steps: usize,
@@ -200,7 +222,7 @@ pub fn run_remaining(
             let Some(index) = pending.pop_front() else { break };
             let observation = slot.env.reset(seeds[index]);
             match slot.env.take_fault() {
-                None => slot.current = Some(start(slot.env.as_ref(), index, seeds[index], observation, spec)),
+                None => slot.current = Some(start(slot.env.as_mut(), index, seeds[index], observation, spec)),
                 Some(Fault::Failed(error)) => return Err(fail(finished, error)),
                 Some(Fault::Aborted(reason)) => {
                     requeue(index, reason, &mut pending, &mut aborts).map_err(|e| fail(finished.clone(), e.into()))?
@@ -243,6 +265,13 @@ pub fn run_remaining(
             let state = run.observation.concat(&spec.obs_keys).expect("observation keys checked at start");
             run.history.pop_front();
             run.history.push_back(state);
+            if !spec.cameras.is_empty() {
+                // This frame is in the next decision's window iff fewer than H_o actions are left.
+                let read = !done && run.queue.len() < spec.obs_horizon;
+                let images = read.then(|| frame_images(slot.env.as_mut(), &run.observation, &spec.cameras));
+                run.frames.pop_front();
+                run.frames.push_back(images);
+            }
             if done {
                 run.ended = true;
                 run.queue.clear();
@@ -388,7 +417,7 @@ fn run_realtime_episode(
     let realtime = slot.env.realtime().expect("a real-time environment");
     let threshold = realtime.queue_threshold();
     let observation = realtime.start(seed)?;
-    slot.current = Some(start(slot.env.as_ref(), index, seed, observation, spec));
+    slot.current = Some(start(slot.env.as_mut(), index, seed, observation, spec));
     let horizon = slot.env.horizon();
     let (mut first_decision, mut chunks, mut queued_until, mut steps) = (None, 0u64, 0u64, 0u64);
     loop {
@@ -416,6 +445,13 @@ fn run_realtime_episode(
             let state = run.observation.concat(&spec.obs_keys).expect("observation keys checked at start");
             run.history.pop_front();
             run.history.push_back(state);
+            if !spec.cameras.is_empty() {
+                // A decision may come at any step: every frame's images are kept (a robot sends
+                // them with each observation).
+                let images = frame_images(slot.env.as_mut(), &run.observation, &spec.cameras);
+                run.frames.pop_front();
+                run.frames.push_back(Some(images));
+            }
             if executed.done || run.steps >= horizon {
                 return Ok((slot.current.take().expect("running"), first_decision));
             }
@@ -444,7 +480,27 @@ fn record_robot_end(run: &mut Running, end: EnvironmentEnd, aborted_attempts: u3
     });
 }
 
-fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observation, spec: &RolloutSpec) -> Running {
+/// The images of `cameras` of the frame `observation` was made at: its own, where the
+/// environment renders into every observation, else rendered now.
+fn frame_images(env: &mut dyn Environment, observation: &Observation, cameras: &[String]) -> Vec<Image> {
+    if cameras.iter().all(|c| observation.images.contains_key(c)) {
+        return cameras.iter().map(|c| observation.images[c].clone()).collect();
+    }
+    let mut rendered = env.render();
+    cameras
+        .iter()
+        .map(|c| {
+            rendered.remove(c).unwrap_or_else(|| {
+                panic!(
+                    "the environment gives no image of camera `{c}` (its observation has {:?})",
+                    observation.images.keys().collect::<Vec<_>>()
+                )
+            })
+        })
+        .collect()
+}
+
+fn start(env: &mut dyn Environment, index: usize, seed: u64, observation: Observation, spec: &RolloutSpec) -> Running {
     let state = observation.concat(&spec.obs_keys).unwrap_or_else(|| {
         panic!(
             "the environment's observation lacks one of {:?} (it has {:?})",
@@ -462,11 +518,17 @@ fn start(env: &dyn Environment, index: usize, seed: u64, observation: Observatio
         producer: spec.producer.clone(),
     };
     let episode = Episode::new(meta, env.action_dim(), &observation);
+    // The first decision reads the first frame `H_o` times (as training windows repeat it).
+    let frames = match spec.cameras.is_empty() {
+        true => VecDeque::new(),
+        false => std::iter::repeat_n(Some(frame_images(env, &observation, &spec.cameras)), spec.obs_horizon).collect(),
+    };
     Running {
         index,
         seed,
         episode,
         history: std::iter::repeat_n(state, spec.obs_horizon).collect(),
+        frames,
         observation,
         queue: VecDeque::new(),
         steps: 0,
@@ -489,6 +551,11 @@ fn decide(
     let action_dim = slots[needy[0]].env.action_dim();
     let batch = needy.len();
     let mut obs = Vec::new();
+    let mut images: Vec<CameraFrames> = spec
+        .cameras
+        .iter()
+        .map(|camera| CameraFrames { camera: camera.clone(), height: 0, width: 0, pixels: Vec::new() })
+        .collect();
     let mut noise = Vec::with_capacity(batch * candidates * horizon * action_dim);
     // A uniform draw per decision for a sampled choice, from the decision's own generator.
     let mut draws = Vec::with_capacity(batch);
@@ -497,12 +564,24 @@ fn decide(
         for state in &run.history {
             obs.extend_from_slice(state);
         }
+        for frame in &run.frames {
+            let frame = frame.as_ref().expect("every frame a decision reads was rendered");
+            for (out, image) in images.iter_mut().zip(frame) {
+                let size = (image.height as usize, image.width as usize);
+                if out.pixels.is_empty() {
+                    (out.height, out.width) = size;
+                }
+                assert_eq!(size, (out.height, out.width), "camera `{}` changed its image size", out.camera);
+                push_channel_first(image, &mut out.pixels);
+            }
+        }
         // The noise of a decision depends on the episode's seed and the decision's index only.
         let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x9e37_79b9_7f4a_7c15u64.wrapping_mul(run.decisions + 1));
         run.decisions += 1;
         noise.extend((0..candidates * horizon * action_dim).map(|_| rng.sample::<f32, _>(StandardNormal)));
         draws.push(rng.random::<f32>());
     }
+    let obs = ObsWindows { states: obs, images };
     let started = std::time::Instant::now();
     let proposed = policy.propose(&obs, batch, candidates, &noise);
     assert_eq!(proposed.len(), batch * candidates * horizon * action_dim, "policy output shape");
@@ -616,8 +695,9 @@ mod tests {
         fn prediction_horizon(&self) -> usize {
             4
         }
-        fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
-            assert_eq!(obs.len(), batch * 2);
+        fn propose(&self, obs: &ObsWindows, batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+            assert_eq!(obs.states.len(), batch * 2);
+            assert!(obs.images.is_empty());
             noise.chunks(4).flat_map(|c| std::iter::repeat_n(c[0].signum(), 4)).take(batch * candidates * 4).collect()
         }
     }
@@ -625,7 +705,7 @@ mod tests {
     /// Scores a chunk by its first action: prefers moving right.
     struct RightScorer;
     impl ChunkScorer for RightScorer {
-        fn score(&self, _obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
+        fn score(&self, _obs: &ObsWindows, batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
             assert_eq!(chunks.len(), batch * candidates * 2);
             chunks.chunks(2).map(|c| c[0]).collect()
         }
@@ -634,6 +714,7 @@ mod tests {
     fn spec(candidates: usize) -> RolloutSpec {
         RolloutSpec {
             obs_keys: vec!["x".into()],
+            cameras: Vec::new(),
             obs_horizon: 2,
             action_horizon: 2,
             action_offset: 1,
@@ -726,7 +807,7 @@ mod tests {
     /// A critic that must not be asked.
     struct UnusedScorer;
     impl ChunkScorer for UnusedScorer {
-        fn score(&self, _obs: &[f32], _batch: usize, _candidates: usize, _chunks: &[f32]) -> Vec<f32> {
+        fn score(&self, _obs: &ObsWindows, _batch: usize, _candidates: usize, _chunks: &[f32]) -> Vec<f32> {
             panic!("N = 1 must not call the critic")
         }
     }
@@ -748,7 +829,7 @@ mod tests {
         // differently, so a mix-up of environment-major rows would execute another's chunk.
         struct RowScorer;
         impl ChunkScorer for RowScorer {
-            fn score(&self, _obs: &[f32], batch: usize, candidates: usize, _chunks: &[f32]) -> Vec<f32> {
+            fn score(&self, _obs: &ObsWindows, batch: usize, candidates: usize, _chunks: &[f32]) -> Vec<f32> {
                 (0..batch * candidates)
                     .map(|r| if r % candidates == (r / candidates) % candidates { 1.0 } else { 0.0 })
                     .collect()
@@ -757,7 +838,7 @@ mod tests {
         let mut slots: Vec<Slot> = envs(3).into_iter().map(|env| Slot { env, current: None }).collect();
         for (i, slot) in slots.iter_mut().enumerate() {
             let observation = slot.env.reset(10 + i as u64);
-            slot.current = Some(start(slot.env.as_ref(), i, 10 + i as u64, observation, &spec(4)));
+            slot.current = Some(start(slot.env.as_mut(), i, 10 + i as u64, observation, &spec(4)));
         }
         let decisions = decide(&mut slots, &[0, 1, 2], &SignPolicy, Some(&RowScorer), 4, &spec(4));
         assert_eq!(decisions.iter().map(|d| d.chosen).collect::<Vec<_>>(), vec![0, 1, 2]);
@@ -778,6 +859,107 @@ mod tests {
         assert_eq!(ep.outcome, Outcome::Success);
         assert!((ep.obs("x", 0).unwrap()[0] + 0.6).abs() < 1e-6);
         assert!((ep.obs("x", 15).unwrap()[0] - 0.9).abs() < 1e-5);
+    }
+
+    /// A `Line` with camera `cam`, whose 1×1 image encodes the position (`10 x + 100`): rendered
+    /// into every observation, or only when asked (counting the renders).
+    struct Filmed {
+        line: Line,
+        every_step: bool,
+        renders: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    }
+
+    impl Filmed {
+        fn image(&self) -> Image {
+            Image { width: 1, height: 1, rgb: vec![(10.0 * self.line.x + 100.0).round() as u8, 1, 2] }
+        }
+        fn filmed(&self, mut obs: Observation) -> Observation {
+            if self.every_step {
+                obs.images.insert("cam".into(), self.image());
+            }
+            obs
+        }
+    }
+
+    impl Environment for Filmed {
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn horizon(&self) -> usize {
+            30
+        }
+        fn control_hz(&self) -> f64 {
+            20.0
+        }
+        fn reset(&mut self, seed: u64) -> Observation {
+            let obs = self.line.reset(seed);
+            self.filmed(obs)
+        }
+        fn step(&mut self, action: &[f32]) -> StepResult {
+            let mut result = self.line.step(action);
+            result.observation = self.filmed(result.observation);
+            result
+        }
+        fn render(&mut self) -> std::collections::BTreeMap<String, Image> {
+            self.renders.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            [("cam".to_string(), self.image())].into()
+        }
+    }
+
+    /// [`SignPolicy`] that checks each window's images against its states, frame by frame.
+    struct WatchingPolicy;
+    impl ChunkPolicy for WatchingPolicy {
+        fn prediction_horizon(&self) -> usize {
+            4
+        }
+        fn propose(&self, obs: &ObsWindows, batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+            assert_eq!(obs.images.len(), 1);
+            let cam = &obs.images[0];
+            assert_eq!((cam.camera.as_str(), cam.height, cam.width, cam.pixels.len()), ("cam", 1, 1, batch * 2 * 3));
+            for (state, pixel) in obs.states.iter().zip(cam.pixels.chunks(3)) {
+                assert_eq!(pixel, [(10.0 * state + 100.0).round() as u8, 1, 2], "the image of the state's frame");
+            }
+            SignPolicy.propose(&ObsWindows { states: obs.states.clone(), images: Vec::new() }, batch, candidates, noise)
+        }
+    }
+
+    #[test]
+    fn a_policy_that_reads_a_camera_gets_the_images_of_its_window_rendered_only_when_read() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        // H_o = 2 and H_a = 3: of each chunk's three steps, the first one's frame is never read.
+        let mut filmed = spec(1);
+        (filmed.cameras, filmed.action_horizon) = (vec!["cam".into()], 3);
+        let mut plain = spec(1);
+        plain.action_horizon = 3;
+        let seeds: Vec<u64> = (0..6).collect();
+        let renders = Arc::new(AtomicUsize::new(0));
+        let envs = |every_step: bool| -> Vec<Box<dyn Environment>> {
+            (0..3)
+                .map(|_| {
+                    let line = Line { x: 0.0, steps: 0 };
+                    Box::new(Filmed { line, every_step, renders: renders.clone() }) as Box<dyn Environment>
+                })
+                .collect()
+        };
+        let (expected, _) = run_episodes(self::envs(3), &seeds, &SignPolicy, None, &plain, &|_| {}).unwrap();
+        let (on_demand, _) = run_episodes(envs(false), &seeds, &WatchingPolicy, None, &filmed, &|_| {}).unwrap();
+        let rendered = renders.swap(0, Ordering::SeqCst);
+        let (recorded, _) = run_episodes(envs(true), &seeds, &WatchingPolicy, None, &filmed, &|_| {}).unwrap();
+        // The same actions whichever way the images come (the policy ignores them beyond checking).
+        let actions = |eps: &[Episode]| eps.iter().map(|e| e.actions.clone()).collect::<Vec<_>>();
+        assert_eq!(actions(&on_demand), actions(&expected));
+        assert_eq!(actions(&recorded), actions(&expected));
+        assert_eq!(renders.load(Ordering::SeqCst), 0, "observations that carry images are not rendered again");
+        assert!(on_demand.iter().all(|e| e.images.is_empty()), "on-demand frames are not recorded");
+        assert!(recorded.iter().all(|e| e.images["cam"].len() == e.len()), "recorded frames: every step");
+        // Rendered: each episode's first frame, then 2 of every 3 steps (the last step's frame
+        // ends the episode and is not read).
+        let steps: usize = on_demand.iter().map(Episode::len).sum();
+        assert!(rendered < steps, "{rendered} renders for {steps} steps");
+        let decisions: usize = on_demand.iter().map(|e| e.len().div_ceil(3)).sum();
+        assert!(rendered <= seeds.len() + 2 * decisions, "{rendered} renders for {decisions} decisions");
+        assert!(rendered >= decisions, "every decision reads rendered frames");
     }
 
     /// A `Line` that abandons its episode at step 3 the first `aborts` times, and fails for

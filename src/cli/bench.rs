@@ -208,7 +208,7 @@ fn bench_robot(args: &BenchRobotArgs, printer: &Printer) -> anyhow::Result<ExitS
         episodes: args.episodes,
         steps: args.steps,
         protocol_steps: args.protocol_steps,
-        cameras: Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size },
+        cameras: Cameras::square(&args.cameras, args.image_size),
     };
     let r = robot_bench::bench_robot(exp, &opts, &device)?;
     if args.json {

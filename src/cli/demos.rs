@@ -74,7 +74,7 @@ pub fn run(args: &DemosArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
         bar.set_message(format!("{} successful", successes.load(Ordering::Relaxed)));
         bar.inc(1);
     };
-    let cameras = sim::Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
+    let cameras = sim::Cameras::square(&args.cameras, args.image_size);
     let episodes =
         sim::collect_demos_with(args.task, args.episodes, args.seed, args.profile, args.jobs, &cameras, &on_done)?;
     bar.finish();

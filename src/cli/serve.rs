@@ -50,7 +50,7 @@ pub struct SimArgs {
 pub fn run(command: &ServeCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
     match command {
         ServeCommand::Sim(args) => {
-            let cameras = Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
+            let cameras = Cameras::square(&args.cameras, args.image_size);
             let robot = SimRobot::new(args.task, args.max_sessions)?.with_cameras(cameras).context("--cameras")?;
             let listener = std::net::TcpListener::bind((args.host.as_str(), args.port))
                 .with_context(|| format!("listening on {}:{}", args.host, args.port))?;

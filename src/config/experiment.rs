@@ -70,7 +70,7 @@ impl Experiment {
             seed,
             max_steps: file.max_steps.map_or(file.task.default_max_steps(), NonZeroU32::get),
             data: file.data.clone(),
-            policy: file.policy.clone(),
+            policy: file.policy.resolved(),
             pretrain: file.pretrain.clone(),
             critic: file.critic.clone(),
             actor: ResolvedActor {

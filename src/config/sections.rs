@@ -197,8 +197,12 @@ pub struct Policy {
     pub n_groups: NonZeroU32,
     /// Width of the sinusoidal diffusion-step embedding (Chi et al.: 128).
     pub diffusion_step_embed_dim: NonZeroU32,
-    /// Low-dimensional observation keys, concatenated in this order (robomimic names).
-    pub obs_keys: Vec<String>,
+    /// Low-dimensional observation keys, concatenated in this order (robomimic names). Unset:
+    /// proprioception and the object state (`robot0_eef_pos`, `robot0_eef_quat`,
+    /// `robot0_gripper_qpos`, `object`), or proprioception only when `cameras` are set (the
+    /// images stand for the object, as in robomimic's image datasets); list `object` to keep it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obs_keys: Option<Vec<String>>,
     /// Cameras rendered and fed to the image encoder; empty means a low-dim policy and no rendering.
     pub cameras: Vec<String>,
     /// Side length in pixels of the square camera images (robomimic: 84).
@@ -213,7 +217,30 @@ pub struct Policy {
     pub image_encoder_width: Option<NonZeroU32>,
 }
 
+/// Proprioception of the one-arm tasks: what an image policy observes besides its cameras.
+pub const PROPRIOCEPTION: [&str; 3] = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"];
+
 impl Policy {
+    /// The observation keys the policy reads: `obs_keys` as written, else the default for its
+    /// cameras (see the field).
+    pub fn obs_keys(&self) -> &[String] {
+        static LOW_DIM: std::sync::LazyLock<Vec<String>> =
+            std::sync::LazyLock::new(|| PROPRIOCEPTION.iter().chain(&["object"]).map(|k| k.to_string()).collect());
+        static WITH_CAMERAS: std::sync::LazyLock<Vec<String>> =
+            std::sync::LazyLock::new(|| PROPRIOCEPTION.iter().map(|k| k.to_string()).collect());
+        match &self.obs_keys {
+            Some(keys) => keys,
+            None if self.cameras.is_empty() => &LOW_DIM,
+            None => &WITH_CAMERAS,
+        }
+    }
+
+    /// The policy with its default observation keys written out: what a run's resolved
+    /// configuration holds, so that the keys it reads enter its id and its stage keys.
+    pub fn resolved(&self) -> Policy {
+        Policy { obs_keys: Some(self.obs_keys().to_vec()), ..self.clone() }
+    }
+
     /// The training crop's side length: `crop_size`, else 76/84 of `image_size` (76 at 84).
     pub fn crop(&self) -> u32 {
         self.crop_size.map_or_else(|| (self.image_size.get() as f64 * 76.0 / 84.0).round() as u32, NonZeroU32::get)
@@ -236,7 +263,7 @@ impl Default for Policy {
             kernel_size: nz(5),
             n_groups: nz(8),
             diffusion_step_embed_dim: nz(128),
-            obs_keys: ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"].map(String::from).to_vec(),
+            obs_keys: None,
             cameras: Vec::new(),
             image_size: nz(84),
             crop_size: None,

@@ -1,6 +1,7 @@
 //! What this build can run. A configuration can be meaningful (`config::validate` accepts it) and
 //! still ask for something that is not built: a task with no simulated scene, camera
-//! observations, an observation key the task lacks, an arm of the task that no observation key
+//! observations in a build without the `render` feature, a camera or an observation key the
+//! task lacks, an arm of the task that no observation key
 //! covers, a `data.source` dataset this build cannot read or that does not fit the run (every
 //! robot mode is built, and every post-training method is built: `methods::of` is an exhaustive
 //! match). Each is refused here, by name, so that `pacl check` (and `pacl run`, which loads the
@@ -52,16 +53,19 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             note: Some(format!("not built yet: {}", names("task", |t| !simulated(t)))),
         });
     }
-    if !exp.policy.cameras.is_empty() {
+    if !exp.policy.cameras.is_empty() && !crate::sim::RENDER_BUILT {
         out.push(Problem {
             path: "policy.cameras",
             message: format!(
-                "camera observations are not wired into the pipeline yet (`cameras = {:?}`)",
+                "camera observations need pacl built with `--features {}` (`cameras = {:?}`)",
+                crate::sim::RENDER_FEATURE,
                 exp.policy.cameras
             ),
-            note: Some(
-                "the policy and the critic train on the low-dimensional `obs_keys` only; use `cameras = []`".into(),
-            ),
+            note: Some(format!(
+                "cargo build --features {} (MuJoCo's offscreen rendering over EGL: Debian's libegl1 and \
+                 libegl-mesa0 for software rendering; docs/sim.md), or `cameras = []`",
+                crate::sim::RENDER_FEATURE
+            )),
         });
     }
     // The observation keys the simulated task has (a typo would fail the pretrain stage).
@@ -69,7 +73,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         && let Ok(task) = crate::sim::TaskId::try_from(exp.task)
     {
         let known = task.low_dim_keys();
-        for key in exp.policy.obs_keys.iter().filter(|k| !known.contains(k)) {
+        for key in exp.policy.obs_keys().iter().filter(|k| !known.contains(k)) {
             out.push(Problem {
                 path: "policy.obs_keys",
                 message: format!("task `{}` has no observation `{key}`", task.name()),
@@ -79,7 +83,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         // The policy acts for every arm of the task: one it does not observe (a two-arm task
         // with the one-arm default `obs_keys`) would train blind to half its action.
         for arm in known.iter().filter_map(|k| k.strip_suffix("eef_pos")) {
-            if !exp.policy.obs_keys.iter().any(|k| k.starts_with(arm)) {
+            if !exp.policy.obs_keys().iter().any(|k| k.starts_with(arm)) {
                 let keys: Vec<&str> = known.iter().filter(|k| k.starts_with(arm)).map(String::as_str).collect();
                 out.push(Problem {
                     path: "policy.obs_keys",
@@ -92,8 +96,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 });
             }
         }
-        // A camera the task does not have (robomimic's cameras of the task): one more reason
-        // than cameras not being wired, and the one that stays once they are.
+        // A camera the task does not have (robomimic's cameras of the task), in any build.
         for camera in exp.policy.cameras.iter().filter(|c| !task.cameras().contains(&c.as_str())) {
             out.push(Problem {
                 path: "policy.cameras",
@@ -139,7 +142,7 @@ fn source_problems(exp: &Experiment) -> Vec<Problem> {
             Some(format!("robomimic's env_name for it is `{}`", formats::robosuite_env(exp.task))),
         ));
     }
-    for key in exp.policy.obs_keys.iter().filter(|k| !summary.obs_keys.contains(k)) {
+    for key in exp.policy.obs_keys().iter().filter(|k| !summary.obs_keys.contains(k)) {
         out.push(problem(
             format!("`{source}` has no observation `{key}`, which `policy.obs_keys` reads"),
             Some(format!("its observations: {}", summary.obs_keys.join(", "))),
@@ -186,7 +189,25 @@ mod tests {
             "task = \"lift\"\nbackend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"sim:lift\"";
         assert_eq!(paths(robot), Vec::<&str>::new(), "sync mode runs");
         assert_eq!(paths(&format!("{robot}\nmode = \"async\"")), Vec::<&str>::new(), "async mode runs");
-        assert_eq!(paths("task = \"lift\"\n[policy]\ncameras = [\"agentview\"]"), ["policy.cameras"]);
+        let cameras = "task = \"lift\"\n[policy]\ncameras = [\"agentview\"]";
+        let refused: &[&str] = if crate::sim::RENDER_BUILT { &[] } else { &["policy.cameras"] };
+        assert_eq!(paths(cameras), refused, "cameras run in a build that renders");
+    }
+
+    #[test]
+    fn cameras_without_the_render_feature_are_refused_naming_it() {
+        let file: ExperimentFile =
+            toml::from_str("name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = [\"agentview\"]").unwrap();
+        let problems = check(&Experiment::resolve(&file, 0));
+        if crate::sim::RENDER_BUILT {
+            assert!(problems.is_empty(), "{problems:?}");
+        } else {
+            assert_eq!(problems.len(), 1, "{problems:?}");
+            assert_eq!(
+                problems[0].message,
+                "camera observations need pacl built with `--features render` (`cameras = [\"agentview\"]`)"
+            );
+        }
     }
 
     #[test]
@@ -195,11 +216,12 @@ mod tests {
             toml::from_str("name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = [\"agentview\", \"shouldercamera0\"]")
                 .unwrap();
         let problems = check(&Experiment::resolve(&file, 0));
-        let messages: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();
-        assert_eq!(problems.iter().map(|p| p.path).collect::<Vec<_>>(), ["policy.cameras", "policy.cameras"]);
-        assert!(messages[0].starts_with("camera observations are not wired"), "{messages:?}");
-        assert_eq!(messages[1], "task `lift` has no camera `shouldercamera0`");
-        assert_eq!(problems[1].note.as_deref(), Some("its cameras: agentview, robot0_eye_in_hand"));
+        // Without `render`, the build's refusal comes first; the task's stays in any build.
+        let lacking = problems.last().unwrap();
+        assert_eq!(problems.len(), if crate::sim::RENDER_BUILT { 1 } else { 2 }, "{problems:?}");
+        assert!(problems.iter().all(|p| p.path == "policy.cameras"));
+        assert_eq!(lacking.message, "task `lift` has no camera `shouldercamera0`");
+        assert_eq!(lacking.note.as_deref(), Some("its cameras: agentview, robot0_eye_in_hand"));
     }
 
     #[test]

@@ -176,10 +176,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             format!("`image_encoder_width = {w}` is neither 8 nor a multiple of 16 (GroupNorm groups of 16 channels)"),
         ));
     }
-    if policy.obs_keys.is_empty() {
+    if policy.obs_keys().is_empty() {
         push(problem("policy.obs_keys", "`obs_keys` is empty: the policy would observe nothing"));
     }
-    for (path, list) in [("policy.obs_keys", &policy.obs_keys), ("policy.cameras", &policy.cameras)] {
+    for (path, list) in [("policy.obs_keys", policy.obs_keys()), ("policy.cameras", &policy.cameras[..])] {
         if let Some((_, dup)) = list.iter().enumerate().find(|&(i, k)| list[..i].contains(k)) {
             push(problem(path, format!("`{dup}` is listed twice in `{}`", &path[7..])));
         }

@@ -821,7 +821,7 @@ mod tests {
             episode(2, Source::Rollout, Outcome::Failure, 8, &mut rng),
         ];
         let device = Device::flex();
-        let data = crate::dataset::ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys).unwrap();
+        let data = crate::dataset::ChunkDataset::from_episodes(&episodes, exp.policy.obs_keys()).unwrap();
         let pretrain = root.join("pretrain");
         let trainer = PolicyTrainer::from_model(
             tiny(None),
@@ -849,7 +849,13 @@ mod tests {
         assert!(record.epochs.iter().all(|e| e.steps == 3 && e.critic_loss.is_finite() && e.chain_shard_seconds > 0.0));
         // The saved Q scores candidates at run time.
         let scorer = load_scorer(&a, &device).unwrap();
-        let scores = crate::rollout::ChunkScorer::score(&scorer, &[0.1, -0.1], 1, 3, &[0.0; 6]);
+        let scores = crate::rollout::ChunkScorer::score(
+            &scorer,
+            &crate::rollout::ObsWindows { states: vec![0.1, -0.1], images: Vec::new() },
+            1,
+            3,
+            &[0.0; 6],
+        );
         assert_eq!(scores.len(), 3);
         let _ = std::fs::remove_dir_all(&root);
     }

@@ -18,7 +18,7 @@ use crate::model::rng::Rng;
 use crate::model::shard::sum_grads;
 use crate::model::trainer::{PolicyTrainer, adamw};
 use crate::model::{Device, Tensor, tensor_from_vec, tensor_to_vec};
-use crate::rollout::{ChunkPolicy, ChunkScorer};
+use crate::rollout::{ChunkPolicy, ChunkScorer, ObsWindows};
 
 /// Names of the normalisers stored with every checkpoint.
 pub const STATE: &str = "state";
@@ -59,10 +59,32 @@ fn image_windows(
             for &r in refs {
                 data.push_image_window(c, r, obs_horizon, &mut pixels);
             }
-            let values = pixels.into_iter().map(|v| v as f32 / 255.0).collect();
-            tensor_from_vec(values, [refs.len(), obs_horizon, 3, frames.height, frames.width], device)
+            image_tensor(&pixels, refs.len(), obs_horizon, frames.height, frames.width, device)
         })
         .collect()
+}
+
+/// `[B, H_o, 3, H, W]` bytes as the encoder's input, scaled to `[0, 1]`: one conversion for
+/// training batches and run-time windows alike.
+fn image_tensor(pixels: &[u8], batch: usize, obs_horizon: usize, h: usize, w: usize, device: &Device) -> Tensor<5> {
+    let values = pixels.iter().map(|&v| v as f32 / 255.0).collect();
+    tensor_from_vec(values, [batch, obs_horizon, 3, h, w], device)
+}
+
+/// The encoder's input for `batch` run-time windows: normalised states `[B, H_o, D_o]` and each
+/// camera's images (the encoder centre-crops them: it draws no crop without a generator).
+fn window_input(
+    obs: &ObsWindows,
+    batch: usize,
+    encoder: &crate::model::encoder::EncoderOptions,
+    state: &MinMaxNormalizer,
+    device: &Device,
+) -> ObsInput {
+    let (h_o, d_o) = (encoder.obs_horizon, encoder.lowdim_dim);
+    assert_eq!(obs.images.len(), encoder.cameras.len(), "one image window per camera the encoder reads");
+    let lowdim = tensor_from_vec(state.normalize(&obs.states), [batch, h_o, d_o], device);
+    let images = obs.images.iter().map(|f| image_tensor(&f.pixels, batch, h_o, f.height, f.width, device)).collect();
+    ObsInput { lowdim: Some(lowdim), images }
 }
 
 /// The encoder's input for `refs`: normalised states `[B, H_o, D_o]` and, when the encoder reads
@@ -276,10 +298,9 @@ impl ChunkPolicy for DiffusionChunkPolicy {
         self.opts.horizon
     }
 
-    fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
-        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
-        // [B, H_o, D_o]
-        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device));
+    fn propose(&self, obs: &ObsWindows, batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+        // [B, H_o, D_o] and [B, H_o, 3, H, W] per camera
+        let obs = window_input(obs, batch, &self.opts.encoder, &self.norms[STATE], &self.device);
         // [B·N, H_p, D_a]
         let noise = tensor_from_vec(
             noise.to_vec(),
@@ -300,18 +321,22 @@ pub struct CriticChunkScorer {
 }
 
 impl ChunkScorer for CriticChunkScorer {
-    fn score(&self, obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
-        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
+    fn score(&self, obs: &ObsWindows, batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
         let d_a = self.opts.action_dim;
         let h_a = chunks.len() / (batch * candidates * d_a);
-        // [B, H_o, D_o] → [B·N, H_o, D_o], row b·N + i.
-        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device))
-            .repeat_interleave(candidates);
+        let obs = window_input(obs, batch, &self.opts.encoder, &self.norms[STATE], &self.device);
         // [B·N, H_a, D_a]
         let actions =
             tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
+        let slots = self.opts.action_slots();
         // Sampled candidates are real actions throughout: no mask.
-        tensor_to_vec(self.critic.score(&obs, actions, None, self.opts.action_slots()))
+        if obs.images.is_empty() {
+            // [B, H_o, D_o] → [B·N, H_o, D_o], row b·N + i.
+            return tensor_to_vec(self.critic.score(&obs.repeat_interleave(candidates), actions, None, slots));
+        }
+        // Images are encoded once per environment, not once per candidate: z `[B, Z]` → `[B·N, Z]`.
+        let z = crate::model::policy::repeat_rows(self.critic.encoder.forward(&obs, None), candidates);
+        tensor_to_vec(self.critic.q.min(z, Critic::q_input(actions, None, slots)))
     }
 }
 
@@ -501,14 +526,67 @@ mod tests {
         let (b, n, chunk) = (3, 5, 4 * 2);
         let obs: Vec<f32> = (0..b * 2 * 3).map(|i| i as f32 * 0.05).collect(); // [B, H_o, D_o]
         let chunks: Vec<f32> = Rng::new(1).normals(b * n * chunk).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
-        let all = scorer.score(&obs, b, n, &chunks); // [B·N]
+        let windows = |states: &[f32]| ObsWindows { states: states.to_vec(), images: Vec::new() };
+        let all = scorer.score(&windows(&obs), b, n, &chunks); // [B·N]
         assert_eq!(all.len(), b * n);
         assert!(all.windows(2).any(|w| w[0] != w[1]), "candidates get different scores: {all:?}");
         for env in 0..b {
-            let one = scorer.score(&obs[env * 6..(env + 1) * 6], 1, n, &chunks[env * n * chunk..(env + 1) * n * chunk]);
+            let one = scorer.score(
+                &windows(&obs[env * 6..(env + 1) * 6]),
+                1,
+                n,
+                &chunks[env * n * chunk..(env + 1) * n * chunk],
+            );
             for (a, c) in one.iter().zip(&all[env * n..(env + 1) * n]) {
                 assert!((a - c).abs() < 1e-5, "environment {env}: {a} vs {c}");
             }
         }
+    }
+
+    #[test]
+    fn run_time_windows_with_a_camera_reach_the_policy_and_the_critic() {
+        // The critic encodes each environment's images once: its scores equal the critic's own
+        // over the windows repeated per candidate. The policy's chunks depend on the images.
+        let device = Device::flex();
+        device.seed(9);
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder.clone(), 1, 2);
+        copts.hidden_dim = 16;
+        let scorer =
+            CriticChunkScorer { critic: Critic::new(&copts, &device), opts: copts, norms: norms.clone(), device };
+        let (b, n) = (2, 3);
+        let frame = 3 * 40 * 40;
+        let obs = ObsWindows {
+            states: (0..b * 2 * 2).map(|i| i as f32 * 0.3).collect(),
+            images: vec![crate::dataset::CameraFrames {
+                camera: "agentview".into(),
+                height: 40,
+                width: 40,
+                pixels: (0..b * 2 * frame).map(|i| (i * 7 % 251) as u8).collect(),
+            }],
+        };
+        let chunks: Vec<f32> = Rng::new(4).normals(b * n * 2).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let scores = scorer.score(&obs, b, n, &chunks);
+        let input = window_input(&obs, b, &scorer.opts.encoder, &norms[STATE], &scorer.device).repeat_interleave(n);
+        let actions = tensor_from_vec(norms[ACTION].normalize(&chunks), [b * n, 2, 1], &scorer.device);
+        let direct = tensor_to_vec(scorer.critic.score(&input, actions, None, scorer.opts.action_slots()));
+        assert_eq!(scores.len(), b * n);
+        for (a, c) in scores.iter().zip(&direct) {
+            assert!((a - c).abs() < 1e-5, "{scores:?} vs {direct:?}");
+        }
+        let mut opts = PolicyOptions::chi(encoder, 1);
+        (opts.horizon, opts.down_dims, opts.n_groups, opts.step_embed_dim) = (4, vec![8, 16], 4, 8);
+        let device = Device::flex();
+        let trainer = PolicyTrainer::new(opts, crate::model::trainer::TrainOptions::default(), &device);
+        let policy = DiffusionChunkPolicy::new(trainer, norms, 2, &device);
+        let noise = Rng::new(5).normals(b * 4);
+        let chunks = policy.propose(&obs, b, 1, &noise);
+        assert_eq!(chunks.len(), b * 4);
+        let mut dark = obs.clone();
+        dark.images[0].pixels.fill(0);
+        assert_ne!(chunks, policy.propose(&dark, b, 1, &noise), "the policy reads the images");
     }
 }

@@ -192,6 +192,9 @@ impl Environment for Limited {
     fn step(&mut self, action: &[f32]) -> StepResult {
         self.inner.step(action)
     }
+    fn render(&mut self) -> BTreeMap<String, crate::episode::Image> {
+        self.inner.render()
+    }
 }
 
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
@@ -251,9 +254,9 @@ fn encoder_options(exp: &Experiment, state_dim: usize) -> EncoderOptions {
 pub(crate) fn chunk_dataset(exp: &Experiment, episodes: &[Episode]) -> Result<ChunkDataset, StageError> {
     let p = &exp.policy;
     Ok(if p.cameras.is_empty() {
-        ChunkDataset::from_episodes(episodes, &p.obs_keys)?
+        ChunkDataset::from_episodes(episodes, p.obs_keys())?
     } else {
-        ChunkDataset::from_episodes_with_cameras(episodes.to_vec(), &p.obs_keys, &p.cameras)?
+        ChunkDataset::from_episodes_with_cameras(episodes.to_vec(), p.obs_keys(), &p.cameras)?
     })
 }
 
@@ -449,7 +452,7 @@ impl PaclExecutor {
                     formats::task_name(exp.task)
                 )));
             }
-            if let Some(key) = exp.policy.obs_keys.iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
+            if let Some(key) = exp.policy.obs_keys().iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
                 return Err(fail(format!("{source} has no observation `{key}`, which policy.obs_keys reads")));
             }
             // Every initial state of the recording counts as seen, also of episodes not kept.
@@ -615,7 +618,8 @@ impl PaclExecutor {
         // robot).
         let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
         let spec = RolloutSpec {
-            obs_keys: exp.policy.obs_keys.clone(),
+            obs_keys: exp.policy.obs_keys().to_vec(),
+            cameras: exp.policy.cameras.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,
             action_horizon: exp.policy.action_horizon.get() as usize,
             action_offset: policy.opts.action_start(),
@@ -821,9 +825,9 @@ impl PaclExecutor {
         let producer = format!("{checkpoint}:{}", ctx.stage.inputs[&checkpoint]);
         let kept = resume::Kept::new(ctx.partial_dir);
         // Evaluation stores no episodes (episodes.json holds outcomes), so it renders only what
-        // the policy reads: nothing, while the policy is low-dim (`EncoderOptions::lowdim`;
-        // `config::supported` refuses cameras until the policy reads them).
-        let rendered = sim::Cameras::default();
+        // the policy reads: the policy's cameras for the last `H_o` frames before each decision
+        // (the rollout asks), nothing for a low-dim policy.
+        let rendered = recorded_cameras(exp).on_demand();
         let (episodes, decision) = self.rollouts(
             exp,
             &seeds,
@@ -948,9 +952,57 @@ mod tests {
         std::fs::remove_dir_all(&root).unwrap();
     }
 
+    /// With cameras set and `obs_keys` not written, the dataset, the policy's encoder and the
+    /// critic's `f_ξ` read proprioception and both cameras, no object state; writing `object`
+    /// into `obs_keys` keeps it. (Images written by hand: no rendering needed.)
+    #[test]
+    fn with_cameras_and_unwritten_obs_keys_the_policy_and_the_critic_see_no_object_state() {
+        use crate::episode::{EPISODE_SCHEMA_VERSION, EpisodeMeta, Image};
+        let cameras = ["agentview", "robot0_eye_in_hand"];
+        let file = |extra: &str| {
+            let toml =
+                format!("name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = {cameras:?}\nimage_size = 24\n{extra}");
+            Experiment::resolve(&toml::from_str::<ExperimentFile>(&toml).unwrap(), 0)
+        };
+        let mut env = sim::make_env(sim::TaskId::Lift).unwrap();
+        let mut obs = env.reset(3);
+        for camera in cameras {
+            obs.images.insert(camera.into(), Image { width: 24, height: 24, rgb: vec![7; 24 * 24 * 3] });
+        }
+        let meta = EpisodeMeta {
+            task: "lift".into(),
+            source: Source::Human,
+            seed: 3,
+            episode_id: 0,
+            control_hz: 20.0,
+            schema_version: EPISODE_SCHEMA_VERSION,
+            producer: "test".into(),
+        };
+        let mut episode = Episode::new(meta, 7, &obs);
+        episode.push(&obs, &[0.0; 7]);
+        episode.outcome = Outcome::Success;
+        // Proprioception is 3 + 4 + 2 values; Lift's object state 10 more.
+        let with_object = "obs_keys = [\"robot0_eef_pos\", \"robot0_eef_quat\", \"robot0_gripper_qpos\", \"object\"]";
+        for (extra, dim) in [("", 9), (with_object, 19)] {
+            let exp = file(extra);
+            let data = chunk_dataset(&exp, std::slice::from_ref(&episode)).unwrap();
+            assert_eq!((data.state_dim, data.cameras.len()), (dim, 2), "{extra}");
+            let policy = policy_options(&exp, data.state_dim, data.action_dim);
+            let critic = critic_options(&exp, &exp.critic, data.state_dim, data.action_dim);
+            for encoder in [&policy.encoder, &critic.encoder] {
+                assert_eq!((encoder.lowdim_dim, encoder.cameras.len()), (dim, 2), "{extra}");
+                assert!(encoder.cameras.iter().all(|c| (c.height, c.crop) == (24, [22, 22])), "{encoder:?}");
+            }
+        }
+        assert!(!file("").policy.obs_keys().contains(&"object".to_string()));
+        assert_eq!(
+            Experiment::resolve(&toml::from_str("name = \"t\"\ntask = \"lift\"").unwrap(), 0).policy.obs_keys().len(),
+            4
+        );
+    }
+
     /// With `policy.cameras` set, demos and deploy record both cameras on every step of every
-    /// episode they write, at `policy.image_size`; evaluation renders nothing for a low-dim
-    /// policy (it reads no image).
+    /// episode they write, at `policy.image_size`.
     #[cfg(feature = "render")]
     #[test]
     fn demos_and_deploy_record_the_policy_s_cameras_on_every_step() {

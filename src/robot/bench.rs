@@ -130,7 +130,8 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
 
     // The async loop: one session, episodes one after another, as a robot runs them.
     let spec = RolloutSpec {
-        obs_keys: exp.policy.obs_keys.clone(),
+        obs_keys: exp.policy.obs_keys().to_vec(),
+        cameras: exp.policy.cameras.clone(),
         obs_horizon: exp.policy.obs_horizon.get() as usize,
         action_horizon: exp.policy.action_horizon.get() as usize,
         action_offset: policy.opts.action_start(),

@@ -798,7 +798,13 @@ mod tests {
         fn prediction_horizon(&self) -> usize {
             8
         }
-        fn propose(&self, _obs: &[f32], batch: usize, candidates: usize, _noise: &[f32]) -> Vec<f32> {
+        fn propose(
+            &self,
+            _obs: &crate::rollout::ObsWindows,
+            batch: usize,
+            candidates: usize,
+            _noise: &[f32],
+        ) -> Vec<f32> {
             std::thread::sleep(self.think);
             [0.25, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0].repeat(batch * candidates * 8)
         }
@@ -811,6 +817,7 @@ mod tests {
         (s.mode, s.max_steps) = (ControlMode::Async, max_steps);
         let spec = crate::rollout::RolloutSpec {
             obs_keys: vec!["robot0_eef_pos".into()],
+            cameras: Vec::new(),
             obs_horizon: 2,
             action_horizon: 8,
             action_offset: 0,

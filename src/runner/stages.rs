@@ -198,6 +198,9 @@ pub static STAGES: [StageSpec; 7] = [
             "policy.obs_keys",
             "policy.cameras",
             "policy.image_size",
+            // Its image encoders' crop and width (`f_ξ`, of the policy encoder's kind).
+            "policy.crop_size",
+            "policy.image_encoder_width",
             "seed",
         ],
         inputs: &[(S::Demos, When::Always), (S::Deploy, When::Always)],
@@ -295,6 +298,10 @@ pub fn stage_view(exp: &Experiment) -> serde_json::Value {
 /// `robot.identity`, which the client checks against the robot's own capabilities.
 const ROBOT_REACH: [&str; 3] = ["address", "watchdog_ms", "grace_s"];
 
+/// Read fields that enter a key only when set: added after keys existed, unset they mean what
+/// the key meant before (the image encoder's defaults), so they move no existing key.
+const ENTERS_WHEN_SET: [&str; 2] = ["policy.crop_size", "policy.image_encoder_width"];
+
 /// The value of a read field as it enters a key: `robot` without where it is reached, and
 /// `data.source` with a digest of what it names.
 fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
@@ -347,6 +354,7 @@ fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(StageKind, &str) -> Op
             .reads
             .iter()
             .map(|path| (path.to_string(), key_value(path, crate::config::experiment::lookup(&json, path))))
+            .filter(|(path, value)| !(value.is_null() && ENTERS_WHEN_SET.contains(&path.as_str())))
             .collect();
         let inputs: BTreeMap<StageKind, StageKey> = spec
             .inputs
@@ -496,6 +504,23 @@ mod tests {
         for stage in stages_of(&exp("")) {
             assert_eq!(stage.version, stage.kind.version());
         }
+    }
+
+    #[test]
+    fn the_image_encoders_settings_enter_the_keys_of_the_stages_that_train_one() {
+        let cameras = "[policy]\ncameras = [\"agentview\"]\n";
+        let base = exp(cameras);
+        for other in [exp(&format!("{cameras}crop_size = 70")), exp(&format!("{cameras}image_encoder_width = 16"))] {
+            assert_ne!(key(&base, S::Pretrain), key(&other, S::Pretrain));
+            assert_ne!(key(&base, S::Critic), key(&other, S::Critic));
+            assert_eq!(key(&base, S::Demos), key(&other, S::Demos), "demos trains no encoder");
+        }
+        // Unset, they are not in the key (a low-dim run's keys stay pinned above).
+        let critic = stages_of(&base).into_iter().find(|s| s.kind == S::Critic).unwrap();
+        assert!(!critic.reads.contains_key("policy.crop_size"), "{:?}", critic.reads);
+        // Cameras with unwritten `obs_keys` read proprioception only: not the low-dim pretrain.
+        assert_eq!(base.policy.obs_keys(), ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]);
+        assert_ne!(key(&base, S::Pretrain), key(&exp(""), S::Pretrain));
     }
 
     #[test]

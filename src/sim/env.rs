@@ -139,9 +139,11 @@ pub struct SimEnv {
     sim: Sim,
     arms: Vec<Osc>,
     steps: usize,
-    /// Cameras rendered into every observation (name, id), and the image size.
+    /// Cameras rendered (name, id), and the image size.
     cameras: Vec<(String, usize)>,
     image_size: (u32, u32),
+    /// Whether every observation carries the cameras' images; else only `render` draws them.
+    every_step: bool,
 }
 
 impl SimEnv {
@@ -153,7 +155,15 @@ impl SimEnv {
             .zip(&compiled.mounts)
             .map(|(ids, mount)| Osc::new(&compiled.model, ids.clone(), mount, OscGains::default()))
             .collect();
-        Self { compiled: compiled.clone(), sim, arms, steps: 0, cameras: Vec::new(), image_size: (84, 84) }
+        Self {
+            compiled: compiled.clone(),
+            sim,
+            arms,
+            steps: 0,
+            cameras: Vec::new(),
+            image_size: (84, 84),
+            every_step: true,
+        }
     }
 
     /// Adds camera images (`agentview`, `robot0_eye_in_hand`, ...) of `width × height` to every
@@ -171,6 +181,14 @@ impl SimEnv {
             .collect::<Result<_, MjError>>()?;
         self.image_size = (width, height);
         Ok(self)
+    }
+
+    /// Renders the cameras set by [`with_cameras`](Self::with_cameras) only when
+    /// [`Environment::render`] asks (observations carry no images): what an evaluation, which
+    /// records nothing, needs for the frames its policy reads.
+    pub fn on_demand(mut self) -> Self {
+        self.every_step = false;
+        self
     }
 
     pub fn task(&self) -> &dyn Task {
@@ -219,18 +237,29 @@ impl SimEnv {
         Observation { low_dim, images: BTreeMap::new() }
     }
 
-    /// [`observe`](Self::observe) plus the configured camera images.
-    #[cfg_attr(not(feature = "render"), allow(unused_mut))]
+    /// [`observe`](Self::observe) plus the configured camera images when they are rendered
+    /// every step.
     fn observe_with_images(&mut self) -> Observation {
         let mut obs = self.observe();
+        if self.every_step {
+            obs.images = self.render_cameras();
+        }
+        obs
+    }
+
+    /// The configured cameras' images of the current state (none in a build without `render`,
+    /// where no camera can be configured).
+    fn render_cameras(&mut self) -> BTreeMap<String, crate::episode::Image> {
+        #[cfg_attr(not(feature = "render"), allow(unused_mut))]
+        let mut images = BTreeMap::new();
         #[cfg(feature = "render")]
         for (name, id) in &self.cameras {
             let (width, height) = self.image_size;
             // A camera that rendered once keeps working; a failure here is a broken GL setup.
             let rgb = self.sim.render_rgb(*id, width, height).unwrap_or_else(|e| panic!("camera `{name}`: {e}"));
-            obs.images.insert(name.clone(), crate::episode::Image { width, height, rgb });
+            images.insert(name.clone(), crate::episode::Image { width, height, rgb });
         }
-        obs
+        images
     }
 
     /// The task's success check on the current state.
@@ -330,6 +359,10 @@ impl Environment for SimEnv {
 
     fn reset(&mut self, seed: u64) -> Observation {
         self.reset_with(seed, None)
+    }
+
+    fn render(&mut self) -> BTreeMap<String, crate::episode::Image> {
+        self.render_cameras()
     }
 
     fn step(&mut self, action: &[f32]) -> StepResult {

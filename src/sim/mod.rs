@@ -180,6 +180,11 @@ fn experiment_name(task: crate::config::Task) -> &'static str {
     }
 }
 
+/// The cargo feature that builds camera rendering (MuJoCo's offscreen context over EGL).
+pub const RENDER_FEATURE: &str = "render";
+/// Whether this build renders cameras ([`RENDER_FEATURE`]).
+pub const RENDER_BUILT: bool = cfg!(feature = "render");
+
 /// Camera images to record with each observation (none by default: low-dim runs render
 /// nothing).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -187,27 +192,37 @@ pub struct Cameras {
     pub names: Vec<String>,
     pub width: u32,
     pub height: u32,
+    /// Rendered into every observation (recorded); else only when the rollout asks
+    /// ([`SimEnv::on_demand`]).
+    pub every_step: bool,
 }
 
 impl Default for Cameras {
     fn default() -> Self {
-        Self { names: Vec::new(), width: 84, height: 84 }
+        Self { names: Vec::new(), width: 84, height: 84, every_step: true }
     }
 }
 
 impl Cameras {
-    /// `names` at robomimic's square `size` (84 for every task pacl simulates).
+    /// `names` at robomimic's square `size` (84 for every task pacl simulates), rendered into
+    /// every observation.
     pub fn square(names: &[String], size: u32) -> Self {
-        Self { names: names.to_vec(), width: size, height: size }
+        Self { names: names.to_vec(), width: size, height: size, every_step: true }
     }
 
-    /// `env` rendering these cameras into every observation (`env` itself when there are none).
+    /// The same cameras rendered only when asked ([`SimEnv::on_demand`]).
+    pub fn on_demand(self) -> Self {
+        Self { every_step: false, ..self }
+    }
+
+    /// `env` rendering these cameras (`env` itself when there are none).
     pub fn apply(&self, env: SimEnv) -> Result<SimEnv, env::CameraError> {
         if self.names.is_empty() {
             return Ok(env);
         }
         let names: Vec<&str> = self.names.iter().map(String::as_str).collect();
-        env.with_cameras(&names, self.width, self.height)
+        let env = env.with_cameras(&names, self.width, self.height)?;
+        Ok(if self.every_step { env } else { env.on_demand() })
     }
 }
 

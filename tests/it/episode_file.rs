@@ -78,7 +78,7 @@ fn episodes_of_schema_version_1_are_still_read() {
 #[test]
 fn cameras_recorded_in_an_episode_read_back_exactly() {
     let dir = tempdir("cameras");
-    let cameras = sim::Cameras { names: vec!["agentview".into(), "robot0_eye_in_hand".into()], width: 84, height: 84 };
+    let cameras = sim::Cameras::square(&["agentview".into(), "robot0_eye_in_hand".into()], 84);
     let episode = sim::collect_demos_with(TaskId::Lift, 1, 5, Profile::Better, 1, &cameras, &|_| {}).unwrap().remove(0);
     for frames in episode.images.values() {
         assert_eq!(frames.len(), episode.len());

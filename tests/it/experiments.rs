@@ -10,7 +10,7 @@ use pacl::config::{self, ExperimentFile, Overrides};
 
 use crate::{experiment_files, pacl, root, scratch};
 
-const WAIT_CAMERAS: &str = "camera observations are not wired into the pipeline yet";
+const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features render`";
 /// A sweep over tasks with one `obs_keys` and one `cameras` list: Transport's runs need both
 /// arms' keys and its own cameras (a task-dependent default would lift both).
 const TRANSPORT_ARM: &str = "task `transport` has arm `robot1` but `obs_keys` observes none of its keys";
@@ -18,8 +18,20 @@ const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
 
 /// The profiles of the shipped experiments that ask for something this build does not have, and
-/// what `check` must name for each. Every other profile must be accepted.
+/// what `check` must name for each. Every other profile must be accepted. A build with `render`
+/// runs cameras: a profile refused only for them is accepted there.
 fn refused() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
+    let mut out = refused_without_render();
+    if pacl::sim::RENDER_BUILT {
+        for wanted in out.values_mut() {
+            wanted.retain(|m| *m != WAIT_CAMERAS);
+        }
+        out.retain(|_, wanted| !wanted.is_empty());
+    }
+    out
+}
+
+fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
     let mut out = BTreeMap::new();
     let all = |extra: &[&'static str]| {
         let mut v = vec![WAIT_CAMERAS];
@@ -126,12 +138,12 @@ fn cli_check_refuses_what_is_not_built_by_name() {
     // `run` loads the same way: it refuses before writing anything.
     let out_dir = scratch("experiments-refused-run");
     let out = pacl()
-        .args(["run", "experiments/main_results.toml", "--profile", "visual", "--dry-run", "--out"])
+        .args(["run", "experiments/main_results.toml", "--profile", "tool_hang", "--dry-run", "--out"])
         .arg(relative(&out_dir))
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains(WAIT_CAMERAS));
+    assert!(String::from_utf8_lossy(&out.stderr).contains(WAIT_TOOL_HANG));
     assert_eq!(std::fs::read_dir(&out_dir).unwrap().count(), 0, "nothing is written");
 }
 

@@ -1,6 +1,7 @@
 //! One fixture per class of invalid input in `tests/fixtures/invalid/`, each run through
 //! `pacl check` with a snapshot (insta) of its exit status and rendered error. A fixture's
-//! leading `# args:` / `# env:` comment lines give extra command-line arguments and variables.
+//! leading `# args:` / `# env:` comment lines give extra command-line arguments and variables;
+//! `# unless: render` marks one that a build with the `render` feature accepts (cameras).
 
 use std::path::PathBuf;
 
@@ -32,6 +33,9 @@ fn check() {
         let name = file.file_stem().unwrap().to_string_lossy().into_owned();
         let text = std::fs::read_to_string(file).unwrap();
         let relative = file.strip_prefix(root()).unwrap().to_path_buf();
+        if pacl::sim::RENDER_BUILT && directives(&text, "unless").iter().any(|f| f == "render") {
+            return;
+        }
         let args = directives(&text, "args");
         let env = directives(&text, "env");
         let mut cmd = pacl();

@@ -217,7 +217,7 @@ fn served_cameras_need_the_render_feature_or_reach_the_client_as_rendered() {
     use pacl::robot::{Blending, ControlMode, sim_server::SimRobot, wire};
     use pacl::sim::{self, Cameras, TaskId};
     let names = ["agentview", "robot0_eye_in_hand"];
-    let cameras = Cameras { names: names.map(String::from).to_vec(), width: 32, height: 24 };
+    let cameras = Cameras { names: names.map(String::from).to_vec(), width: 32, height: 24, every_step: true };
     let robot = SimRobot::new(TaskId::Lift, 1).unwrap().with_cameras(cameras.clone());
     if !cfg!(feature = "render") {
         let err = robot.err().expect("cameras refused without the render feature").to_string();
