@@ -1,6 +1,8 @@
 //! Integration tests: one binary, one module per area (ripgrep/uv style).
 
 mod cache;
+#[cfg(feature = "render")]
+mod cameras;
 mod cli;
 mod determinism;
 mod episode_file;
