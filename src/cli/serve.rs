@@ -60,7 +60,7 @@ fn parse_robot_task(name: &str) -> Result<String, String> {
 pub fn run(command: &ServeCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
     match command {
         ServeCommand::Sim(args) => {
-            let cameras = Cameras { names: args.cameras.clone(), width: args.image_size, height: args.image_size };
+            let cameras = Cameras::square(&args.cameras, args.image_size);
             let mut robot = SimRobot::new(args.task, args.max_sessions)?.with_cameras(cameras).context("--cameras")?;
             if let Some(name) = &args.serve_as {
                 robot = robot.serving_as(name);

@@ -71,7 +71,7 @@ impl Experiment {
             // 0 only for a robot's own task without `max_steps`, which `validate` refuses.
             max_steps: file.max_steps.map(NonZeroU32::get).or(file.task.default_max_steps()).unwrap_or(0),
             data: file.data.clone(),
-            policy: file.policy.clone(),
+            policy: file.policy.resolved(),
             pretrain: file.pretrain.clone(),
             critic: file.critic.clone(),
             actor: ResolvedActor {

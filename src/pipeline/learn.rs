@@ -17,8 +17,8 @@ use crate::model::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use crate::model::rng::Rng;
 use crate::model::shard::sum_grads;
 use crate::model::trainer::{PolicyTrainer, adamw};
-use crate::model::{Device, tensor_from_vec, tensor_to_vec};
-use crate::rollout::{ChunkPolicy, ChunkScorer};
+use crate::model::{Device, Tensor, tensor_from_vec, tensor_to_vec};
+use crate::rollout::{ChunkPolicy, ChunkScorer, ObsWindows};
 
 /// Names of the normalisers stored with every checkpoint.
 pub const STATE: &str = "state";
@@ -40,6 +40,68 @@ fn obs_windows(data: &ChunkDataset, refs: &[StepRef], obs_horizon: usize, state:
     state.normalize(&obs)
 }
 
+/// The camera windows of `refs`, one tensor per camera: `[B, H_o, 3, H, W]`, the dataset's `u8`
+/// frames scaled to `[0, 1]` (frames before an episode's start repeat its first, as states do).
+/// Empty for `cameras = 0`; the encoder crops them (randomly in training).
+fn image_windows(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    obs_horizon: usize,
+    cameras: usize,
+    device: &Device,
+) -> Vec<Tensor<5>> {
+    assert_eq!(data.cameras.len(), cameras, "the dataset holds the frames of every camera the encoder reads");
+    data.cameras
+        .iter()
+        .enumerate()
+        .map(|(c, frames)| {
+            let mut pixels = Vec::with_capacity(refs.len() * obs_horizon * frames.frame_len());
+            for &r in refs {
+                data.push_image_window(c, r, obs_horizon, &mut pixels);
+            }
+            image_tensor(&pixels, refs.len(), obs_horizon, frames.height, frames.width, device)
+        })
+        .collect()
+}
+
+/// `[B, H_o, 3, H, W]` bytes as the encoder's input, scaled to `[0, 1]`: one conversion for
+/// training batches and run-time windows alike.
+fn image_tensor(pixels: &[u8], batch: usize, obs_horizon: usize, h: usize, w: usize, device: &Device) -> Tensor<5> {
+    let values = pixels.iter().map(|&v| v as f32 / 255.0).collect();
+    tensor_from_vec(values, [batch, obs_horizon, 3, h, w], device)
+}
+
+/// The encoder's input for `batch` run-time windows: normalised states `[B, H_o, D_o]` and each
+/// camera's images (the encoder centre-crops them: it draws no crop without a generator).
+fn window_input(
+    obs: &ObsWindows,
+    batch: usize,
+    encoder: &crate::model::encoder::EncoderOptions,
+    state: &MinMaxNormalizer,
+    device: &Device,
+) -> ObsInput {
+    let (h_o, d_o) = (encoder.obs_horizon, encoder.lowdim_dim);
+    assert_eq!(obs.images.len(), encoder.cameras.len(), "one image window per camera the encoder reads");
+    let lowdim = tensor_from_vec(state.normalize(&obs.states), [batch, h_o, d_o], device);
+    let images = obs.images.iter().map(|f| image_tensor(&f.pixels, batch, h_o, f.height, f.width, device)).collect();
+    ObsInput { lowdim: Some(lowdim), images }
+}
+
+/// The encoder's input for `refs`: normalised states `[B, H_o, D_o]` and, when the encoder reads
+/// `cameras`, their image windows.
+fn obs_input(
+    data: &ChunkDataset,
+    refs: &[StepRef],
+    obs_horizon: usize,
+    cameras: usize,
+    state: &MinMaxNormalizer,
+    device: &Device,
+) -> ObsInput {
+    let lowdim =
+        tensor_from_vec(obs_windows(data, refs, obs_horizon, state), [refs.len(), obs_horizon, data.state_dim], device);
+    ObsInput { lowdim: Some(lowdim), images: image_windows(data, refs, obs_horizon, cameras, device) }
+}
+
 /// A policy training batch: observations `[B, H_o, D_o]`, the predicted sequence
 /// `[B, H_p, D_a]` starting `H_o − 1` steps back (Chi et al.), normalised, with optional
 /// conditions. Padding is not masked: the DP convention trains on the repeated last action.
@@ -52,14 +114,14 @@ pub fn policy_batch(
     device: &Device,
 ) -> PolicyBatch {
     let (b, h_o, h_p) = (refs.len(), opts.encoder.obs_horizon, opts.horizon);
-    let obs = obs_windows(data, refs, h_o, &norms[STATE]);
+    let obs = obs_input(data, refs, h_o, opts.encoder.cameras.len(), &norms[STATE], device);
     let (mut actions, mut mask) = (Vec::with_capacity(b * h_p * data.action_dim), Vec::new());
     for &r in refs {
         data.push_action_chunk(r, h_p, opts.action_start(), &mut actions, &mut mask);
     }
     let actions = norms[ACTION].normalize(&actions);
     PolicyBatch {
-        obs: ObsInput::lowdim(tensor_from_vec(obs, [b, h_o, data.state_dim], device)),
+        obs,
         actions: tensor_from_vec(actions, [b, h_p, data.action_dim], device),
         conditions,
         action_mask: None,
@@ -97,19 +159,18 @@ pub fn critic_batch(
         data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
     }
     let state = &norms[STATE];
-    let lowdim = |refs: &[StepRef]| {
-        ObsInput::lowdim(tensor_from_vec(obs_windows(data, refs, h_o, state), [b, h_o, data.state_dim], device))
-    };
+    let cameras = opts.encoder.cameras.len();
+    let observe = |refs: &[StepRef]| obs_input(data, refs, h_o, cameras, state, device);
     let actions = norms[ACTION].normalize(&actions);
     CriticBatch {
-        obs: lowdim(refs),
+        obs: observe(refs),
         actions: tensor_from_vec(actions, [b, slots, data.action_dim], device),
         action_valid: tensor_from_vec(mask, [b, slots], device),
         reward,
         k,
         done,
-        next_obs: lowdim(&next),
-        dyn_obs: opts.variant.has_dynamics().then(|| lowdim(&dyn_refs)),
+        next_obs: observe(&next),
+        dyn_obs: opts.variant.has_dynamics().then(|| observe(&dyn_refs)),
         h,
     }
 }
@@ -129,11 +190,7 @@ pub fn critic_values(
     let (h_o, slots) = (opts.encoder.obs_horizon, opts.action_slots());
     for chunk in refs.chunks(512) {
         let b = chunk.len();
-        let obs = ObsInput::lowdim(tensor_from_vec(
-            obs_windows(data, chunk, h_o, &norms[STATE]),
-            [b, h_o, data.state_dim],
-            device,
-        ));
+        let obs = obs_input(data, chunk, h_o, opts.encoder.cameras.len(), &norms[STATE], device);
         let (mut actions, mut mask) = (Vec::new(), Vec::new());
         for &r in chunk {
             data.push_action_chunk(r, slots, 0, &mut actions, &mut mask);
@@ -241,10 +298,9 @@ impl ChunkPolicy for DiffusionChunkPolicy {
         self.opts.horizon
     }
 
-    fn propose(&self, obs: &[f32], batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
-        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
-        // [B, H_o, D_o]
-        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device));
+    fn propose(&self, obs: &ObsWindows, batch: usize, candidates: usize, noise: &[f32]) -> Vec<f32> {
+        // [B, H_o, D_o] and [B, H_o, 3, H, W] per camera
+        let obs = window_input(obs, batch, &self.opts.encoder, &self.norms[STATE], &self.device);
         // [B·N, H_p, D_a]
         let noise = tensor_from_vec(
             noise.to_vec(),
@@ -265,18 +321,22 @@ pub struct CriticChunkScorer {
 }
 
 impl ChunkScorer for CriticChunkScorer {
-    fn score(&self, obs: &[f32], batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
-        let (h_o, d_o) = (self.opts.encoder.obs_horizon, self.opts.encoder.lowdim_dim);
+    fn score(&self, obs: &ObsWindows, batch: usize, candidates: usize, chunks: &[f32]) -> Vec<f32> {
         let d_a = self.opts.action_dim;
         let h_a = chunks.len() / (batch * candidates * d_a);
-        // [B, H_o, D_o] → [B·N, H_o, D_o], row b·N + i.
-        let obs = ObsInput::lowdim(tensor_from_vec(self.norms[STATE].normalize(obs), [batch, h_o, d_o], &self.device))
-            .repeat_interleave(candidates);
+        let obs = window_input(obs, batch, &self.opts.encoder, &self.norms[STATE], &self.device);
         // [B·N, H_a, D_a]
         let actions =
             tensor_from_vec(self.norms[ACTION].normalize(chunks), [batch * candidates, h_a, d_a], &self.device);
+        let slots = self.opts.action_slots();
         // Sampled candidates are real actions throughout: no mask.
-        tensor_to_vec(self.critic.score(&obs, actions, None, self.opts.action_slots()))
+        if obs.images.is_empty() {
+            // [B, H_o, D_o] → [B·N, H_o, D_o], row b·N + i.
+            return tensor_to_vec(self.critic.score(&obs.repeat_interleave(candidates), actions, None, slots));
+        }
+        // Images are encoded once per environment, not once per candidate: z `[B, Z]` → `[B·N, Z]`.
+        let z = crate::model::policy::repeat_rows(self.critic.encoder.forward(&obs, None), candidates);
+        tensor_to_vec(self.critic.q.min(z, Critic::q_input(actions, None, slots)))
     }
 }
 
@@ -340,6 +400,116 @@ mod tests {
         assert!((q[0] - other[0]).abs() < 1e-6, "{} vs {}", q[0], other[0]);
     }
 
+    /// Two episodes (3 and 2 steps) of 2-d states, 1-d actions and one 40×40 camera whose frame
+    /// at dataset row `i` is `i` everywhere but pixel (0, 0) of the red channel, which is 255.
+    fn camera_dataset() -> ChunkDataset {
+        use crate::dataset::{CameraFrames, EpisodeSpan};
+        use crate::episode::{Outcome, Source};
+        let span = |start, len, episode_id| EpisodeSpan {
+            start,
+            len,
+            source: Source::Human,
+            outcome: Outcome::Success,
+            terminal_reward: 1.0,
+            seed: episode_id,
+            episode_id,
+        };
+        let (steps, frame) = (5, 3 * 40 * 40);
+        let mut pixels = Vec::with_capacity(steps * frame);
+        for i in 0..steps {
+            pixels.push(255);
+            pixels.extend(std::iter::repeat_n(i as u8, frame - 1));
+        }
+        ChunkDataset {
+            obs_keys: Vec::new(),
+            state_dim: 2,
+            action_dim: 1,
+            states: (0..steps * 2).map(|i| i as f32).collect(),
+            actions: (0..steps).map(|i| (i as f32).cos()).collect(),
+            episodes: vec![span(0, 3, 0), span(3, 2, 1)],
+            cameras: vec![CameraFrames { camera: "agentview".into(), height: 40, width: 40, pixels }],
+        }
+    }
+
+    fn camera_options() -> crate::model::encoder::CameraOptions {
+        crate::model::encoder::CameraOptions {
+            channels: 3,
+            height: 40,
+            width: 40,
+            crop: [36, 36],
+            base_width: 4,
+            keypoints: 4,
+            feature_dim: 6,
+        }
+    }
+
+    #[test]
+    fn batches_carry_each_cameras_frames_scaled_to_unit_range() {
+        let device = Device::flex();
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut opts = PolicyOptions::chi(encoder.clone(), 1);
+        opts.horizon = 4;
+        // Episode 1 at t = 0 (its first frame twice) and episode 0 at t = 2 (frames 1, 2).
+        let refs = [StepRef { episode: 1, t: 0 }, StepRef { episode: 0, t: 2 }];
+        let batch = policy_batch(&data, &refs, &opts, &norms, None, &device);
+        assert_eq!(batch.obs.images.len(), 1);
+        assert_eq!(batch.obs.images[0].dims(), [2, 2, 3, 40, 40]);
+        let pixels = tensor_to_vec(batch.obs.images[0].clone());
+        assert!(pixels.iter().all(|v| (0.0..=1.0).contains(v)));
+        let frame = 3 * 40 * 40;
+        // Each frame's first value is the red 255, its second the row index over 255.
+        let rows: Vec<(f32, f32)> = pixels.chunks(frame).map(|f| (f[0], f[1] * 255.0)).collect();
+        let expected = [(1.0, 3.0), (1.0, 3.0), (1.0, 1.0), (1.0, 2.0)];
+        for (got, want) in rows.iter().zip(expected) {
+            assert!((got.0 - want.0).abs() < 1e-6 && (got.1 - want.1).abs() < 1e-4, "{rows:?}");
+        }
+        // The critic's o_t, o_{t+K} and o_{t+h} carry the camera as well.
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder, 1, 2);
+        copts.hidden_dim = 16;
+        let rules = TdRules { timeout_is_terminal: true, rewards: crate::dataset::RewardScheme::Terminal };
+        let cb = critic_batch(&data, &refs, &copts, &norms, rules, &mut Rng::new(0), &device);
+        for obs in [&cb.obs, &cb.next_obs, cb.dyn_obs.as_ref().unwrap()] {
+            assert_eq!(obs.images.iter().map(|t| t.dims()).collect::<Vec<_>>(), [[2, 2, 3, 40, 40]]);
+        }
+    }
+
+    #[test]
+    fn a_policy_and_a_critic_with_an_image_encoder_train_one_step() {
+        use crate::model::critic::CriticTrainer;
+        use crate::model::trainer::TrainOptions;
+        let device = Device::flex();
+        device.seed(5);
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut opts = PolicyOptions::chi(encoder.clone(), 1);
+        (opts.horizon, opts.down_dims, opts.n_groups, opts.step_embed_dim) = (4, vec![8, 16], 4, 8);
+        let mut trainer = PolicyTrainer::new(opts, TrainOptions::default(), &device);
+        let refs = data.step_refs(|_| true);
+        let batch = policy_batch(&data, &refs, &trainer.opts, &norms, None, &device.clone().autodiff());
+        let features = |t: &PolicyTrainer| tensor_to_vec(t.model.encoder.forward(&batch.obs, None));
+        let before = features(&trainer);
+        let loss = trainer.step(&batch, Some(1e-3), &mut Rng::new(1));
+        assert!(loss.is_finite(), "{loss}");
+        let after = features(&trainer);
+        assert_eq!(before.len(), refs.len() * (4 + 2 * 6));
+        assert!(before.iter().zip(&after).any(|(a, b)| a != b), "the encoder's weights moved");
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder, 1, 2);
+        copts.hidden_dim = 16;
+        let ad = device.clone().autodiff();
+        let mut critic = CriticTrainer::from_model(copts.clone(), Critic::new(&copts, &ad));
+        let rules = TdRules { timeout_is_terminal: true, rewards: crate::dataset::RewardScheme::Terminal };
+        let cb = critic_batch(&data, &refs, &copts, &norms, rules, &mut Rng::new(2), &ad);
+        let losses = critic.step(&cb, None, &mut Rng::new(3));
+        assert!(losses.total.is_finite(), "{losses:?}");
+        let (q, v) = critic_values(&critic.model.valid(), &copts, &data, &refs, &norms, &device);
+        assert_eq!((q.len(), v.len()), (refs.len(), refs.len()));
+    }
+
     #[test]
     fn critic_scorer_scores_candidates_environment_major() {
         // The rollout's min-Q over N·B candidates in one call agrees with one environment at a
@@ -356,14 +526,67 @@ mod tests {
         let (b, n, chunk) = (3, 5, 4 * 2);
         let obs: Vec<f32> = (0..b * 2 * 3).map(|i| i as f32 * 0.05).collect(); // [B, H_o, D_o]
         let chunks: Vec<f32> = Rng::new(1).normals(b * n * chunk).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
-        let all = scorer.score(&obs, b, n, &chunks); // [B·N]
+        let windows = |states: &[f32]| ObsWindows { states: states.to_vec(), images: Vec::new() };
+        let all = scorer.score(&windows(&obs), b, n, &chunks); // [B·N]
         assert_eq!(all.len(), b * n);
         assert!(all.windows(2).any(|w| w[0] != w[1]), "candidates get different scores: {all:?}");
         for env in 0..b {
-            let one = scorer.score(&obs[env * 6..(env + 1) * 6], 1, n, &chunks[env * n * chunk..(env + 1) * n * chunk]);
+            let one = scorer.score(
+                &windows(&obs[env * 6..(env + 1) * 6]),
+                1,
+                n,
+                &chunks[env * n * chunk..(env + 1) * n * chunk],
+            );
             for (a, c) in one.iter().zip(&all[env * n..(env + 1) * n]) {
                 assert!((a - c).abs() < 1e-5, "environment {env}: {a} vs {c}");
             }
         }
+    }
+
+    #[test]
+    fn run_time_windows_with_a_camera_reach_the_policy_and_the_critic() {
+        // The critic encodes each environment's images once: its scores equal the critic's own
+        // over the windows repeated per candidate. The policy's chunks depend on the images.
+        let device = Device::flex();
+        device.seed(9);
+        let data = camera_dataset();
+        let norms = fit_normalizers(&data);
+        let mut encoder = EncoderOptions::lowdim(2, 2, 8, 4);
+        encoder.cameras = vec![camera_options()];
+        let mut copts = CriticOptions::new(CriticVariant::Pacl, encoder.clone(), 1, 2);
+        copts.hidden_dim = 16;
+        let scorer =
+            CriticChunkScorer { critic: Critic::new(&copts, &device), opts: copts, norms: norms.clone(), device };
+        let (b, n) = (2, 3);
+        let frame = 3 * 40 * 40;
+        let obs = ObsWindows {
+            states: (0..b * 2 * 2).map(|i| i as f32 * 0.3).collect(),
+            images: vec![crate::dataset::CameraFrames {
+                camera: "agentview".into(),
+                height: 40,
+                width: 40,
+                pixels: (0..b * 2 * frame).map(|i| (i * 7 % 251) as u8).collect(),
+            }],
+        };
+        let chunks: Vec<f32> = Rng::new(4).normals(b * n * 2).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let scores = scorer.score(&obs, b, n, &chunks);
+        let input = window_input(&obs, b, &scorer.opts.encoder, &norms[STATE], &scorer.device).repeat_interleave(n);
+        let actions = tensor_from_vec(norms[ACTION].normalize(&chunks), [b * n, 2, 1], &scorer.device);
+        let direct = tensor_to_vec(scorer.critic.score(&input, actions, None, scorer.opts.action_slots()));
+        assert_eq!(scores.len(), b * n);
+        for (a, c) in scores.iter().zip(&direct) {
+            assert!((a - c).abs() < 1e-5, "{scores:?} vs {direct:?}");
+        }
+        let mut opts = PolicyOptions::chi(encoder, 1);
+        (opts.horizon, opts.down_dims, opts.n_groups, opts.step_embed_dim) = (4, vec![8, 16], 4, 8);
+        let device = Device::flex();
+        let trainer = PolicyTrainer::new(opts, crate::model::trainer::TrainOptions::default(), &device);
+        let policy = DiffusionChunkPolicy::new(trainer, norms, 2, &device);
+        let noise = Rng::new(5).normals(b * 4);
+        let chunks = policy.propose(&obs, b, 1, &noise);
+        assert_eq!(chunks.len(), b * 4);
+        let mut dark = obs.clone();
+        dark.images[0].pixels.fill(0);
+        assert_ne!(chunks, policy.propose(&dark, b, 1, &noise), "the policy reads the images");
     }
 }

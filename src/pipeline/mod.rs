@@ -32,7 +32,7 @@ use crate::formats;
 use crate::methods;
 use crate::model::checkpoint::{load_critic, load_policy, save_critic, save_policy};
 use crate::model::critic::{self as critic_model, Critic, CriticOptions, CriticTrainer};
-use crate::model::encoder::EncoderOptions;
+use crate::model::encoder::{CameraOptions, EncoderOptions};
 use crate::model::labels::{self, ChunkScore, ChunkSource};
 use crate::model::policy::{DiffusionPolicy, PolicyOptions};
 use crate::model::rng::Rng;
@@ -192,6 +192,9 @@ impl Environment for Limited {
     fn step(&mut self, action: &[f32]) -> StepResult {
         self.inner.step(action)
     }
+    fn render(&mut self) -> BTreeMap<String, crate::episode::Image> {
+        self.inner.render()
+    }
 }
 
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
@@ -218,10 +221,49 @@ fn environments(exp: &Experiment, n: usize, cameras: &sim::Cameras) -> Result<Ve
         .collect()
 }
 
+/// Spatial-softmax keypoints of each camera's encoder and its feature width (Chi et al.: 32
+/// keypoints projected to 64 features).
+const IMAGE_KEYPOINTS: usize = 32;
+const IMAGE_FEATURE: usize = 64;
+
+/// The observation encoder of the experiment's policy and critic: an MLP over the `state_dim`
+/// low-dimensional keys and one image encoder per camera of `policy.cameras`, in that order
+/// (RGB at `image_size`, random crops of `crop()` in training).
+fn encoder_options(exp: &Experiment, state_dim: usize) -> EncoderOptions {
+    let p = &exp.policy;
+    let mut encoder = EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    let (size, crop) = (p.image_size.get() as usize, p.crop() as usize);
+    encoder.cameras = p
+        .cameras
+        .iter()
+        .map(|_| CameraOptions {
+            channels: 3,
+            height: size,
+            width: size,
+            crop: [crop, crop],
+            base_width: p.encoder_width() as usize,
+            keypoints: IMAGE_KEYPOINTS,
+            feature_dim: IMAGE_FEATURE,
+        })
+        .collect();
+    encoder
+}
+
+/// The chunk dataset of `episodes` over `policy.obs_keys`, with the frames of `policy.cameras`
+/// decoded into `u8` arrays when the policy reads cameras.
+pub(crate) fn chunk_dataset(exp: &Experiment, episodes: &[Episode]) -> Result<ChunkDataset, StageError> {
+    let p = &exp.policy;
+    Ok(if p.cameras.is_empty() {
+        ChunkDataset::from_episodes(episodes, p.obs_keys())?
+    } else {
+        ChunkDataset::from_episodes_with_cameras(episodes.to_vec(), p.obs_keys(), &p.cameras)?
+    })
+}
+
 fn policy_options(exp: &Experiment, state_dim: usize, action_dim: usize) -> PolicyOptions {
     let p = &exp.policy;
     PolicyOptions {
-        encoder: EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE),
+        encoder: encoder_options(exp, state_dim),
         action_dim,
         horizon: p.prediction_horizon.get() as usize,
         action_steps: p.action_horizon.get() as usize,
@@ -241,8 +283,8 @@ fn critic_options(exp: &Experiment, c: &crate::config::Critic, state_dim: usize,
         CriticVariant::Chunk => critic_model::CriticVariant::Chunk,
         CriticVariant::Pacl => critic_model::CriticVariant::Pacl,
     };
-    let encoder =
-        EncoderOptions::lowdim(exp.policy.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
+    // f_ξ: its own network of the policy encoder's kind (SPEC).
+    let encoder = encoder_options(exp, state_dim);
     let mut opts = CriticOptions::new(variant, encoder, action_dim, exp.policy.action_horizon.get() as usize);
     opts.gamma = c.gamma;
     opts.expectile = c.expectile;
@@ -263,7 +305,7 @@ pub fn untrained_decider(
     device: &Device,
 ) -> Result<(DiffusionChunkPolicy, Option<CriticChunkScorer>), StageError> {
     use burn::module::Module;
-    let data = ChunkDataset::from_episodes(episodes, &exp.policy.obs_keys)?;
+    let data = chunk_dataset(exp, episodes)?;
     let norms = fit_normalizers(&data);
     let opts = policy_options(exp, data.state_dim, data.action_dim);
     let ad = device.clone().autodiff();
@@ -409,7 +451,7 @@ impl PaclExecutor {
                     e.meta.task, exp.task
                 )));
             }
-            if let Some(key) = exp.policy.obs_keys.iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
+            if let Some(key) = exp.policy.obs_keys().iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
                 return Err(fail(format!("{source} has no observation `{key}`, which policy.obs_keys reads")));
             }
             // Every initial state of the recording counts as seen, also of episodes not kept.
@@ -520,7 +562,7 @@ impl PaclExecutor {
     fn pretrain(&self, ctx: &StageContext) -> Result<(), StageError> {
         let exp = ctx.experiment;
         let demos = read_episodes(input(ctx, StageKind::Demos)?)?;
-        let data = ChunkDataset::from_episodes(&demos, &exp.policy.obs_keys)?;
+        let data = chunk_dataset(exp, &demos)?;
         let norms = fit_normalizers(&data);
         let opts = policy_options(exp, data.state_dim, data.action_dim);
         let train = TrainOptions {
@@ -585,7 +627,8 @@ impl PaclExecutor {
         // robot).
         let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
         let spec = RolloutSpec {
-            obs_keys: exp.policy.obs_keys.clone(),
+            obs_keys: exp.policy.obs_keys().to_vec(),
+            cameras: exp.policy.cameras.clone(),
             obs_horizon: exp.policy.obs_horizon.get() as usize,
             action_horizon: exp.policy.action_horizon.get() as usize,
             action_offset: policy.opts.action_start(),
@@ -642,7 +685,7 @@ impl PaclExecutor {
         let human = read_labelled_episodes(input(ctx, StageKind::Demos)?)?;
         let rollouts = read_labelled_episodes(input(ctx, StageKind::Deploy)?)?;
         let episodes = methods::compose(exp, human, rollouts);
-        let data = ChunkDataset::from_episodes(&episodes, &exp.policy.obs_keys)?;
+        let data = chunk_dataset(exp, &episodes)?;
         let norms = fit_normalizers(&data);
         // The method's own critic settings, else `[critic]`'s (what the stage key hashed).
         let settings = methods::critic(exp).ok_or_else(|| fail("this run trains no critic"))?;
@@ -695,8 +738,7 @@ impl PaclExecutor {
             Conditioning::QMinusV => labels::Conditioning::QMinusV,
             Conditioning::Q => labels::Conditioning::Q,
         };
-        let keys = &exp.policy.obs_keys;
-        let data = ChunkDataset::from_episodes(&episodes, keys)?;
+        let data = chunk_dataset(exp, &episodes)?;
         let refs = data.step_refs(|_| true);
         let (q, v) = match ctx.input(StageKind::Critic) {
             Some(dir) => {
@@ -792,9 +834,9 @@ impl PaclExecutor {
         let producer = format!("{checkpoint}:{}", ctx.stage.inputs[&checkpoint]);
         let kept = resume::Kept::new(ctx.partial_dir);
         // Evaluation stores no episodes (episodes.json holds outcomes), so it renders only what
-        // the policy reads: nothing, while the policy is low-dim (`EncoderOptions::lowdim`;
-        // `config::supported` refuses cameras until the policy reads them).
-        let rendered = sim::Cameras::default();
+        // the policy reads: the policy's cameras for the last `H_o` frames before each decision
+        // (the rollout asks), nothing for a low-dim policy.
+        let rendered = recorded_cameras(exp).on_demand();
         let (episodes, decision) = self.rollouts(
             exp,
             &seeds,
@@ -919,9 +961,57 @@ mod tests {
         std::fs::remove_dir_all(&root).unwrap();
     }
 
+    /// With cameras set and `obs_keys` not written, the dataset, the policy's encoder and the
+    /// critic's `f_ξ` read proprioception and both cameras, no object state; writing `object`
+    /// into `obs_keys` keeps it. (Images written by hand: no rendering needed.)
+    #[test]
+    fn with_cameras_and_unwritten_obs_keys_the_policy_and_the_critic_see_no_object_state() {
+        use crate::episode::{EPISODE_SCHEMA_VERSION, EpisodeMeta, Image};
+        let cameras = ["agentview", "robot0_eye_in_hand"];
+        let file = |extra: &str| {
+            let toml =
+                format!("name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = {cameras:?}\nimage_size = 24\n{extra}");
+            Experiment::resolve(&toml::from_str::<ExperimentFile>(&toml).unwrap(), 0)
+        };
+        let mut env = sim::make_env(sim::TaskId::Lift).unwrap();
+        let mut obs = env.reset(3);
+        for camera in cameras {
+            obs.images.insert(camera.into(), Image { width: 24, height: 24, rgb: vec![7; 24 * 24 * 3] });
+        }
+        let meta = EpisodeMeta {
+            task: "lift".into(),
+            source: Source::Human,
+            seed: 3,
+            episode_id: 0,
+            control_hz: 20.0,
+            schema_version: EPISODE_SCHEMA_VERSION,
+            producer: "test".into(),
+        };
+        let mut episode = Episode::new(meta, 7, &obs);
+        episode.push(&obs, &[0.0; 7]);
+        episode.outcome = Outcome::Success;
+        // Proprioception is 3 + 4 + 2 values; Lift's object state 10 more.
+        let with_object = "obs_keys = [\"robot0_eef_pos\", \"robot0_eef_quat\", \"robot0_gripper_qpos\", \"object\"]";
+        for (extra, dim) in [("", 9), (with_object, 19)] {
+            let exp = file(extra);
+            let data = chunk_dataset(&exp, std::slice::from_ref(&episode)).unwrap();
+            assert_eq!((data.state_dim, data.cameras.len()), (dim, 2), "{extra}");
+            let policy = policy_options(&exp, data.state_dim, data.action_dim);
+            let critic = critic_options(&exp, &exp.critic, data.state_dim, data.action_dim);
+            for encoder in [&policy.encoder, &critic.encoder] {
+                assert_eq!((encoder.lowdim_dim, encoder.cameras.len()), (dim, 2), "{extra}");
+                assert!(encoder.cameras.iter().all(|c| (c.height, c.crop) == (24, [22, 22])), "{encoder:?}");
+            }
+        }
+        assert!(!file("").policy.obs_keys().contains(&"object".to_string()));
+        assert_eq!(
+            Experiment::resolve(&toml::from_str("name = \"t\"\ntask = \"lift\"").unwrap(), 0).policy.obs_keys().len(),
+            4
+        );
+    }
+
     /// With `policy.cameras` set, demos and deploy record both cameras on every step of every
-    /// episode they write, at `policy.image_size`; evaluation renders nothing for a low-dim
-    /// policy (it reads no image).
+    /// episode they write, at `policy.image_size`.
     #[cfg(feature = "render")]
     #[test]
     fn demos_and_deploy_record_the_policy_s_cameras_on_every_step() {
@@ -938,7 +1028,13 @@ mod tests {
         for kind in [StageKind::Demos, StageKind::Pretrain, StageKind::Deploy] {
             let dir = root.join(kind.to_string());
             std::fs::create_dir_all(&dir).unwrap();
-            let ctx = StageContext { experiment: &exp, stage: of(kind), output_dir: &dir, inputs: &inputs };
+            let ctx = StageContext {
+                experiment: &exp,
+                stage: of(kind),
+                output_dir: &dir,
+                inputs: &inputs,
+                partial_dir: None,
+            };
             executor.run(kind, &ctx).unwrap();
             inputs.insert(kind, dir);
         }
