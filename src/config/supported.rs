@@ -45,23 +45,24 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
     // A robot serves whatever task it is set up for (its capabilities name it; the client
     // refuses a robot set up for another); the simulator only its own.
     if exp.backend == Backend::Sim && !simulated(&exp.task) {
-        let simulated_names = names("task", |t: Task| simulated(&t));
+        let simulated_tasks: Vec<Task> = Task::ROBOMIMIC.into_iter().filter(simulated).collect();
+        let simulated_names: Vec<&str> = simulated_tasks.iter().map(Task::name).collect();
         let note = match &exp.task {
-            Task::Robot(name) => {
-                let known =
-                    Task::ROBOMIMIC.into_iter().filter(simulated).map(|t| t.name().to_string()).collect::<Vec<_>>();
-                match super::diagnostic::closest(name, known.iter().map(String::as_str)) {
-                    Some(best) => {
-                        format!("did you mean `{best}`? (a task of your own runs with `backend = \"robot\"`)")
-                    }
-                    None => "a task of your own runs with `backend = \"robot\"` against a robot set up for it".into(),
+            Task::Robot(name) => match super::diagnostic::closest(name, simulated_names.iter().copied()) {
+                Some(best) => {
+                    format!("did you mean `{best}`? (a task of your own runs with `backend = \"robot\"`)")
                 }
-            }
+                None => "a task of your own runs with `backend = \"robot\"` against a robot set up for it".into(),
+            },
             _ => format!("not built yet: {}", names("task", |t: Task| !simulated(&t))),
         };
         out.push(Problem {
             path: "task",
-            message: format!("task `{}` is not simulated in this build (simulated: {simulated_names})", exp.task),
+            message: format!(
+                "task `{}` is not simulated in this build (simulated: {})",
+                exp.task,
+                simulated_names.join(", ")
+            ),
             note: Some(note),
         });
     }

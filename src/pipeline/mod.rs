@@ -200,6 +200,30 @@ impl Environment for Limited {
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
 const MAX_LIVE_ENVS: usize = 64;
 
+/// What a rollout of `exp`'s `policy` observes, executes and records, at `candidates` per
+/// decision picked by `choice` (deploy, evaluate and `pacl bench robot`).
+pub(crate) fn rollout_spec(
+    exp: &Experiment,
+    policy: &DiffusionChunkPolicy,
+    candidates: usize,
+    choice: rollout::Choice,
+    source: Source,
+    producer: String,
+) -> RolloutSpec {
+    RolloutSpec {
+        obs_keys: exp.policy.obs_keys().to_vec(),
+        cameras: exp.policy.cameras.clone(),
+        obs_horizon: exp.policy.obs_horizon.get() as usize,
+        action_horizon: exp.policy.action_horizon.get() as usize,
+        action_offset: policy.opts.action_start(),
+        candidates,
+        choice,
+        task: exp.task.name().to_string(),
+        source,
+        producer,
+    }
+}
+
 /// The cameras a stage that records episodes renders into every step: the policy's
 /// `policy.cameras` at `policy.image_size` (none for a low-dim policy).
 fn recorded_cameras(exp: &Experiment) -> sim::Cameras {
@@ -626,19 +650,9 @@ impl PaclExecutor {
         // keeps its own renderer, `sim::mj`). A finished rollout needs no environment (nor its
         // robot).
         let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
-        let spec = RolloutSpec {
-            obs_keys: exp.policy.obs_keys().to_vec(),
-            cameras: exp.policy.cameras.clone(),
-            obs_horizon: exp.policy.obs_horizon.get() as usize,
-            action_horizon: exp.policy.action_horizon.get() as usize,
-            action_offset: policy.opts.action_start(),
-            candidates,
-            // Deploy samples one chunk per decision (and reads no method).
-            choice: if candidates > 1 { methods::choice(exp) } else { rollout::Choice::Best },
-            task: exp.task.name().to_string(),
-            source,
-            producer,
-        };
+        // Deploy samples one chunk per decision (and reads no method).
+        let choice = if candidates > 1 { methods::choice(exp) } else { rollout::Choice::Best };
+        let spec = rollout_spec(exp, policy, candidates, choice, source, producer);
         let bar = progress_bar(self.progress, seeds.len() as u64, what);
         let mut successes = done.iter().flatten().filter(|e| e.outcome == Outcome::Success).count();
         bar.inc((seeds.len() - left) as u64);

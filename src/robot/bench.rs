@@ -20,7 +20,7 @@ use super::{ControlMode, Robot as _, wire};
 use crate::config::{Addresses, Backend, Experiment, Robot, RobotMode};
 use crate::episode::{Environment, RobotEpisode, Source, Timing};
 use crate::model::Device;
-use crate::rollout::{self, Choice, RolloutSpec};
+use crate::rollout::{self, Choice};
 use crate::sim::{self, Cameras, Profile, SimEnv, TaskId};
 
 /// What to time.
@@ -133,18 +133,8 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
     };
 
     // The async loop: one session, episodes one after another, as a robot runs them.
-    let spec = RolloutSpec {
-        obs_keys: exp.policy.obs_keys().to_vec(),
-        cameras: exp.policy.cameras.clone(),
-        obs_horizon: exp.policy.obs_horizon.get() as usize,
-        action_horizon: exp.policy.action_horizon.get() as usize,
-        action_offset: policy.opts.action_start(),
-        candidates: opts.candidates,
-        choice: Choice::Best,
-        task: task.name().to_string(),
-        source: Source::Rollout,
-        producer: "bench".into(),
-    };
+    let spec =
+        crate::pipeline::rollout_spec(exp, &policy, opts.candidates, Choice::Best, Source::Rollout, "bench".into());
     let envs = client::environments(&settings(RobotMode::Async, opts.steps), 1)?;
     let seeds: Vec<u64> = (0..opts.episodes as u64).collect();
     let scorer_ref = scorer.as_ref().map(|s| s as &dyn rollout::ChunkScorer);
