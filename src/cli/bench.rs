@@ -16,6 +16,7 @@ use crate::sim::{self, Cameras, TaskId, env::SUBSTEPS};
 pub const EXAMPLES: &str = "Examples:
   pacl bench sim --task lift --json
   pacl bench model --json --threads 2 --only train_step_b256,sample_n12_ddim10
+  pacl bench model --only train_step_img_b64 --image-size 84 --crop 76
   pacl bench robot experiments/quickstart.toml --candidates 12 --json";
 
 #[derive(Debug, Subcommand)]
@@ -117,9 +118,22 @@ pub struct BenchModelArgs {
     /// `pacl run` trains, 4 on a CPU and 1 on a GPU; 1: the whole batch in one pass).
     #[arg(long, default_value_t = 0)]
     pub shards: usize,
-    /// Only these figures (comma separated names); all by default.
+    /// Only these figures (comma separated names); all low-dim ones by default.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
+    /// Also the image figures (`train_step_img_b64`, `sample_img_n12_ddim10`): the U-Net over two
+    /// cameras' ResNet encoders and proprioception.
+    #[arg(long)]
+    pub images: bool,
+    /// Image size of the image figures (pixels, square).
+    #[arg(long, default_value_t = 84)]
+    pub image_size: usize,
+    /// Crop of the image figures (Diffusion Policy's 76 of 84).
+    #[arg(long, default_value_t = 76)]
+    pub crop: usize,
+    /// Width of the image encoders' first ResNet stage (64: ResNet-18).
+    #[arg(long, default_value_t = 64)]
+    pub encoder_width: usize,
 }
 
 pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStatus> {
@@ -173,14 +187,23 @@ fn bench_model(args: &BenchModelArgs, printer: &Printer) -> anyhow::Result<ExitS
         warmup: args.warmup,
         shards: args.shards,
         only: args.only.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect(),
+        image: model_bench::ImageBench {
+            image_size: args.image_size,
+            crop: args.crop,
+            encoder_width: args.encoder_width,
+        },
+        images: args.images,
     };
     for f in model_bench::measure(&options)? {
         if args.json {
             writeln!(printer, "{}", serde_json::to_string(&f)?)?;
         } else {
+            let image = f.image.map_or(String::new(), |i| {
+                format!("  images {0}×{0} cropped {1}×{1}, encoder width {2}", i.image_size, i.crop, i.encoder_width)
+            });
             writeln!(
                 printer,
-                "{:<20} {:>10.2} ms  params {:>9}  backend {} ({} threads)",
+                "{:<22} {:>10.2} ms  params {:>9}  backend {} ({} threads){image}",
                 f.name, f.ms, f.params, f.backend, f.threads
             )?;
         }

@@ -7,6 +7,12 @@
 //! `sample_n12_ddim10` and `sample_n12_ddim100` (12 candidates for one observation), and
 //! `critic_score_n12` (min of twin Q over 12 candidate chunks). Median of `--iters` runs after
 //! `--warmup` runs.
+//!
+//! With `--images` (or when `--only` names them), the visuomotor figures of the same U-Net
+//! conditioned on two cameras, each through its own ResNet-18 encoder (GroupNorm, spatial
+//! softmax; [`ImageBench`]: 84×84 images cropped to 76×76, first stage 64 wide, by default) and
+//! on 9-D proprioception, at `H_o = 2`: `train_step_img_b64` (random crops, batch 64) and
+//! `sample_img_n12_ddim10` (centre crops, one observation's 12 candidates).
 
 use std::time::Instant;
 
@@ -16,7 +22,7 @@ use burn::tensor::{Device, Tensor};
 use super::backend::BackendKind;
 use super::critic::{Critic, CriticOptions, CriticVariant};
 use super::diffusion::{NoiseSchedule, normal_tensor};
-use super::encoder::{EncoderOptions, ObsInput};
+use super::encoder::{CameraOptions, EncoderOptions, ObsInput};
 use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use super::rng::Rng;
 use super::trainer::adamw;
@@ -38,8 +44,49 @@ pub struct BenchOptions {
     /// Data-parallel shards of the training step's batch (0: the backend's fixed count, as
     /// `pacl run` trains, 4 on a CPU and 1 on a GPU; 1: the whole batch in one pass).
     pub shards: usize,
-    /// Only the figures of these names; every figure when empty.
+    /// Only the figures of these names; every low-dim figure when empty (and every image figure
+    /// too with `images`).
     pub only: Vec<String>,
+    /// The image figures' network, measured when `images` is set or `only` names them.
+    pub image: ImageBench,
+    pub images: bool,
+}
+
+/// The image figures' network: two cameras of `image_size` pixels square, random crops of
+/// `crop` (centre crops when sampling), ResNet stages `encoder_width` wide at first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct ImageBench {
+    pub image_size: usize,
+    pub crop: usize,
+    pub encoder_width: usize,
+}
+
+impl Default for ImageBench {
+    /// Robomimic's image size with Diffusion Policy's crop (76 of 84) and ResNet-18's width.
+    fn default() -> Self {
+        ImageBench { image_size: 84, crop: 76, encoder_width: 64 }
+    }
+}
+
+/// The names of the image figures.
+pub const IMAGE_FIGURES: [&str; 2] = ["train_step_img_b64", "sample_img_n12_ddim10"];
+
+/// The benchmark U-Net over two cameras and proprioception (`image`'s sizes).
+pub fn bench_image_policy_options(image: &ImageBench) -> PolicyOptions {
+    let camera = CameraOptions {
+        channels: 3,
+        height: image.image_size,
+        width: image.image_size,
+        crop: [image.crop, image.crop],
+        base_width: image.encoder_width,
+        keypoints: 32,
+        feature_dim: 64,
+    };
+    let mut encoder = EncoderOptions::lowdim(2, 9, 256, 64);
+    encoder.cameras = vec![camera.clone(), camera];
+    let mut o = PolicyOptions::chi(encoder, 7);
+    o.down_dims = vec![64, 128, 256];
+    o
 }
 
 /// The fixed benchmark network's options.
@@ -68,6 +115,9 @@ pub struct Figure {
     /// Data-parallel shards of the training step (training figures only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shards: Option<usize>,
+    /// The image figures' image size, crop and encoder width.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image: Option<ImageBench>,
 }
 
 fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) -> f64 {
@@ -87,6 +137,17 @@ fn median_ms(warmup: usize, iters: usize, device: &Device, mut f: impl FnMut()) 
     if n % 2 == 1 { times[n / 2] } else { (times[n / 2 - 1] + times[n / 2]) / 2.0 }
 }
 
+/// Whether `args` asks for the figure `name`: every low-dim figure unless `only` names some,
+/// the image figures only with `images` (and no `only`) or when named.
+fn wants(args: &BenchOptions, name: &str) -> bool {
+    let named = args.only.iter().any(|x| x == name);
+    if IMAGE_FIGURES.contains(&name) {
+        named || (args.images && args.only.is_empty())
+    } else {
+        named || args.only.is_empty()
+    }
+}
+
 /// Runs the benchmark and returns the figures.
 pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
     if args.threads > 0 {
@@ -95,7 +156,7 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
     }
     let kind = args.backend;
     let device = kind.device()?;
-    let wanted = |name: &str| args.only.is_empty() || args.only.iter().any(|x| x == name);
+    let wanted = |name: &str| wants(args, name);
     device.seed(0);
     let opts = bench_policy_options();
     let ad = device.clone().autodiff();
@@ -113,8 +174,11 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
             backend: kind.name().into(),
             threads: args.threads,
             shards,
+            image: IMAGE_FIGURES.contains(&name).then_some(args.image),
         })
     };
+    // 0: the backend's fixed count, as `pacl run` uses it.
+    let shards = if args.shards == 0 { kind.train_shards() } else { args.shards };
 
     if wanted("train_step_b256") {
         let b = 256;
@@ -122,8 +186,6 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
         let actions =
             tensor_from_vec(rng.normals(b * 16 * 7).iter().map(|v| v.clamp(-1.0, 1.0)).collect(), [b, 16, 7], &ad);
         let batch = PolicyBatch { obs: ObsInput::lowdim(obs), actions, conditions: None, action_mask: None };
-        // 0: the backend's fixed count, as `pacl run` uses it.
-        let shards = if args.shards == 0 { kind.train_shards() } else { args.shards };
         let mut optim = adamw(1e-6);
         let ms = median_ms(args.warmup, args.iters, &device, || {
             let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);
@@ -157,6 +219,51 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
         });
         push("critic_score_n12", ms, cparams, None);
     }
+
+    if IMAGE_FIGURES.iter().any(|name| wanted(name)) {
+        let image = &args.image;
+        anyhow::ensure!(
+            image.crop >= 8 && image.crop <= image.image_size,
+            "the crop ({}) must be at least 8 pixels and at most the image size ({})",
+            image.crop,
+            image.image_size
+        );
+        let iopts = bench_image_policy_options(image);
+        let mut model = DiffusionPolicy::new(&iopts, &ad);
+        let iparams = model.num_params();
+        let size = image.image_size;
+        let obs_of = |b: usize, rng: &mut Rng, device: &Device| {
+            let pixels = |rng: &mut Rng| -> Tensor<5> {
+                let values = (0..b * 2 * 3 * size * size).map(|_| rng.uniform()).collect();
+                tensor_from_vec(values, [b, 2, 3, size, size], device)
+            };
+            let lowdim = tensor_from_vec(rng.normals(b * 2 * 9), [b, 2, 9], device);
+            ObsInput { lowdim: Some(lowdim), images: vec![pixels(rng), pixels(rng)] }
+        };
+        if wanted("train_step_img_b64") {
+            let b = 64;
+            let obs = obs_of(b, &mut rng, &ad);
+            let actions =
+                tensor_from_vec(rng.normals(b * 16 * 7).iter().map(|v| v.clamp(-1.0, 1.0)).collect(), [b, 16, 7], &ad);
+            let batch = PolicyBatch { obs, actions, conditions: None, action_mask: None };
+            let mut optim = adamw(1e-6);
+            let ms = median_ms(args.warmup, args.iters, &device, || {
+                let (_, grads) = model.grads(&batch, &schedule, &mut rng, shards);
+                model = optim.step(1e-4, model.clone(), grads);
+            });
+            push("train_step_img_b64", ms, iparams, Some(shards));
+        }
+        if wanted("sample_img_n12_ddim10") {
+            let eval = model.valid();
+            let obs1 = obs_of(1, &mut rng, &device);
+            let ms = median_ms(args.warmup.min(2), args.iters, &device, || {
+                let noise = normal_tensor(&mut rng, [12, 16, 7], &device);
+                let out = eval.sample_from_noise(&obs1, noise, 10, &schedule, None);
+                let _ = tensor_to_vec(out);
+            });
+            push("sample_img_n12_ddim10", ms, iparams, None);
+        }
+    }
     Ok(figures)
 }
 
@@ -169,5 +276,34 @@ mod tests {
         let device = Device::flex();
         let model = DiffusionPolicy::new(&bench_policy_options(), &device);
         assert_eq!(model.num_params(), BENCH_PARAMS);
+    }
+
+    /// The image figures are measured only when asked for, at the sizes asked for.
+    #[test]
+    fn image_figures_run_when_asked_at_their_sizes() {
+        let image = ImageBench { image_size: 16, crop: 12, encoder_width: 4 };
+        let options = |only: &[&str], images| BenchOptions {
+            backend: BackendKind::Flex,
+            threads: 0,
+            iters: 1,
+            warmup: 0,
+            shards: 1,
+            only: only.iter().map(|s| s.to_string()).collect(),
+            image,
+            images,
+        };
+        let figures = measure(&options(&["train_step_img_b64", "sample_img_n12_ddim10"], false)).unwrap();
+        let names: Vec<&str> = figures.iter().map(|f| f.name.as_str()).collect();
+        assert_eq!(names, IMAGE_FIGURES);
+        assert!(figures.iter().all(|f| f.image == Some(image) && f.ms > 0.0));
+        // The benchmark U-Net with two encoders and a wider condition: more than the low-dim one.
+        assert!(figures[0].params > BENCH_PARAMS, "{}", figures[0].params);
+        // The image figures are not among the defaults unless `images` is set.
+        let default = options(&[], false);
+        assert!(wants(&default, "train_step_b256") && !wants(&default, "train_step_img_b64"));
+        let with_images = options(&[], true);
+        assert!(wants(&with_images, "train_step_b256") && wants(&with_images, "sample_img_n12_ddim10"));
+        let only_one = options(&["sample_img_n12_ddim10"], true);
+        assert!(!wants(&only_one, "train_step_b256") && !wants(&only_one, "train_step_img_b64"));
     }
 }

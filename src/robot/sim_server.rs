@@ -132,10 +132,15 @@ struct Running {
     realtime: Option<Realtime>,
 }
 
-/// An async episode's control loop: control step `k` is executed at `(k + 1) / control_hz`
-/// seconds after the reset's observation, with the action queued for it or, if none, the hold.
+/// An async episode's control loop. After the reset's observation it waits for its first
+/// chunk (nothing is executed or held while the client decides it); then control step `k` is
+/// executed at `k / control_hz` seconds after that chunk came, with the action queued for it
+/// or, if none, the hold. The robot's clock reads `(k + 1) / control_hz` at the observation
+/// after step `k`: the wait for the first decision is not on it.
 struct Realtime {
-    started: Instant,
+    /// Where the robot's clock reads 0: one period before the first chunk came (`None` until
+    /// then), so that step 0 runs as it comes.
+    started: Option<Instant>,
     period: Duration,
     blending: Blending,
     /// `queue[j]`: the action for control step `steps + j`; `None` where no chunk gave one.
@@ -159,6 +164,10 @@ impl Realtime {
             return;
         }
         self.last_index = Some(index);
+        if self.started.is_none() {
+            let now = Instant::now();
+            self.started = Some(now.checked_sub(self.period).unwrap_or(now));
+        }
         let steps = actions.len() / dim;
         let skip = next.saturating_sub(start) as usize;
         if skip >= steps {
@@ -240,7 +249,7 @@ impl SimSession {
         let running = self.running.as_mut().expect("an episode is running");
         running.steps += 1;
         let (steps, horizon) = (running.steps, running.horizon);
-        let clock = running.realtime.as_ref().map(|r| r.started.elapsed().as_secs_f64());
+        let clock = running.realtime.as_ref().and_then(|r| r.started).map(|s| s.elapsed().as_secs_f64());
         let over = result.success || result.done || steps >= horizon;
         let mut stamped = self.stamp(steps, result.observation, applied);
         if let Some(clock) = clock {
@@ -339,7 +348,7 @@ impl RobotSession for SimSession {
                 self.async_ended = false;
                 let observation = self.env.reset(seed);
                 let realtime = (mode == ControlMode::Async).then(|| Realtime {
-                    started: Instant::now(),
+                    started: None,
                     period: Duration::from_secs_f64(1.0 / self.env.control_hz()),
                     blending,
                     queue: VecDeque::new(),
@@ -372,7 +381,7 @@ impl RobotSession for SimSession {
     fn next_tick(&self) -> Option<Instant> {
         let running = self.running.as_ref()?;
         let realtime = running.realtime.as_ref()?;
-        Some(realtime.started + realtime.period * (running.steps as u32 + 1))
+        Some(realtime.started? + realtime.period * (running.steps as u32 + 1))
     }
 
     fn tick(&mut self, send: &mut dyn FnMut(Event) -> bool) {
@@ -385,7 +394,7 @@ impl RobotSession for SimSession {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::robot::wire::{self, Session};
+    use crate::robot::wire::{self, Session, Silence};
 
     /// Chunk `rows` actions of 7 entries, row `k` all `base + 0.01 k`.
     fn rows(base: f32, from: usize, n: usize) -> Vec<f32> {
@@ -398,7 +407,7 @@ mod tests {
 
     fn realtime(blending: Blending) -> Realtime {
         Realtime {
-            started: Instant::now(),
+            started: None,
             period: Duration::from_millis(50),
             blending,
             queue: VecDeque::new(),
@@ -481,21 +490,30 @@ mod tests {
         (server, session)
     }
 
-    /// With no chunk, an async episode runs on its own clock, holding every step.
+    /// An async episode waits for its first chunk (nothing is executed or held while the client
+    /// decides it); from then on it runs on its own clock, holding when its queue is empty.
     #[test]
-    fn an_async_episode_runs_at_the_control_rate_and_holds_when_its_queue_is_empty() {
+    fn an_async_episode_waits_for_its_first_chunk_then_runs_at_the_control_rate_holding_when_its_queue_is_empty() {
         let (_server, mut session) = served();
-        let started = Instant::now();
         session.send(&async_reset(6)).unwrap();
         assert!(matches!(session.receive(Duration::from_secs(5)), Ok(Event::Observation(_))));
+        // Four periods without a chunk: no step.
+        assert!(matches!(session.receive(Duration::from_millis(200)), Err(Silence::Timeout)));
+        let started = Instant::now();
+        session.send(&Request::Chunk(Chunk { index: 0, start_time: 0.0, steps: 1, actions: rows(0.1, 0, 1) })).unwrap();
         let (seen, end) = run_out(&mut session);
         let took = started.elapsed();
         assert_eq!(seen.iter().map(|(step, _)| *step).collect::<Vec<_>>(), [1, 2, 3, 4, 5, 6]);
-        assert!(seen.iter().all(|(_, applied)| applied == &vec![0.0; 7]), "{seen:?}");
-        assert_eq!(end.queue, QueueCounts { held_steps: 6, chunks_late: 0, chunks_dropped: 0 });
-        // Six periods of 50 ms, on the robot's clock and ours.
-        assert!(end.last.timestamp >= 0.3 - 1e-3, "{}", end.last.timestamp);
-        assert!(took >= Duration::from_millis(299) && took < Duration::from_secs(3), "{took:?}");
+        // Step 0 ran the chunk's action, not late; the five after it held (zero motion, the
+        // gripper as the chunk left it).
+        assert_eq!(seen[0].1, vec![0.1; 7]);
+        let hold = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1];
+        assert!(seen[1..].iter().all(|(_, applied)| applied == &hold), "{seen:?}");
+        assert_eq!(end.queue, QueueCounts { held_steps: 5, chunks_late: 0, chunks_dropped: 0 });
+        // Step 0 at once, then five periods of 50 ms: 0.3 s on the robot's clock (which starts
+        // one period before the first chunk), 0.25 s on ours from the chunk on.
+        assert!(end.last.timestamp >= 0.3 - 1e-3 && end.last.timestamp < 0.3 + 0.2, "{}", end.last.timestamp);
+        assert!(took >= Duration::from_millis(249) && took < Duration::from_secs(3), "{took:?}");
     }
 
     /// A chunk that arrives after its first steps were executed: those are skipped, the rest
@@ -504,6 +522,9 @@ mod tests {
     fn a_late_chunk_runs_from_the_current_step() {
         let (_server, mut session) = served();
         session.send(&async_reset(10)).unwrap();
+        assert!(matches!(session.receive(Duration::from_secs(5)), Ok(Event::Observation(_))));
+        // A one-step chunk of zero motion starts the clock; the steps after it hold.
+        session.send(&Request::Chunk(Chunk { index: 0, start_time: 0.0, steps: 1, actions: vec![0.0; 7] })).unwrap();
         let mut executed = 0;
         while executed < 3 {
             match session.receive(Duration::from_secs(5)) {
@@ -511,7 +532,7 @@ mod tests {
                 other => panic!("{other:?}"),
             }
         }
-        session.send(&Request::Chunk(Chunk { index: 0, start_time: 0.0, steps: 8, actions: rows(0.1, 0, 8) })).unwrap();
+        session.send(&Request::Chunk(Chunk { index: 1, start_time: 0.0, steps: 8, actions: rows(0.1, 0, 8) })).unwrap();
         let (seen, end) = run_out(&mut session);
         // The observation of step k + 1 carries the action executed at step k: its chunk row
         // or, before the chunk came and after its end, the hold.
@@ -526,7 +547,8 @@ mod tests {
         }
         assert!(from_chunk >= 1, "{seen:?}");
         assert_eq!((end.steps, end.queue.chunks_late, end.queue.chunks_dropped), (10, 1, 0));
-        assert_eq!(end.queue.held_steps, 10 - from_chunk);
+        // Step 0 ran the first chunk; every other step not run by the late one held.
+        assert_eq!(end.queue.held_steps, 10 - 1 - from_chunk);
     }
 
     /// A chunk overtaken by a later one (reordered on the way) is dropped whole.
