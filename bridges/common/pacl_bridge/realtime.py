@@ -1,15 +1,21 @@
 """`async` mode on a bridge: the robot's own control loop, with the semantics of pacl's
 `sim_server::Realtime` (docs/robot.md, "`async` mode"; the proto's `ControlMode`).
 
-After the reset's observation, control step `s` (0, 1, ...) is executed at `(s + 1) /
-control_hz` seconds after it, on the bridge's clock, with the action queued for it or, if none,
-the **hold** (zero motion, each arm's gripper as last commanded; zeros before the first action),
-and the observation after it goes out carrying the action executed. A chunk's action `k` is
-meant for step `round(start_time · control_hz) + k`:
+After the reset's observation (step 0, timestamp 0) the episode **waits for its first accepted
+chunk**: no step is executed, no observation goes out, nothing is counted as held, so the
+client's first decision (the longest: nothing is queued behind it) costs the robot no step.
+The chunk's arrival starts the robot's clock: `t0` is set one period before it, so that control
+step `s` (0, 1, ...) is executed at `t0 + (s + 1) / control_hz`, step 0 at once, and the
+observation after step `s` carries the timestamp `(s + 1) / control_hz` on that clock (the wait
+is not on it). Each step executes the action queued for it or, if none, the **hold** (zero
+motion, each arm's gripper as last commanded; zeros before the first action), and the
+observation after it goes out carrying the action executed. A chunk's action `k` is meant for
+step `round(start_time · control_hz) + k`:
 
 - its actions for steps already executed are skipped (the chunk is **late**);
 - a chunk whose index is not above the last accepted one is **dropped** (reordered, repeated),
-  and so is one whose every action is past;
+  and so is one whose every action is past (before the first step, any chunk with actions is
+  accepted);
 - `CHUNK_BLENDING_SWITCH` replaces the queued actions from the chunk's first step on,
   `CHUNK_BLENDING_AVERAGE` averages the overlap entry by entry (0.5 / 0.5, in float32 as pacl
   does) and appends the rest;
@@ -174,13 +180,23 @@ class ChunkQueue:
 
 class RealtimeEpisode:
     """One async episode's control loop, on its own thread (`start`), or ticked by hand
-    (`start(..., run=False)` and `tick()`, for tests).
+    (`start(..., run=False)`, then `watch()` and `tick()` at `next_tick()`, for tests).
 
-    `horizon`: steps after which it ends with `horizon_end`. `watchdog_s` (None: none): with no
-    queued action left, no chunk accepted within this long of the queue running out (the
-    observation after its last action, or the reset's) ends the episode at the first tick that
-    late, as a hold, `unknown`, labelled by nobody. Its times are the ticks' slots on the
-    loop's schedule (step `s` at `t0 + (s + 1) / control_hz`), not when the thread woke.
+    It waits after the reset's observation until a chunk is accepted; that chunk's arrival is
+    step 0's tick (`t0` = its arrival less one period; the loop's thread, polling every
+    `POLL_S` while it waits, runs it within a poll), and step `s` follows at `t0 + (s + 1) /
+    control_hz`. `horizon`: steps after which it ends with `horizon_end`. `watchdog_s` (None:
+    none) ends the episode, as a hold, `unknown`, labelled by nobody, when
+
+    - before the first chunk: none is accepted within this long of the reset. The clock then
+      starts (`t0` one period before that moment) and the end goes out at once: step 0 is
+      that hold, the end's `steps` is 1;
+    - after it: with no queued action left, no chunk is accepted within this long of the queue
+      running out (the observation after its last action), at the first tick that late. Its
+      times are the ticks' slots on the loop's schedule, not when the thread woke.
+
+    An operator's end while waiting starts the clock the same way (the end goes out at once,
+    step 0 its hold); a client's `stop()` while waiting ends the episode with no step.
     """
 
     def __init__(
@@ -208,9 +224,14 @@ class RealtimeEpisode:
         self.queue = ChunkQueue(dim, blending)
         # Steps whose action was taken from the queue: the next chunk joins from here.
         self.steps = 0
+        # The robot's clock: None until the first chunk is accepted (or the episode ends while
+        # waiting for it), then one period before step 0's tick.
         self.t0 = None
+        self._reset_at = None
         self._dry_at = None
         self._asked = None
+        # An end the loop decided itself (the first chunk's watchdog), sent at the next tick.
+        self._ending = None
         self._over = False
         self._lock = threading.Lock()  # the queue, the counts, `_over`
         self._acting = threading.Lock()  # the actuator and the messages it leads to
@@ -221,9 +242,9 @@ class RealtimeEpisode:
         return self._over
 
     def start(self, first, run=True):
-        """Sends the reset's observation `first` (step 0, time 0): the episode's clock starts."""
-        self.t0 = self.clock()
-        self._dry_at = self.t0
+        """Sends the reset's observation `first` (step 0, time 0); the episode then waits for
+        its first chunk."""
+        self._reset_at = self.clock()
         first.step, first.timestamp = 0, 0.0
         del first.applied_action[:]
         if not self.send(message(observation=first)):
@@ -241,34 +262,63 @@ class RealtimeEpisode:
                 return
             start = start_step(start_time, self.control_hz)
             if self.queue.join(index, start, rows, self.steps, limit=self.horizon):
+                now = self.clock()
+                if self.t0 is None:
+                    # The first chunk: step 0 runs now.
+                    self._start_clock(now)
                 # An accepted chunk is fresh: the watchdog starts again when its actions run out.
-                self._dry_at = None if self.queue.has_actions() else self.clock()
+                self._dry_at = None if self.queue.has_actions() else now
+
+    def _start_clock(self, now):
+        """Starts the robot's clock so that step 0's slot (`t0 + period`) is `now`."""
+        self.t0 = now - self.period
 
     def next_tick(self):
-        """When the next step is due, on `clock`; None once the episode is over."""
-        return None if self._over else self.t0 + self.period * (self.steps + 1)
+        """When the next step is due, on `clock`; None while the episode waits for its first
+        chunk, and once it is over."""
+        t0 = self.t0
+        return None if self._over or t0 is None else t0 + self.period * (self.steps + 1)
 
     def watch(self):
         """Asks the actuator whether its operator ended the episode: if so the robot is halted
-        at once, and the end goes out at the next tick as that step's message (a hold)."""
+        at once, and the end goes out at the next tick as that step's message (a hold). While
+        the episode waits for its first chunk it also checks that watchdog; either end then
+        starts the clock now, so that the next tick is due at once."""
         with self._acting:
-            if self._asked is not None or self._over:
+            if self._over:
                 return
-            asked = self.actuator.poll()
-            if asked is not None:
-                self._asked = asked
-                self.actuator.halt()
+            if self._asked is None:
+                asked = self.actuator.poll()
+                if asked is not None:
+                    self._asked = asked
+                    self.actuator.halt()
+            with self._lock:
+                if self._over or self.t0 is not None:
+                    return
+                now = self.clock()
+                overdue = self.watchdog_s is not None and now - self._reset_at >= self.watchdog_s - 1e-9
+                if self._asked is None and overdue:
+                    ms = self.watchdog_s * 1000
+                    self._ending = End(
+                        pb.EPISODE_OUTCOME_UNKNOWN,
+                        pb.LABELLER_NONE,
+                        f"watchdog: no first chunk within {ms:.0f} ms of the reset; held",
+                    )
+                if self._asked is not None or self._ending is not None:
+                    self._start_clock(now)
 
     def tick(self):
-        """Executes the next step (a queued action or the hold) and sends what followed."""
+        """Executes the next step (a queued action or the hold) and sends what followed. Does
+        nothing while the episode waits for its first chunk (`next_tick()` is None): no step
+        runs before it, and a hand-driven test may tick through the wait."""
         with self._acting:
             with self._lock:
-                if self._over:
+                if self._over or self.t0 is None:
                     return
                 # The watchdog reads the loop's schedule, not the time the tick came: a step's
                 # time is its slot, whatever the scheduler's jitter.
                 now = self.t0 + self.period * (self.steps + 1)
-                ending = self._asked
+                ending = self._asked or self._ending
                 if ending is None and self._watchdog_due(now):
                     ms = self.watchdog_s * 1000
                     ending = End(
@@ -318,7 +368,8 @@ class RealtimeEpisode:
 
     def stop(self, reason):
         """The client's `Stop`: ends the episode at once, `unknown`, labelled by nobody (the
-        last observation is the robot's now, with the steps executed)."""
+        last observation is the robot's now, with the steps executed; before the first chunk,
+        step 0 at timestamp 0)."""
         with self._acting:
             with self._lock:
                 if self._over:
@@ -327,7 +378,8 @@ class RealtimeEpisode:
                 counts = self.queue.counts()
             self.actuator.halt()
             last = self.actuator.observe()
-            last.step, last.timestamp = self.steps, self.clock() - self.t0
+            last.step = self.steps
+            last.timestamp = 0.0 if self.t0 is None else self.clock() - self.t0
             del last.applied_action[:]
             self.send(episode_end(last, pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, f"stopped: {reason}", **counts))
         self.join()
@@ -347,6 +399,13 @@ class RealtimeEpisode:
         try:
             while not self._over:
                 due = self.next_tick()
+                if due is None:
+                    # Waiting for the first chunk: its arrival, the operator or the watchdog
+                    # starts the clock.
+                    self.watch()
+                    if self.next_tick() is None and not self._over:
+                        self.sleep(POLL_S)
+                    continue
                 while not self._over:
                     self.watch()
                     left = due - self.clock()

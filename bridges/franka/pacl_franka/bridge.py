@@ -17,12 +17,14 @@ action within `watchdog_s` of the last observation sent holds the arm and ends t
 closes or breaks.
 
 A policy's episode in `async` mode (`Reset.mode`) runs on `pacl_bridge.realtime`'s control
-loop instead: one step per control period on the bridge's clock, the queued action through the
+loop instead: after the reset's observation it waits for the first chunk, whose arrival is step
+0's tick, then one step per control period on the bridge's clock, the queued action through the
 same limits or the hold (`Controller.hold` once the arm was moving; the gripper as it was). Its
-watchdog: with no queued action left, no chunk accepted within `watchdog_s` of the queue
-running out (the observation after its last action, or the reset's) ends the episode at that
-tick, held, `unknown`. An operator's key halts the arm at once; the episode's end goes out at
-the next tick, as that step's message (a hold).
+watchdog: no first chunk within `watchdog_s` of the reset, or, after it, with no queued action
+left, no chunk accepted within `watchdog_s` of the queue running out (the observation after its
+last action) ends the episode at that tick, held, `unknown`. An operator's key halts the arm at
+once; the episode's end goes out at the next tick (at once before the first chunk), as that
+step's message (a hold).
 """
 
 import logging
@@ -55,8 +57,9 @@ class BridgeConfig:
     translation_scale_m: float = 0.05
     rotation_scale_rad: float = 0.5
     max_steps: int = 400
-    # Sync: no action within this long after an observation went out; async: no chunk within
-    # this long of the queue running out. Either holds the arm and ends the episode.
+    # Sync: no action within this long after an observation went out; async: no first chunk
+    # within this long of the reset, or no chunk within this long of the queue running out.
+    # Either holds the arm and ends the episode.
     watchdog_s: float = 0.5
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     # Wait for the operator's Enter after the arm is home (off only for tests and dry runs).

@@ -339,29 +339,56 @@ def dx_rows(n, base=0.01):
     return [[base * (k + 1), 0.0, 0.0, 0.0, 0.0, 0.0, -1.0] for k in range(n)]
 
 
-def test_async_with_no_chunk_the_arm_holds_at_the_control_rate(bridge):
+def test_async_the_arm_waits_for_the_first_chunk_then_holds_at_the_control_rate(bridge):
     server, _, controller, _ = bridge(watchdog_s=2.0)
     with SessionClient(server.address) as s:
         s.send(reset=async_reset(max_steps=6))
         first = s.recv().observation
-        started = time.monotonic()
         assert (first.step, first.timestamp, list(first.applied_action)) == (0, 0.0, [])
+        # Six periods with no chunk: the loop waits, no step, no observation.
+        with pytest.raises(queue.Empty):
+            s.recv(0.3)
+        assert controller.commands == [("hold",), ("home",)]
+        # The first chunk starts the robot's clock: its action is step 0's, at once.
+        started = time.monotonic()
+        s.send(chunk=chunk(0, dx_rows(1), start_time=0.0))
         observations, end = until_end(s)
         took = time.monotonic() - started
         steps = executed(observations, end)
         assert [k for k, _ in steps] == [1, 2, 3, 4, 5, 6]
-        assert all(a == [0.0] * 7 for _, a in steps), steps
+        assert steps[0][1] == pytest.approx(dx_rows(1)[0])
+        assert all(a == [0.0] * 6 + [-1.0] for _, a in steps[1:]), steps
         assert (end.outcome, end.labelled_by, end.reason) == (
             pb.EPISODE_OUTCOME_UNKNOWN,
             pb.LABELLER_NONE,
             "horizon: not labelled by the operator",
         )
-        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (6, 6, 0, 0)
-        # Six periods of 50 ms, on the bridge's clock and ours.
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (6, 5, 0, 0)
+        # Step 0 at the chunk, five periods of 50 ms after it, on the bridge's clock and ours;
+        # the 300 ms wait is not on the robot's clock.
         stamps = [o.timestamp for o in observations] + [end.last.timestamp]
         assert all(t >= 0.05 * (k + 1) - 1e-6 for k, t in enumerate(stamps)), stamps
+        assert stamps[0] < 0.2, stamps
+        assert 0.25 - 0.01 <= took < 3.0, took
+        # Held at the reset, homed, the one move, stopped when the queue ran out, held at the end.
+        assert [c[0] for c in controller.commands] == ["hold", "home", "move_delta", "hold", "hold"]
+
+
+def test_async_the_watchdog_ends_an_episode_whose_first_chunk_does_not_come(bridge):
+    server, _, controller, _ = bridge()
+    with SessionClient(server.address) as s:
+        s.send(reset=async_reset())
+        assert s.recv().observation.step == 0
+        started = time.monotonic()
+        # No observation before the end: the end is the first message after the reset's.
+        end = s.recv(3.0).episode_end
+        took = time.monotonic() - started
+        assert (end.outcome, end.labelled_by) == (pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE)
+        assert end.reason == "watchdog: no first chunk within 300 ms of the reset; held"
+        assert (end.steps, end.held_steps, end.chunks_late, end.chunks_dropped) == (1, 1, 0, 0)
+        assert list(end.last.applied_action) == [0.0] * 7
         assert 0.3 - 0.01 <= took < 3.0, took
-        # The arm never moved: held at the reset, homed, held at the end.
+        # The arm never moved, and is held at the end.
         assert controller.commands == [("hold",), ("home",), ("hold",)]
 
 
@@ -371,8 +398,7 @@ def test_async_a_chunk_runs_in_order_and_the_fake_records_every_command(bridge):
         s.send(reset=async_reset(max_steps=13))
         s.recv()
         rows = [[0.1, 0.0, 0.0, 0.0, 0.0, 0.05, 1.0 if k >= 4 else -1.0] for k in range(8)]
-        # Meant for steps 2..9: step 2's tick is 150 ms after the reset's observation (a margin
-        # for a loaded machine).
+        # Meant for steps 2..9: the first chunk starts the clock, steps 0 and 1 hold.
         s.send(chunk=chunk(0, rows, start_time=2 / 20))
         observations, end = until_end(s)
         steps = executed(observations, end)
@@ -401,23 +427,28 @@ def test_async_a_late_chunk_skips_its_past_steps_and_a_reordered_one_is_dropped(
     with SessionClient(server.address) as s:
         s.send(reset=async_reset(max_steps=14))
         assert s.recv().observation.step == 0
-        while s.recv().observation.step < 3:
-            pass
+        # The first chunk: step 0, then holds.
+        s.send(chunk=chunk(0, dx_rows(1, base=0.05), start_time=0.0))
+        seen = [s.recv().observation]
+        while seen[-1].step < 3:
+            seen.append(s.recv().observation)
         # Meant for steps 0..9, arriving with at least 0..2 executed.
-        s.send(chunk=chunk(1, dx_rows(10), start_time=0.0))
+        s.send(chunk=chunk(2, dx_rows(10), start_time=0.0))
         # An older index, after it: dropped whole though its steps are ahead.
-        s.send(chunk=chunk(0, dx_rows(3, base=-0.02), start_time=12 / 20))
+        s.send(chunk=chunk(1, dx_rows(3, base=-0.02), start_time=12 / 20))
         observations, end = until_end(s)
-        steps = executed(observations, end)
-        ran = [(k - 1, a) for k, a in steps if a != [0.0] * 6 + [-1.0] and a != [0.0] * 7]
+        steps = executed(seen + observations, end)
+        assert [k for k, _ in steps] == list(range(1, 15))
+        assert steps[0][1] == pytest.approx(dx_rows(1, base=0.05)[0])
+        ran = [(k - 1, a) for k, a in steps[1:] if a != [0.0] * 6 + [-1.0] and a != [0.0] * 7]
         assert ran, steps
         for k, action in ran:
             assert 3 <= k < 10, (k, action)
             assert action == pytest.approx(dx_rows(10)[k]), k
         assert [k for k, _ in ran] == list(range(ran[0][0], 10))
         assert (end.steps, end.chunks_late, end.chunks_dropped) == (14, 1, 1)
-        assert end.held_steps == 14 - len(ran)
-        assert len(controller.named("move_delta")) == len(ran)
+        assert end.held_steps == 14 - 1 - len(ran)
+        assert len(controller.named("move_delta")) == 1 + len(ran)
 
 
 @pytest.mark.parametrize(
@@ -429,7 +460,8 @@ def test_async_chunks_blend_by_switching_or_averaging(bridge, blending, steps_5_
     with SessionClient(server.address) as s:
         s.send(reset=async_reset(max_steps=9, blending=blending))
         s.recv()
-        # Both meant for steps ahead (3..7 and 5..6): step 3's tick is 200 ms away.
+        # Both meant for steps ahead (3..7 and 5..6): the first starts the clock, step 3's tick
+        # is 150 ms after it.
         s.send(chunk=chunk(0, [[0.1, 0, 0, 0, 0, 0, -1.0]] * 5, start_time=3 / 20))
         s.send(chunk=chunk(1, [[0.2, 0, 0, 0, 0, 0, -1.0]] * 2, start_time=5 / 20))
         observations, end = until_end(s)
@@ -487,17 +519,20 @@ def test_async_the_operator_stop_halts_at_once_and_the_client_stop_ends_the_sess
         assert end.steps < 40 and end.held_steps == 4 and len(moves) == end.steps - 4
         assert list(end.last.applied_action) == [0.0] * 6 + [-1.0]
         assert controller.commands[after_last_move(controller)] == ("hold",)
-        # The next episode, stopped by the client: at once, then the session ends.
+        # The next episode, stopped by the client before its first chunk: at once, with no
+        # step, then the session ends.
         s.send(reset=async_reset())
         assert s.recv().observation.step == 0
-        s.recv()
         s.send(stop=pb.Stop(reason="test"))
         observations, end = until_end(s)
+        assert observations == []
         assert (end.outcome, end.labelled_by, end.reason) == (pb.EPISODE_OUTCOME_UNKNOWN, pb.LABELLER_NONE, "stopped: test")
-        assert end.steps == end.held_steps >= 1
+        assert (end.steps, end.held_steps, end.last.timestamp) == (0, 0, 0.0)
         with pytest.raises(EOFError):
             s.recv(2.0)
     with SessionClient(server.address) as s:
         s.send(reset=async_reset(max_steps=1))
         assert s.recv().observation.step == 0
-        assert s.recv().episode_end.steps == 1
+        s.send(chunk=chunk(0, [[0.0] * 7]))
+        end = s.recv(1.0).episode_end
+        assert (end.steps, end.held_steps) == (1, 0)

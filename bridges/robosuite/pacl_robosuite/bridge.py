@@ -13,10 +13,12 @@ tasks use: per arm `robotK_eef_pos` (3), `robotK_eef_quat` (4, x y z w), `robotK
 (2), and `object` (robosuite's `object-state`). Images go out as `{camera}` RGB8, top row
 first (robosuite renders bottom-up; the rows are flipped).
 
-In `async` mode (`Reset.mode`) the episode runs on `pacl_bridge.realtime`'s control loop: one
-robosuite step per control period on the bridge's clock, the queued action or the hold (zero
-motion, the grippers kept), the detector checked after each; robosuite has no operator and no
-watchdog, as in `sync` mode.
+In `async` mode (`Reset.mode`) the episode runs on `pacl_bridge.realtime`'s control loop: it
+waits after the reset for the first chunk (the simulation does not step meanwhile), whose
+arrival is step 0's tick, then one robosuite step per control period on the bridge's clock, the
+queued action or the hold (zero motion, the grippers kept), the detector checked after each;
+robosuite has no operator and no watchdog, as in `sync` mode (an async episode whose first
+chunk never comes waits until the client stops it, resets or leaves).
 
 A reset takes a seed (which seeds robosuite's generator, so the same seed gives the same start)
 or an initial MuJoCo state, with the MJCF model it belongs to where the scene varies (robomimic's

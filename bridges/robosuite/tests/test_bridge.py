@@ -1,6 +1,8 @@
 """The robosuite bridge on loopback (127.0.0.1; bounded waits): one Lift environment, as pacl's
 client would drive it."""
 
+import queue
+
 import grpc
 import numpy as np
 import pytest
@@ -140,8 +142,10 @@ def test_an_async_episode_runs_on_the_bridges_clock_to_its_end_with_the_counts(l
         s.send(reset=pb.Reset(seed=7, max_steps=12, mode=pb.CONTROL_MODE_ASYNC))
         first = s.recv().observation
         assert (first.step, list(first.applied_action)) == (0, [])
-        # For steps 3..5: step 3's tick is 200 ms after the reset's observation (a margin for a
-        # loaded machine).
+        # Four periods with no chunk: the loop waits for the first, no step is executed.
+        with pytest.raises(queue.Empty):
+            s.recv(0.2)
+        # For steps 3..5: the first chunk starts the clock, steps 0 to 2 hold.
         s.send(chunk=chunk(0, [up] * 3, start_time=3 / 20))
         seen = [first]
         while seen[-1].step < 7:
@@ -176,4 +180,6 @@ def test_an_async_episode_runs_on_the_bridges_clock_to_its_end_with_the_counts(l
             12,
         )
         assert (end.held_steps, end.chunks_late, end.chunks_dropped) == (12 - 3 - len(from_late), 1, 1)
+        # On the robot's clock, which started one period before step 0: the wait is not on it.
+        assert seen[1].timestamp < 0.2, seen[1].timestamp
         assert end.last.timestamp >= 12 / 20 - 1e-6
