@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::{Args, Subcommand};
 
 use super::run::ModelBackend;
@@ -38,6 +39,40 @@ pub enum BenchCommand {
         after_help = "Examples:\n  pacl bench robot experiments/quickstart.toml --json\n  pacl bench robot experiments/quickstart.toml --cameras agentview,robot0_eye_in_hand   # --features render"
     )]
     Robot(BenchRobotArgs),
+    /// What cameras cost the rollout stages, policy compute aside: a deployment's and an
+    /// evaluation's rollouts with the experiment's cameras against the same without.
+    #[command(
+        after_help = "Examples:\n  pacl bench stages experiments/quickstart.toml --cameras agentview,robot0_eye_in_hand --json   # --features render"
+    )]
+    Stages(BenchStagesArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchStagesArgs {
+    /// Experiment whose task, horizon and policy windows are timed (its first run).
+    #[arg(value_name = "FILE", default_value = "experiments/quickstart.toml")]
+    pub file: PathBuf,
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// The cameras (comma separated; the experiment's `policy.cameras` when not given; needs
+    /// `--features render`).
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels (the experiment's `policy.image_size` when not given).
+    #[arg(long)]
+    pub image_size: Option<u32>,
+    /// Episodes of each rollout.
+    #[arg(long, default_value_t = 16)]
+    pub episodes: usize,
+    /// Alternations of the runs without and with cameras (each figure is its fastest run).
+    #[arg(long, default_value_t = 2)]
+    pub repeats: usize,
+    /// Worker threads of the rollouts (0: the machine's cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print the figures as one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -141,6 +176,7 @@ pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStat
         BenchCommand::Sim(args) => bench_sim(args, printer),
         BenchCommand::Model(args) => bench_model(args, printer),
         BenchCommand::Robot(args) => bench_robot(args, printer),
+        BenchCommand::Stages(args) => bench_stages(args, printer),
     }
 }
 
@@ -208,6 +244,56 @@ fn bench_model(args: &BenchModelArgs, printer: &Printer) -> anyhow::Result<ExitS
             )?;
         }
     }
+    Ok(ExitStatus::Success)
+}
+
+fn bench_stages(args: &BenchStagesArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    let expanded = match crate::config::load(&args.file, &args.config.overrides()) {
+        Ok(expanded) => expanded,
+        Err(invalid) => {
+            eprint!("{}", invalid.rendered);
+            return Ok(ExitStatus::Invalid);
+        }
+    };
+    let mut exp = expanded.runs.into_iter().next().map(|r| r.experiment).context("the experiment has no run")?;
+    if !args.cameras.is_empty() {
+        exp.policy.cameras = args.cameras.clone();
+    }
+    if let Some(size) = args.image_size {
+        exp.policy.image_size = std::num::NonZeroU32::new(size).context("--image-size must be at least 1")?;
+    }
+    if args.threads > 0 {
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
+    }
+    let options = crate::pipeline::bench::StageBenchOptions { episodes: args.episodes, repeats: args.repeats };
+    let r = crate::pipeline::bench::bench_stages(&exp, &options)?;
+    if args.json {
+        writeln!(printer, "{}", serde_json::to_string(&r)?)?;
+        return Ok(ExitStatus::Success);
+    }
+    writeln!(
+        printer,
+        "{}: {} episodes, {} control steps, {} threads; cameras {} at {}×{}",
+        r.task,
+        r.episodes,
+        r.steps,
+        r.threads,
+        r.cameras.join(", "),
+        r.image_size,
+        r.image_size
+    )?;
+    for t in [&r.deploy, &r.evaluate] {
+        writeln!(
+            printer,
+            "{:<8} {:>8.2} s low-dim, {:>8.2} s with cameras: {:.2}×",
+            t.stage, t.lowdim_s, t.cameras_s, t.ratio
+        )?;
+    }
+    writeln!(
+        printer,
+        "deploy's episode files: {} bytes low-dim, {} with cameras",
+        r.deploy_bytes_lowdim, r.deploy_bytes_cameras
+    )?;
     Ok(ExitStatus::Success)
 }
 

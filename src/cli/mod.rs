@@ -95,7 +95,7 @@ pub enum Command {
     /// Write a directory's episode files as a robomimic HDF5 file or a LeRobot v3 dataset.
     #[command(after_help = export::EXAMPLES)]
     Export(export::ExportArgs),
-    /// Benchmarks (`bench sim`, `bench model`).
+    /// Benchmarks (`bench sim`, `bench model`, `bench robot`, `bench stages`).
     #[command(subcommand, after_help = bench::EXAMPLES)]
     Bench(bench::BenchCommand),
     /// Serve a simulated task over the robot protocol (`serve sim`).

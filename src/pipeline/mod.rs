@@ -13,6 +13,7 @@
 //! - `evaluate/`: `metrics.json` (success rate with its Wilson interval), `episodes.json`,
 //!   `decision.json` (the first candidate ranking, for the figure).
 
+pub mod bench;
 pub mod learn;
 pub mod outputs;
 pub mod resume;
@@ -448,6 +449,42 @@ impl PaclExecutor {
     }
 }
 
+/// Refuses a recording (`data.source`) that lacks a frame of a camera the policy reads on some
+/// step, or holds it at another size than `policy.image_size`: found here, at the first stage,
+/// rather than when pretraining decodes the frames. Names the episode (its id and seed).
+fn check_recorded_cameras(source: &str, episodes: &[Episode], exp: &Experiment) -> Result<(), StageError> {
+    let size = exp.policy.image_size.get();
+    for camera in &exp.policy.cameras {
+        for e in episodes {
+            let which = format!("{source}: episode {} (seed {})", e.meta.episode_id, e.meta.seed);
+            let frames = e.images.get(camera).map_or(&[][..], Vec::as_slice);
+            if frames.is_empty() {
+                let recorded: Vec<&str> = e.images.keys().map(String::as_str).collect();
+                return Err(fail(format!(
+                    "{which} has no frames of camera `{camera}`, which policy.cameras reads (it has {}); \
+                     record the demonstrations with that camera, or remove it from policy.cameras",
+                    if recorded.is_empty() { "no camera".to_string() } else { format!("`{}`", recorded.join("`, `")) }
+                )));
+            }
+            if frames.len() != e.len() {
+                return Err(fail(format!(
+                    "{which} has {} frames of camera `{camera}` for its {} steps",
+                    frames.len(),
+                    e.len()
+                )));
+            }
+            if let Some(f) = frames.iter().find(|f| f.width != size || f.height != size) {
+                return Err(fail(format!(
+                    "{which} holds camera `{camera}` at {}×{}, policy.image_size is {size}: set policy.image_size = {} \
+                     or record at {size}×{size}",
+                    f.width, f.height, f.width
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The record of the first candidate ranking `d`, made in `first` (episode 0).
 fn decision_record(d: &rollout::Decision, first: &Episode) -> DecisionRecord {
     DecisionRecord {
@@ -478,6 +515,7 @@ impl PaclExecutor {
             if let Some(key) = exp.policy.obs_keys().iter().find(|k| eps.iter().any(|e| !e.obs_dims.contains_key(*k))) {
                 return Err(fail(format!("{source} has no observation `{key}`, which policy.obs_keys reads")));
             }
+            check_recorded_cameras(source, &eps, exp)?;
             // Every initial state of the recording counts as seen, also of episodes not kept.
             let seeds = eps.iter().map(|e| e.meta.seed).collect();
             eps.retain(|e| e.meta.source == Source::Human && e.outcome == Outcome::Success);
@@ -925,6 +963,47 @@ mod tests {
         assert!(err.contains("the deploy stage"), "{err}");
         assert!(err.contains("/store/deploy/0123/summary.json"), "{err}");
         assert!(refuse_seen_seeds(&[5, 9], StageKind::Deploy, dir, &[1, 42, 7]).is_ok());
+    }
+
+    /// A recording that lacks a camera the policy reads, a frame of it, or holds it at another
+    /// size is refused at the demos stage, naming the episode and what to change.
+    #[test]
+    fn a_recording_without_the_policys_cameras_at_its_size_is_refused() {
+        use crate::episode::Image;
+        let toml = "name = \"t\"\ntask = \"lift\"\n[policy]\ncameras = [\"agentview\"]\nimage_size = 8";
+        let exp = Experiment::resolve(&toml::from_str::<ExperimentFile>(toml).unwrap(), 0);
+        let meta = crate::episode::EpisodeMeta {
+            task: "lift".into(),
+            source: Source::Human,
+            seed: 41,
+            episode_id: 3,
+            control_hz: 20.0,
+            schema_version: crate::episode::EPISODE_SCHEMA_VERSION,
+            producer: "okay".into(),
+        };
+        let image = |size: u32| Image { width: size, height: size, rgb: vec![0; (size * size * 3) as usize] };
+        let episode = |frames: &[u32]| {
+            let mut observation = Observation::default();
+            observation.low_dim.insert("robot0_eef_pos".into(), vec![0.0; 3]);
+            let mut e = Episode::new(meta.clone(), 7, &observation);
+            for &size in frames {
+                observation.images.insert("agentview".into(), image(size));
+                e.push(&observation, &[0.0; 7]);
+            }
+            e
+        };
+        let refused = |e: Episode| check_recorded_cameras("demos/", &[e], &exp).unwrap_err().to_string();
+        assert!(check_recorded_cameras("demos/", &[episode(&[8, 8])], &exp).is_ok());
+        let mut without = episode(&[8, 8]);
+        without.images.clear();
+        let message = refused(without);
+        assert!(message.contains("demos/: episode 3 (seed 41) has no frames of camera `agentview`"), "{message}");
+        assert!(message.contains("(it has no camera)"), "{message}");
+        let mut short = episode(&[8, 8]);
+        short.images.get_mut("agentview").unwrap().pop();
+        assert!(refused(short).contains("has 1 frames of camera `agentview` for its 2 steps"));
+        let message = refused(episode(&[8, 16]));
+        assert!(message.contains("holds camera `agentview` at 16×16, policy.image_size is 8"), "{message}");
     }
 
     #[test]

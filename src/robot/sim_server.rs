@@ -245,15 +245,18 @@ impl SimSession {
     /// (with `applied`, in async mode, as the action executed), or the episode's end. Returns
     /// whether the episode goes on and the client is there.
     fn execute(&mut self, action: &[f32], applied: Vec<f32>, send: &mut dyn FnMut(Event) -> bool) -> bool {
+        // The robot's clock when the action is applied: the step's simulation and rendering
+        // come after, so that their time is latency, not jitter of the control period.
+        let clock = self.running.as_ref().and_then(|r| r.realtime.as_ref()?.started).map(|s| s.elapsed().as_secs_f64());
         let result = self.env.step(action);
         let running = self.running.as_mut().expect("an episode is running");
         running.steps += 1;
         let (steps, horizon) = (running.steps, running.horizon);
-        let clock = running.realtime.as_ref().and_then(|r| r.started).map(|s| s.elapsed().as_secs_f64());
         let over = result.success || result.done || steps >= horizon;
         let mut stamped = self.stamp(steps, result.observation, applied);
         if let Some(clock) = clock {
-            // The robot's own clock: real time since the reset's observation.
+            // The robot's own clock (zero one period before the first chunk came), read as
+            // the step's action was applied.
             stamped.timestamp = clock;
         }
         let event = if over {

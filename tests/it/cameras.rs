@@ -70,3 +70,47 @@ fn the_image_smoke_profile_runs_every_stage_with_cameras() {
     let encoder = &critic.trainer.opts.encoder;
     assert_eq!((encoder.lowdim_dim, encoder.cameras.len()), (9, 2), "the critic sees no object state");
 }
+
+/// `pacl bench stages` times a deployment's and an evaluation's rollouts with both cameras and
+/// without, over the same trajectories: the episode files with frames are larger, and the
+/// figures are the ones it says.
+#[test]
+fn bench_stages_times_the_rollouts_with_and_without_cameras() {
+    let file = root().join("experiments/quickstart.toml");
+    let out = pacl()
+        .args([
+            "bench",
+            "stages",
+            file.to_str().unwrap(),
+            "--profile",
+            "smoke",
+            "--cameras",
+            "agentview,robot0_eye_in_hand",
+            "--image-size",
+            "16",
+            "--episodes",
+            "2",
+            "--repeats",
+            "1",
+            "--threads",
+            "2",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["cameras"], serde_json::json!(["agentview", "robot0_eye_in_hand"]));
+    assert_eq!((r["image_size"].as_u64(), r["episodes"].as_u64()), (Some(16), Some(2)));
+    // The smoke profile's horizon is 50 steps; the noise policy rarely lifts the cube.
+    let steps = r["steps"].as_u64().unwrap();
+    assert!((2..=100).contains(&steps), "{steps}");
+    for stage in ["deploy", "evaluate"] {
+        let t = &r[stage];
+        let (low, cam, ratio) =
+            (t["lowdim_s"].as_f64().unwrap(), t["cameras_s"].as_f64().unwrap(), t["ratio"].as_f64().unwrap());
+        assert!(low > 0.0 && cam > 0.0 && (ratio - cam / low).abs() < 1e-9, "{t}");
+    }
+    // Two 16×16 PNG frames a step: more bytes than the low-dim files.
+    assert!(r["deploy_bytes_cameras"].as_u64() > r["deploy_bytes_lowdim"].as_u64(), "{r}");
+}

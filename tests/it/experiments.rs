@@ -34,6 +34,7 @@ fn refused() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
 fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
     let mut out = BTreeMap::new();
     out.insert(("quickstart", "smoke_images"), vec![WAIT_CAMERAS]);
+    out.insert(("quickstart", "images"), vec![WAIT_CAMERAS]);
     let all = |extra: &[&'static str]| {
         let mut v = vec![WAIT_CAMERAS];
         v.extend_from_slice(extra);

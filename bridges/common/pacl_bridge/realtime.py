@@ -337,6 +337,10 @@ class RealtimeEpisode:
                 if self._dry_at is None and not self.queue.has_actions():
                     self._dry_at = now
             row = [float(v) for v in action]
+            # The observation is stamped when its step's action is applied (as pacl's
+            # `sim_server` does): the actuator's and the cameras' time after it is latency, not
+            # jitter of the control period.
+            applied_at = self.clock() - self.t0
             done = self.actuator.hold(row) if held else self.actuator.execute(row)
             with self._lock:
                 self.queue.executed(done.applied)
@@ -344,7 +348,7 @@ class RealtimeEpisode:
             if end is None and step >= self.horizon:
                 end = self.horizon_end
             obs = done.observation
-            obs.step, obs.timestamp = step, self.clock() - self.t0
+            obs.step, obs.timestamp = step, applied_at
             obs.applied_action[:] = [float(v) for v in done.applied]
             if end is None:
                 if not self.send(message(observation=obs)):

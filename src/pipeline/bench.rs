@@ -1,0 +1,166 @@
+//! `pacl bench stages`: what cameras cost the rollout stages, policy compute aside. The
+//! rollouts of a deployment (every step rendered, the episodes written as MCAP with PNG frames)
+//! and of an evaluation (only the frames the next decision reads rendered, nothing written)
+//! are timed with the experiment's cameras and without, on the same environments, seeds and
+//! threads as the stages run them (`pipeline::environments`, `rollout::run_episodes`), with a
+//! policy that costs nothing: it executes its noise (scaled by 0.5, clipped to the action box),
+//! so that both runs take the same trajectories and the difference is rendering, image windows
+//! and, for deployment, encoding and writing the frames.
+
+use std::time::Instant;
+
+use super::{MAX_LIVE_ENVS, StageError, environments, recorded_cameras, write_episode_files};
+use crate::config::Experiment;
+use crate::episode::Source;
+use crate::rollout::{self, ChunkPolicy, ObsWindows, RolloutSpec};
+use crate::sim;
+
+/// What `pacl bench stages` runs.
+#[derive(Debug, Clone)]
+pub struct StageBenchOptions {
+    /// Episodes of each rollout.
+    pub episodes: usize,
+    /// Alternations of the low-dim and the camera runs (each figure is the fastest of its runs).
+    pub repeats: usize,
+}
+
+/// One stage's rollouts without and with cameras.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StageTimes {
+    pub stage: &'static str,
+    /// Wall time of the fastest run, seconds.
+    pub lowdim_s: f64,
+    pub cameras_s: f64,
+    /// `cameras_s / lowdim_s`.
+    pub ratio: f64,
+}
+
+/// The figures of `pacl bench stages`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StagesBench {
+    pub task: String,
+    pub cameras: Vec<String>,
+    pub image_size: u32,
+    pub episodes: usize,
+    /// Control steps of each rollout (the same with and without cameras).
+    pub steps: usize,
+    /// Rayon threads the rollouts' steps ran on.
+    pub threads: usize,
+    pub deploy: StageTimes,
+    pub evaluate: StageTimes,
+    /// Bytes of the deployment's episode files with cameras and without.
+    pub deploy_bytes_cameras: u64,
+    pub deploy_bytes_lowdim: u64,
+}
+
+/// Executes its noise: `0.5 · ε` clipped to `[-1, 1]`, whatever it observes.
+struct NoisePolicy {
+    prediction_horizon: usize,
+}
+
+impl ChunkPolicy for NoisePolicy {
+    fn prediction_horizon(&self) -> usize {
+        self.prediction_horizon
+    }
+
+    fn propose(&self, _obs: &ObsWindows, _batch: usize, _candidates: usize, noise: &[f32]) -> Vec<f32> {
+        noise.iter().map(|v| (0.5 * v).clamp(-1.0, 1.0)).collect()
+    }
+}
+
+/// Times `exp`'s deployment and evaluation rollouts with its `policy.cameras` (which must be set)
+/// against the same without.
+pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<StagesBench, StageError> {
+    if exp.policy.cameras.is_empty() {
+        return Err(StageError::Other("the experiment names no camera (`policy.cameras`, or --cameras)".into()));
+    }
+    let mut lowdim = exp.clone();
+    lowdim.policy.cameras.clear();
+    let seeds: Vec<u64> = (0..options.episodes as u64).map(|i| sim::episode_seed(0xBE4C, i)).collect();
+    let policy = NoisePolicy { prediction_horizon: exp.policy.prediction_horizon.get() as usize };
+    let dir = tempfile_dir()?;
+    let best = |slot: &mut Option<f64>, s: f64| *slot = Some(slot.map_or(s, |b: f64| b.min(s)));
+    let (mut deploy, mut evaluate) = ([None, None], [None, None]);
+    let (mut steps, mut bytes) = ([0usize; 2], [0u64; 2]);
+    for _ in 0..options.repeats.max(1) {
+        for (k, e) in [&lowdim, exp].into_iter().enumerate() {
+            let spec = spec(e);
+            // Deployment: every step rendered, the episodes written.
+            let cameras = recorded_cameras(e);
+            let started = Instant::now();
+            let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), &cameras)?;
+            let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
+                .map_err(|failure| StageError::Other(Box::new(failure)))?;
+            let out = dir.join(format!("deploy-{k}"));
+            write_episode_files(&out, &episodes)?;
+            best(&mut deploy[k], started.elapsed().as_secs_f64());
+            steps[k] = episodes.iter().map(|e| e.len()).sum();
+            bytes[k] = dir_bytes(&out.join("episodes"))?;
+            std::fs::remove_dir_all(&out)?;
+            // Evaluation: only the frames a decision reads rendered, nothing written.
+            let rendered = cameras.on_demand();
+            let started = Instant::now();
+            let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), &rendered)?;
+            let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
+                .map_err(|failure| StageError::Other(Box::new(failure)))?;
+            best(&mut evaluate[k], started.elapsed().as_secs_f64());
+            debug_assert_eq!(episodes.iter().map(|e| e.len()).sum::<usize>(), steps[k]);
+        }
+    }
+    std::fs::remove_dir_all(&dir)?;
+    if steps[0] != steps[1] {
+        return Err(StageError::Other(
+            format!(
+                "the rollouts took {} steps without cameras and {} with: they should not differ",
+                steps[0], steps[1]
+            )
+            .into(),
+        ));
+    }
+    let times = |stage, [low, cam]: [Option<f64>; 2]| {
+        let (low, cam) = (low.expect("timed"), cam.expect("timed"));
+        StageTimes { stage, lowdim_s: low, cameras_s: cam, ratio: cam / low }
+    };
+    Ok(StagesBench {
+        task: exp.task.name().to_string(),
+        cameras: exp.policy.cameras.clone(),
+        image_size: exp.policy.image_size.get(),
+        episodes: seeds.len(),
+        steps: steps[1],
+        threads: rayon::current_num_threads(),
+        deploy: times("deploy", deploy),
+        evaluate: times("evaluate", evaluate),
+        deploy_bytes_cameras: bytes[1],
+        deploy_bytes_lowdim: bytes[0],
+    })
+}
+
+/// The rollout's interface as the stages set it (`pipeline::rollout_spec`, one candidate).
+fn spec(exp: &Experiment) -> RolloutSpec {
+    RolloutSpec {
+        obs_keys: exp.policy.obs_keys().to_vec(),
+        cameras: exp.policy.cameras.clone(),
+        obs_horizon: exp.policy.obs_horizon.get() as usize,
+        action_horizon: exp.policy.action_horizon.get() as usize,
+        action_offset: exp.policy.obs_horizon.get() as usize - 1,
+        candidates: 1,
+        choice: rollout::Choice::Best,
+        task: exp.task.name().to_string(),
+        source: Source::Rollout,
+        producer: "bench".into(),
+    }
+}
+
+fn tempfile_dir() -> Result<std::path::PathBuf, StageError> {
+    let dir = std::env::temp_dir().join(format!("pacl-bench-stages-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+fn dir_bytes(dir: &std::path::Path) -> Result<u64, StageError> {
+    let mut total = 0;
+    for entry in std::fs::read_dir(dir)? {
+        total += entry?.metadata()?.len();
+    }
+    Ok(total)
+}
