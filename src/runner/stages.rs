@@ -143,7 +143,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
-        version: 6,
+        version: 7,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -168,7 +168,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Deploy,
-        version: 6,
+        version: 7,
         runs_when: When::UsesRollouts,
         reads: &[
             "task",
@@ -242,7 +242,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Evaluate,
-        version: 4,
+        version: 5,
         runs_when: When::Always,
         reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
         // Demos and deploy for the seeds they used: evaluation refuses to reuse one.
@@ -464,41 +464,45 @@ mod tests {
                 // outcomes, robot episodes record the robot, their timing and labeller (issue 13);
                 // 5: robosuite's tool centre point, gripper inertials and Lift cube (issue 11);
                 // 6: episode files of schema version 2 (images as foxglove.CompressedImage),
-                // `policy.cameras` rendered on every step (issue 12).
-                (S::Demos, 6),
+                // `policy.cameras` rendered on every step (issue 12); 7: the cameras' frames
+                // rendered with coarser curved primitives (issue 12, item 4).
+                (S::Demos, 7),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
                 // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
                 // 4: as demos' 4 (issue 13); 5: the parity follow-ups (issue 11); 6: episode schema
-                // version 2, and the cameras of `policy.cameras` recorded on every step (issue 12).
-                (S::Deploy, 6),
+                // version 2, and the cameras of `policy.cameras` recorded on every step (issue 12);
+                // 7: as demos' 7.
+                (S::Deploy, 7),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
                 (S::Label, 1),
                 (S::Posttrain, 2),
                 // 2: the simulator's fidelity fixes (issue 11); 3: unknown outcomes and aborted
                 // attempts beside the rate, each episode's outcome, a robot's episodes (issue 13);
-                // 4: the parity follow-ups (issue 11).
-                (S::Evaluate, 4),
+                // 4: the parity follow-ups (issue 11); 5: as demos' 7 (it renders what its
+                // policy reads).
+                (S::Evaluate, 5),
             ]
         );
         // The keys of the default Square configuration (posttrain, and evaluate through it,
         // moved when posttrain began to read `[dql]`: no output changed, so no version did;
         // all moved with the demos, deploy and evaluate versions of issue 13, again with issue
         // 11's parity follow-ups, and again with demos' and deploy's for episode schema version 2
-        // in issue 12, and with deploy reading the cameras it records).
+        // in issue 12, and with deploy reading the cameras it records, and again with the coarser
+        // rendering of demos 7, deploy 7 and evaluate 5).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "0a2d21f83dca4799"),
-            (S::Pretrain, "a5057c2fa1e757a5"),
-            (S::Deploy, "af062378763254cb"),
-            (S::Critic, "6c7359261b42c2d4"),
-            (S::Label, "afc91a07655eb2d0"),
+            (S::Demos, "852872fe1965a73f"),
+            (S::Pretrain, "b397c9f9de8947bb"),
+            (S::Deploy, "4cd209847d281d6d"),
+            (S::Critic, "e88adaee6e2b17b7"),
+            (S::Label, "82f962d4bfb821d9"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "5479075b2edcbcb1"),
-            (S::Evaluate, "9eabd671b9226e93"),
+            (S::Posttrain, "1a058ea18b6d61c4"),
+            (S::Evaluate, "b94a532f10839124"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

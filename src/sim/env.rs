@@ -88,8 +88,12 @@ pub fn scene_xml(task: &dyn Task) -> String {
     xml.push_str(&format!(
         "<option timestep=\"{TIMESTEP}\" integrator=\"implicitfast\" cone=\"elliptic\" impratio=\"10\" tolerance=\"1e-6\" ls_tolerance=\"0.01\"/>\n"
     ));
+    // Offscreen rendering without shadows or multisampling, and curved primitives (the arm's
+    // capsules and cylinders) tessellated in 12 slices and 6 stacks instead of MuJoCo's 28 and 16:
+    // Mesa's software rasteriser is bound by vertices at 84×84, and this renders about 2.5× the
+    // frames per second (docs/sim.md, "Rendering"), with the silhouettes' edges a few pixels off.
     xml.push_str(
-        "<visual><global offwidth=\"640\" offheight=\"480\"/><quality shadowsize=\"0\" offsamples=\"0\"/></visual>\n",
+        "<visual><global offwidth=\"640\" offheight=\"480\"/><quality shadowsize=\"0\" offsamples=\"0\" numslices=\"12\" numstacks=\"6\" numquads=\"1\"/></visual>\n",
     );
     xml.push_str("<default>\n");
     xml.push_str(panda::DEFAULT_CLASSES);
