@@ -707,7 +707,9 @@ fn write_to(dir: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
         "chunks_size": 1000,
         "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200,
-        "fps": fps,
+        // LeRobot's `fps` is an integer (its video encoder takes `Fraction(1, fps)`): a whole
+        // rate is written as one; another (which LeRobot cannot state) as it is.
+        "fps": if fps.fract() == 0.0 && (1.0..=1e6).contains(&fps) { json!(fps as u64) } else { json!(fps) },
         "splits": { "train": format!("0:{n}") },
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": null,
