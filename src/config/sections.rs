@@ -286,9 +286,10 @@ pub struct Policy {
     /// Width of the sinusoidal diffusion-step embedding (Chi et al.: 128).
     pub diffusion_step_embed_dim: NonZeroU32,
     /// Low-dimensional observation keys, concatenated in this order (robomimic names). Unset:
-    /// proprioception and the object state (`robot0_eef_pos`, `robot0_eef_quat`,
-    /// `robot0_gripper_qpos`, `object`), or proprioception only when `cameras` are set (the
-    /// images stand for the object, as in robomimic's image datasets); list `object` to keep it.
+    /// proprioception of every arm of the task and the object state (`robot0_eef_pos`,
+    /// `robot0_eef_quat`, `robot0_gripper_qpos`, `object`; Transport adds its `robot1_` keys), or
+    /// proprioception only when `cameras` are set (the images stand for the object, as in
+    /// robomimic's image datasets); list `object` to keep it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub obs_keys: Option<Vec<String>>,
     /// Cameras rendered and fed to the image encoder; empty means a low-dim policy and no rendering.
@@ -325,8 +326,17 @@ impl Policy {
 
     /// The policy with its default observation keys written out: what a run's resolved
     /// configuration holds, so that the keys it reads enter its id and its stage keys.
-    pub fn resolved(&self) -> Policy {
-        Policy { obs_keys: Some(self.obs_keys().to_vec()), ..self.clone() }
+    /// `task_keys`: the low-dim keys of the run's simulated task (every arm's proprioception,
+    /// then `object`), whose arms the default observes; `None` (a robot's own task) keeps the
+    /// one-arm default of [`obs_keys`](Self::obs_keys).
+    pub fn resolved(&self, task_keys: Option<&[String]>) -> Policy {
+        let keys = match (&self.obs_keys, task_keys) {
+            (None, Some(task_keys)) => {
+                task_keys.iter().filter(|k| self.cameras.is_empty() || k.as_str() != "object").cloned().collect()
+            }
+            _ => self.obs_keys().to_vec(),
+        };
+        Policy { obs_keys: Some(keys), ..self.clone() }
     }
 
     /// The training crop's side length: `crop_size`, else 76/84 of `image_size` (76 at 84).

@@ -94,7 +94,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             });
         }
         // The policy acts for every arm of the task: one it does not observe (a two-arm task
-        // with the one-arm default `obs_keys`) would train blind to half its action.
+        // with a one-arm `obs_keys` written) would train blind to half its action.
         for arm in known.iter().filter_map(|k| k.strip_suffix("eef_pos")) {
             if !exp.policy.obs_keys().iter().any(|k| k.starts_with(arm)) {
                 let keys: Vec<&str> = known.iter().filter(|k| k.starts_with(arm)).map(String::as_str).collect();
@@ -275,7 +275,25 @@ mod tests {
 
     #[test]
     fn an_arm_the_policy_does_not_observe_is_refused() {
+        // The default observes every arm, with and without cameras (which drop `object`).
         let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"transport\"").unwrap();
+        let exp = Experiment::resolve(&file, 0);
+        assert!(check(&exp).is_empty(), "{:?}", check(&exp));
+        let both = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+            .into_iter()
+            .chain(["robot1_eef_pos", "robot1_eef_quat", "robot1_gripper_qpos"])
+            .map(String::from)
+            .collect::<Vec<_>>();
+        assert_eq!(exp.policy.obs_keys()[..6], both[..]);
+        assert_eq!(exp.policy.obs_keys()[6..], ["object".to_string()]);
+        let file: ExperimentFile =
+            toml::from_str("name = \"t\"\ntask = \"transport\"\n[policy]\ncameras = [\"shouldercamera0\"]").unwrap();
+        assert_eq!(Experiment::resolve(&file, 0).policy.obs_keys(), both);
+        // A one-arm `obs_keys`, written, is refused.
+        let file: ExperimentFile = toml::from_str(
+            "name = \"t\"\ntask = \"transport\"\n[policy]\nobs_keys = [\"robot0_eef_pos\", \"robot0_eef_quat\", \"robot0_gripper_qpos\", \"object\"]",
+        )
+        .unwrap();
         let problems = check(&Experiment::resolve(&file, 0));
         assert_eq!(problems.len(), 1, "{problems:?}");
         assert_eq!(problems[0].path, "policy.obs_keys");

@@ -11,9 +11,8 @@ use pacl::config::{self, ExperimentFile, Overrides};
 use crate::{experiment_files, pacl, root, scratch};
 
 const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features render`";
-/// A sweep over tasks with one `obs_keys` and one `cameras` list: Transport's runs need both
-/// arms' keys and its own cameras (a task-dependent default would lift both).
-const TRANSPORT_ARM: &str = "task `transport` has arm `robot1` but `obs_keys` observes none of its keys";
+/// A sweep over tasks with one `cameras` list: Transport's runs need its own cameras (the default
+/// `obs_keys` observe both of its arms).
 const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
 
@@ -44,15 +43,15 @@ fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'stat
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
         out.insert((name, "tool_hang"), vec![WAIT_TOOL_HANG]);
     }
-    out.insert(("main_results", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("main_results", "full"), all(&[TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("main_results", "full-can"), all(&[]));
-    out.insert(("component_ablation", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("component_ablation", "full"), all(&[TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("component_ablation", "full-can"), all(&[]));
     for name in ["critic_ablation", "data_composition"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
     }
     out.insert(("critic_ablation", "full"), all(&[]));
-    out.insert(("data_composition", "full"), all(&[TRANSPORT_ARM, TRANSPORT_CAMERA]));
+    out.insert(("data_composition", "full"), all(&[TRANSPORT_CAMERA]));
     for name in ["conditioning_ablation", "square_ablation"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
         out.insert((name, "full"), all(&[]));
