@@ -90,7 +90,7 @@ pub fn scene_xml(task: &dyn Task) -> String {
     ));
     // Offscreen rendering without shadows or multisampling, and curved primitives (the arm's
     // capsules and cylinders) tessellated in 12 slices and 6 stacks instead of MuJoCo's 28 and 16:
-    // Mesa's software rasteriser is bound by vertices at 84×84, and this renders about 2.5× the
+    // Mesa's software rasteriser is bound by vertices at 84×84, and this renders about 2× the
     // frames per second (docs/sim.md, "Rendering"), with the silhouettes' edges a few pixels off.
     xml.push_str(
         "<visual><global offwidth=\"640\" offheight=\"480\"/><quality shadowsize=\"0\" offsamples=\"0\" numslices=\"12\" numstacks=\"6\" numquads=\"1\"/></visual>\n",
