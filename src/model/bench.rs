@@ -23,6 +23,7 @@ use super::backend::BackendKind;
 use super::critic::{Critic, CriticOptions, CriticVariant};
 use super::diffusion::{NoiseSchedule, normal_tensor};
 use super::encoder::{CameraOptions, EncoderOptions, ObsInput};
+use super::init::seeded_init;
 use super::policy::{DiffusionPolicy, PolicyBatch, PolicyOptions};
 use super::rng::Rng;
 use super::trainer::adamw;
@@ -157,10 +158,11 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
     let kind = args.backend;
     let device = kind.device()?;
     let wanted = |name: &str| wants(args, name);
-    device.seed(0);
+    // Seeded under the generator's lock (`seeded_init`), so that no other thread (a test beside
+    // this one) draws in between.
     let opts = bench_policy_options();
     let ad = device.clone().autodiff();
-    let mut model = DiffusionPolicy::new(&opts, &ad);
+    let mut model = seeded_init(&device, 0, || DiffusionPolicy::new(&opts, &ad));
     let params = model.num_params();
     anyhow::ensure!(params == BENCH_PARAMS, "benchmark network has {params} parameters, expected {BENCH_PARAMS}");
     let schedule = NoiseSchedule::squaredcos_cap_v2(100);
@@ -210,7 +212,7 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
 
     if wanted("critic_score_n12") {
         let copts = bench_critic_options();
-        let critic = Critic::new(&copts, &device);
+        let critic = seeded_init(&device, 1, || Critic::new(&copts, &device));
         let cparams = critic.num_params();
         let obs12 = obs1.repeat_interleave(12);
         let chunks: Tensor<3> = tensor_from_vec(rng.normals(12 * 8 * 7), [12, 8, 7], &device);
@@ -229,7 +231,7 @@ pub fn measure(args: &BenchOptions) -> anyhow::Result<Vec<Figure>> {
             image.image_size
         );
         let iopts = bench_image_policy_options(image);
-        let mut model = DiffusionPolicy::new(&iopts, &ad);
+        let mut model = seeded_init(&device, 2, || DiffusionPolicy::new(&iopts, &ad));
         let iparams = model.num_params();
         let size = image.image_size;
         let obs_of = |b: usize, rng: &mut Rng, device: &Device| {
@@ -274,7 +276,7 @@ mod tests {
     #[test]
     fn benchmark_network_has_the_reference_parameter_count() {
         let device = Device::flex();
-        let model = DiffusionPolicy::new(&bench_policy_options(), &device);
+        let model = seeded_init(&device, 0, || DiffusionPolicy::new(&bench_policy_options(), &device));
         assert_eq!(model.num_params(), BENCH_PARAMS);
     }
 
