@@ -248,12 +248,9 @@ fn bench_model(args: &BenchModelArgs, printer: &Printer) -> anyhow::Result<ExitS
 }
 
 fn bench_stages(args: &BenchStagesArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
-    let expanded = match crate::config::load(&args.file, &args.config.overrides()) {
+    let expanded = match super::load_or_report(&args.file, &args.config) {
         Ok(expanded) => expanded,
-        Err(invalid) => {
-            eprint!("{}", invalid.rendered);
-            return Ok(ExitStatus::Invalid);
-        }
+        Err(status) => return Ok(status),
     };
     let mut exp = expanded.runs.into_iter().next().map(|r| r.experiment).context("the experiment has no run")?;
     if !args.cameras.is_empty() {
@@ -298,12 +295,9 @@ fn bench_stages(args: &BenchStagesArgs, printer: &Printer) -> anyhow::Result<Exi
 }
 
 fn bench_robot(args: &BenchRobotArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
-    let expanded = match crate::config::load(&args.file, &args.config.overrides()) {
+    let expanded = match super::load_or_report(&args.file, &args.config) {
         Ok(expanded) => expanded,
-        Err(invalid) => {
-            eprint!("{}", invalid.rendered);
-            return Ok(ExitStatus::Invalid);
-        }
+        Err(status) => return Ok(status),
     };
     let runs: Vec<_> = expanded.runs.into_iter().map(|r| r.experiment).collect();
     let exp = runs.iter().find(|e| crate::methods::critic(e).is_some()).unwrap_or(&runs[0]);

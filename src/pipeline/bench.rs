@@ -9,10 +9,10 @@
 
 use std::time::Instant;
 
-use super::{MAX_LIVE_ENVS, StageError, environments, recorded_cameras, write_episode_files};
+use super::{MAX_LIVE_ENVS, StageError, environments, recorded_cameras, rollout_spec, write_episode_files};
 use crate::config::Experiment;
-use crate::episode::Source;
-use crate::rollout::{self, ChunkPolicy, ObsWindows, RolloutSpec};
+use crate::episode::{Episode, Source};
+use crate::rollout::{self, ChunkPolicy, ObsWindows};
 use crate::sim;
 
 /// What `pacl bench stages` runs.
@@ -84,13 +84,20 @@ pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<Sta
     let (mut steps, mut bytes) = ([0usize; 2], [0u64; 2]);
     for _ in 0..options.repeats.max(1) {
         for (k, e) in [&lowdim, exp].into_iter().enumerate() {
-            let spec = spec(e);
+            // As the stages run it, one candidate a decision; its first action is `H_o − 1` into
+            // the predicted sequence, as a trained policy's (`action_start`).
+            let offset = e.policy.obs_horizon.get() as usize - 1;
+            let spec = rollout_spec(e, offset, 1, rollout::Choice::Best, Source::Rollout, "bench".into());
+            let rollouts = |cameras: &sim::Cameras| -> Result<Vec<Episode>, StageError> {
+                let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), cameras)?;
+                let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
+                    .map_err(|failure| StageError::Other(Box::new(failure)))?;
+                Ok(episodes)
+            };
             // Deployment: every step rendered, the episodes written.
             let cameras = recorded_cameras(e);
             let started = Instant::now();
-            let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), &cameras)?;
-            let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
-                .map_err(|failure| StageError::Other(Box::new(failure)))?;
+            let episodes = rollouts(&cameras)?;
             let out = dir.join(format!("deploy-{k}"));
             write_episode_files(&out, &episodes)?;
             best(&mut deploy[k], started.elapsed().as_secs_f64());
@@ -98,11 +105,8 @@ pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<Sta
             bytes[k] = dir_bytes(&out.join("episodes"))?;
             std::fs::remove_dir_all(&out)?;
             // Evaluation: only the frames a decision reads rendered, nothing written.
-            let rendered = cameras.on_demand();
             let started = Instant::now();
-            let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), &rendered)?;
-            let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
-                .map_err(|failure| StageError::Other(Box::new(failure)))?;
+            let episodes = rollouts(&cameras.on_demand())?;
             best(&mut evaluate[k], started.elapsed().as_secs_f64());
             debug_assert_eq!(episodes.iter().map(|e| e.len()).sum::<usize>(), steps[k]);
         }
@@ -133,22 +137,6 @@ pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<Sta
         deploy_bytes_cameras: bytes[1],
         deploy_bytes_lowdim: bytes[0],
     })
-}
-
-/// The rollout's interface as the stages set it (`pipeline::rollout_spec`, one candidate).
-fn spec(exp: &Experiment) -> RolloutSpec {
-    RolloutSpec {
-        obs_keys: exp.policy.obs_keys().to_vec(),
-        cameras: exp.policy.cameras.clone(),
-        obs_horizon: exp.policy.obs_horizon.get() as usize,
-        action_horizon: exp.policy.action_horizon.get() as usize,
-        action_offset: exp.policy.obs_horizon.get() as usize - 1,
-        candidates: 1,
-        choice: rollout::Choice::Best,
-        task: exp.task.name().to_string(),
-        source: Source::Rollout,
-        producer: "bench".into(),
-    }
 }
 
 fn tempfile_dir() -> Result<std::path::PathBuf, StageError> {

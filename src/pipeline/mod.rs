@@ -201,11 +201,13 @@ impl Environment for Limited {
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
 const MAX_LIVE_ENVS: usize = 64;
 
-/// What a rollout of `exp`'s `policy` observes, executes and records, at `candidates` per
-/// decision picked by `choice` (deploy, evaluate and `pacl bench robot`).
+/// What a rollout of `exp`'s policy observes, executes and records, at `candidates` per
+/// decision picked by `choice` (deploy, evaluate, `pacl bench robot` and `pacl bench stages`):
+/// its first executed action is `action_offset` into the predicted sequence (a loaded policy's
+/// `opts.action_start()`).
 pub(crate) fn rollout_spec(
     exp: &Experiment,
-    policy: &DiffusionChunkPolicy,
+    action_offset: usize,
     candidates: usize,
     choice: rollout::Choice,
     source: Source,
@@ -216,7 +218,7 @@ pub(crate) fn rollout_spec(
         cameras: exp.policy.cameras.clone(),
         obs_horizon: exp.policy.obs_horizon.get() as usize,
         action_horizon: exp.policy.action_horizon.get() as usize,
-        action_offset: policy.opts.action_start(),
+        action_offset,
         candidates,
         choice,
         task: exp.task.name().to_string(),
@@ -690,7 +692,7 @@ impl PaclExecutor {
         let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
         // Deploy samples one chunk per decision (and reads no method).
         let choice = if candidates > 1 { methods::choice(exp) } else { rollout::Choice::Best };
-        let spec = rollout_spec(exp, policy, candidates, choice, source, producer);
+        let spec = rollout_spec(exp, policy.opts.action_start(), candidates, choice, source, producer);
         let bar = progress_bar(self.progress, seeds.len() as u64, what);
         let mut successes = done.iter().flatten().filter(|e| e.outcome == Outcome::Success).count();
         bar.inc((seeds.len() - left) as u64);

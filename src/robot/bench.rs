@@ -133,8 +133,14 @@ pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) 
     };
 
     // The async loop: one session, episodes one after another, as a robot runs them.
-    let spec =
-        crate::pipeline::rollout_spec(exp, &policy, opts.candidates, Choice::Best, Source::Rollout, "bench".into());
+    let spec = crate::pipeline::rollout_spec(
+        exp,
+        policy.opts.action_start(),
+        opts.candidates,
+        Choice::Best,
+        Source::Rollout,
+        "bench".into(),
+    );
     let envs = client::environments(&settings(RobotMode::Async, opts.steps), 1)?;
     let seeds: Vec<u64> = (0..opts.episodes as u64).collect();
     let scorer_ref = scorer.as_ref().map(|s| s as &dyn rollout::ChunkScorer);
