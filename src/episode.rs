@@ -183,6 +183,14 @@ pub trait Environment: Send {
     fn reset(&mut self, seed: u64) -> Observation;
     /// Applies one action (`action_dim` values in `[-1, 1]`) for one control step.
     fn step(&mut self, action: &[f32]) -> StepResult;
+    /// Resets to a recorded initial state instead of a seed's (robomimic's `states[0]` and
+    /// `model_file`, restored as robomimic's `reset_to` does), the episode recorded under `seed`;
+    /// its first observation. `None` for an environment that cannot restore one (the native
+    /// simulator, whose scenes are pacl's own): the default.
+    fn reset_to_state(&mut self, seed: u64, start: &RecordedStart) -> Option<Observation> {
+        let _ = (seed, start);
+        None
+    }
     /// The images of the cameras the environment was built with, rendered now for its current
     /// state, by camera name: for an environment that does not render into every observation
     /// (an evaluation renders only the frames its policy reads). None by default.
@@ -205,6 +213,14 @@ pub trait Environment: Send {
     fn realtime(&mut self) -> Option<&mut dyn RealtimeEnvironment> {
         None
     }
+}
+
+/// A recorded initial state: a flattened MuJoCo state and the MJCF model it belongs to (empty
+/// where the scene does not vary), as robomimic's datasets hold them (`states[0]`, `model_file`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedStart {
+    pub state: Vec<f64>,
+    pub model: String,
 }
 
 /// An environment that executes queued actions at its control rate on its own clock, whether or

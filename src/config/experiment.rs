@@ -8,7 +8,9 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::raw::ExperimentFile;
-use super::sections::{Backend, Conditioning, Critic, Data, Eval, Inference, Method, Policy, Pretrain, Robot, Task};
+use super::sections::{
+    Backend, Conditioning, Critic, Data, Eval, Inference, Method, Policy, Pretrain, Robosuite, Robot, Task,
+};
 
 /// One run's resolved configuration (written to `runs/<name>/<run_id>/config.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -43,6 +45,10 @@ pub struct Experiment {
     pub inference: Inference,
     pub eval: Eval,
     pub robot: Option<Robot>,
+    /// How `backend = "robosuite"` starts its bridges (`None` for the other backends); how the
+    /// run's episodes are executed, so [`Experiment::identity_json`] leaves it out of the run id.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robosuite: Option<Robosuite>,
 }
 
 /// `[actor]` with the conditioning decided.
@@ -93,12 +99,24 @@ impl Experiment {
             inference: file.inference.clone(),
             eval: file.eval.clone(),
             robot: file.robot.clone(),
+            robosuite: (file.backend == Backend::Robosuite).then(|| file.robosuite.clone()),
         }
     }
 
     /// The configuration as canonical JSON (sorted keys): what hashes are computed over.
     pub fn to_json(&self) -> serde_json::Value {
         serde_json::to_value(self).expect("an experiment serialises to JSON")
+    }
+
+    /// What the run id is the hash of: [`Experiment::to_json`] without what only says how the
+    /// run is executed (`robosuite`: its bridges' Python and worker count), as `--jobs` and
+    /// `[slurm]` enter no run id either.
+    pub fn identity_json(&self) -> serde_json::Value {
+        let mut json = self.to_json();
+        if let Some(fields) = json.as_object_mut() {
+            fields.remove("robosuite");
+        }
+        json
     }
 
     /// The value at a dotted field path of [`Experiment::to_json`], `null` when absent.
@@ -177,5 +195,24 @@ mod tests {
         assert_ne!(stable_hash("run", &a), stable_hash("stage", &a));
         assert_ne!(stable_hash("run", &a), stable_hash("run", &serde_json::json!({"b": 2})));
         assert_eq!(stable_hash("run", &a).len(), 16);
+    }
+
+    fn resolve(toml: &str) -> Experiment {
+        let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\ntask = \"lift\"\n{toml}")).unwrap();
+        Experiment::resolve(&file, 0)
+    }
+
+    #[test]
+    fn robosuite_bridges_are_kept_for_the_stages_but_enter_no_run_id() {
+        let default = resolve("backend = \"robosuite\"");
+        let more = resolve("backend = \"robosuite\"\n[robosuite]\nworkers = 4\npython = \"/opt/venv/bin/python\"");
+        assert_eq!(more.robosuite.as_ref().and_then(|r| r.workers).map(|w| w.get()), Some(4));
+        assert_ne!(default.to_json(), more.to_json(), "the stages (and a Slurm manifest) read them");
+        assert_eq!(default.identity_json(), more.identity_json());
+        assert!(default.identity_json().get("robosuite").is_none());
+        // Another backend never carries them, written or not.
+        let sim = resolve("[robosuite]\nworkers = 4");
+        assert_eq!(sim.robosuite, None);
+        assert_eq!(sim.to_json(), resolve("").to_json());
     }
 }

@@ -34,7 +34,7 @@ pub fn get(path: &str) -> Option<&'static Field> {
 }
 
 /// Whether a field may be a sweep axis: a value, not the experiment's identity, the sweep or
-/// the execution's resources (`[slurm]`, which no run reads).
+/// the execution's resources (`[slurm]`, `[robosuite]`, which enter no run id).
 pub fn sweepable(path: &str) -> bool {
     get(path).is_some_and(|f| !f.is_section)
         && !matches!(path, "name" | "seeds" | "description")
@@ -42,9 +42,10 @@ pub fn sweepable(path: &str) -> bool {
         && !is_execution(path)
 }
 
-/// Whether a field says how runs are executed (`[slurm]`), not what they compute.
+/// Whether a field says how runs are executed (`[slurm]`, `[robosuite]`'s bridges), not what
+/// they compute.
 pub fn is_execution(path: &str) -> bool {
-    path == "slurm" || path.starts_with("slurm.")
+    ["slurm", "robosuite"].iter().any(|s| path == *s || path.strip_prefix(s).is_some_and(|rest| rest.starts_with('.')))
 }
 
 /// The field path closest to `path` (for "did you mean").

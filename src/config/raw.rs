@@ -10,7 +10,7 @@ use std::num::NonZeroU32;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::sections::{Actor, Backend, Critic, Data, Eval, Inference, Policy, Pretrain, Robot, Slurm, Task};
+use super::sections::{Actor, Backend, Critic, Data, Eval, Inference, Policy, Pretrain, Robosuite, Robot, Slurm, Task};
 
 /// A pacl experiment: one task, its data, models and evaluation, and optionally a sweep that
 /// expands it into several runs.
@@ -70,6 +70,10 @@ pub struct ExperimentFile {
     /// The real robot; required when `backend = "robot"`.
     #[serde(default)]
     pub robot: Option<Robot>,
+    /// How `backend = "robosuite"` starts its bridge processes; not part of run ids or stage
+    /// keys.
+    #[serde(default)]
+    pub robosuite: Robosuite,
     /// Resources of each stage's job under `pacl run --engine slurm`; not part of run ids or
     /// stage keys.
     #[serde(default)]
@@ -142,6 +146,8 @@ pub struct Profile {
     pub eval: Option<Eval>,
     /// Overrides of `[robot]`.
     pub robot: Option<Robot>,
+    /// Overrides of `[robosuite]`.
+    pub robosuite: Option<Robosuite>,
     /// Overrides of `[slurm]`.
     pub slurm: Option<Slurm>,
     /// Overrides of `[sweep]` (an axis given here replaces the file's axis of the same name).

@@ -139,6 +139,10 @@ pub enum Backend {
     Sim,
     /// A real robot, configured in `[robot]`.
     Robot,
+    /// robomimic's tasks in robosuite 1.5.2 itself: pacl starts `bridges/robosuite` servers,
+    /// one process per parallel environment (`[robosuite]`), and drives them through the robot
+    /// protocol in `sync` mode; success is robosuite's own check (docs/robot.md).
+    Robosuite,
 }
 
 /// Skill of the scripted demonstrator that stands in for the human operators of `D_h`.
@@ -590,11 +594,35 @@ pub struct Eval {
     pub episodes: NonZeroU32,
     /// Seed of the evaluation initial states, shared by every method so comparisons are paired.
     pub seed: u64,
+    /// Where evaluation episodes start: `seeds` (drawn from `eval.seed`) or `dataset` (the
+    /// recorded initial states of `data.source`'s robomimic demos, in order; robosuite only).
+    #[serde(skip_serializing_if = "EvalStarts::is_seeds")]
+    pub starts: EvalStarts,
 }
 
 impl Default for Eval {
     fn default() -> Self {
-        Eval { episodes: nz(250), seed: 100_000 }
+        Eval { episodes: nz(250), seed: 100_000, starts: EvalStarts::Seeds }
+    }
+}
+
+/// Where evaluation episodes start.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalStarts {
+    /// Initial states drawn from `eval.seed` (episode `i` from its own seed).
+    #[default]
+    Seeds,
+    /// The recorded initial states (`states[0]` and `model_file`) of `data.source`'s robomimic
+    /// demos, episode `i` from demo `i` of the file (its filter applied): robomimic's starts,
+    /// restored by robosuite (`backend = "robosuite"`).
+    Dataset,
+}
+
+impl EvalStarts {
+    // Left out of run ids at the default, so adding it moved no id or key.
+    fn is_seeds(&self) -> bool {
+        *self == EvalStarts::Seeds
     }
 }
 
@@ -706,6 +734,36 @@ impl Default for Robot {
             watchdog_ms: 1000,
             grace_s: 30.0,
         }
+    }
+}
+
+/// `[robosuite]`: how `backend = "robosuite"` starts its environments: the bridge processes
+/// (`python -m pacl_robosuite`, one robosuite environment each) that a rollout stage starts when
+/// it runs and stops when it ends. How episodes are run, not what they compute: not part of run
+/// ids or stage keys (the backend is).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Robosuite {
+    /// The Python that has the bridge installed (`bridges/robosuite/setup.sh` makes
+    /// `bridges/robosuite/.venv`); a relative path is taken from the current directory.
+    pub python: String,
+    /// Bridge processes (environments run at once) per rollout stage; default: `pacl run
+    /// --jobs`, at most one per episode.
+    pub workers: Option<NonZeroU32>,
+    /// Seconds a bridge may take to start serving (robosuite builds its scene and compiles its
+    /// controllers first: 10 to 25 s on a loaded 2-core machine).
+    pub startup_s: f64,
+    /// Milliseconds one robosuite step may take to answer before the episode is abandoned and
+    /// run again (the bridge then gets `grace_s` to answer again).
+    pub watchdog_ms: u64,
+}
+
+/// Where `bridges/robosuite/setup.sh` puts the bridge's Python, from the project's root.
+pub const DEFAULT_ROBOSUITE_PYTHON: &str = "bridges/robosuite/.venv/bin/python";
+
+impl Default for Robosuite {
+    fn default() -> Self {
+        Robosuite { python: DEFAULT_ROBOSUITE_PYTHON.into(), workers: None, startup_s: 120.0, watchdog_ms: 10_000 }
     }
 }
 

@@ -66,7 +66,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             note: Some(note),
         });
     }
-    if !exp.policy.cameras.is_empty() && !crate::sim::RENDER_BUILT {
+    if exp.backend == Backend::Robosuite {
+        out.extend(robosuite_problems(exp));
+    }
+    if !exp.policy.cameras.is_empty() && !crate::sim::RENDER_BUILT && exp.backend != Backend::Robosuite {
         out.push(Problem {
             path: "policy.cameras",
             message: format!(
@@ -81,8 +84,9 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             )),
         });
     }
-    // The observation keys the simulated task has (a typo would fail the pretrain stage).
-    if exp.backend == Backend::Sim
+    // The observation keys the simulated task has (a typo would fail the pretrain stage); the
+    // robosuite bridge serves the same keys (robosuite's names).
+    if matches!(exp.backend, Backend::Sim | Backend::Robosuite)
         && let Ok(task) = crate::sim::TaskId::try_from(exp.task.clone())
     {
         let known = task.low_dim_keys();
@@ -118,7 +122,90 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             });
         }
     }
-    out.extend(source_problems(exp));
+    let source = source_problems(exp);
+    if source.is_empty() {
+        out.extend(start_problems(exp));
+    }
+    out.extend(source);
+    out
+}
+
+/// `eval.starts = "dataset"`: `data.source`'s demos must record robosuite starts, at least one
+/// per evaluation episode (the file itself is `source_problems`' to judge first).
+fn start_problems(exp: &Experiment) -> Vec<Problem> {
+    use crate::formats::{self, DatasetSource};
+    let source = exp.data.source.as_deref().unwrap_or_default();
+    let dataset = DatasetSource::parse(source);
+    if exp.eval.starts != super::sections::EvalStarts::Dataset
+        || !matches!(dataset, DatasetSource::Robomimic { .. })
+        || !formats::HDF5_BUILT
+    {
+        return vec![];
+    }
+    let problem = |message: String| Problem { path: "eval.starts", message, note: None };
+    match formats::recorded_starts(&dataset) {
+        Err(e) => vec![problem(format!("the recorded starts of `data.source`: {e}"))],
+        Ok(starts) if starts.len() < exp.eval.episodes.get() as usize => vec![problem(format!(
+            "`{source}` records {} starts, `eval.episodes` asks for {}",
+            starts.len(),
+            exp.eval.episodes
+        ))],
+        Ok(_) => vec![],
+    }
+}
+
+/// What `backend = "robosuite"` cannot run: a task robosuite's bridge does not serve, ToolHang
+/// without a dataset (`D_h` comes from pacl's native operators, which have no ToolHang), camera
+/// observations (the bridge renders only with an offscreen GL, untested), and a
+/// `robosuite.python` without the bridge (`robot::robosuite::probe` imports it once).
+fn robosuite_problems(exp: &Experiment) -> Vec<Problem> {
+    let mut out = Vec::new();
+    let served =
+        names("task", |t: Task| matches!(t, Task::Lift | Task::Can | Task::Square | Task::Transport | Task::ToolHang));
+    match &exp.task {
+        Task::Robot(name) => out.push(Problem {
+            path: "task",
+            message: format!("the robosuite backend serves robomimic's tasks ({served}), not `{name}`"),
+            note: Some("a task of your own runs with `backend = \"robot\"`".into()),
+        }),
+        task if !simulated(task) && exp.data.source.as_deref().is_none_or(|s| s.trim().is_empty()) => {
+            out.push(Problem {
+                path: "task",
+                message: format!(
+                    "task `{task}` with `backend = \"robosuite\"` needs `data.source`: its D_h would come from pacl's \
+                     native operator, which {task} does not have in this build"
+                ),
+                note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
+            })
+        }
+        _ => {}
+    }
+    if !exp.policy.cameras.is_empty() {
+        out.push(Problem {
+            path: "policy.cameras",
+            message: format!(
+                "camera observations are not served by `backend = \"robosuite\"` in this build (`cameras = {:?}`)",
+                exp.policy.cameras
+            ),
+            note: Some(
+                "the bridge renders only through an offscreen GL (MUJOCO_GL=egl or osmesa), untested here; \
+                 a low-dim policy (`cameras = []`) runs, or image policies on `backend = \"sim\"`"
+                    .into(),
+            ),
+        });
+    }
+    let python = exp.robosuite.as_ref().map_or(super::sections::DEFAULT_ROBOSUITE_PYTHON, |r| r.python.as_str());
+    if let Err(message) = crate::robot::robosuite::probe(python) {
+        out.push(Problem {
+            path: "robosuite.python",
+            message,
+            note: Some(format!(
+                "make the bridge's virtual environment with `bridges/robosuite/setup.sh` (robosuite 1.5.2 from \
+                 PyPI; it makes {}), or point robosuite.python at a Python that has it",
+                super::sections::DEFAULT_ROBOSUITE_PYTHON
+            )),
+        });
+    }
     out
 }
 
@@ -182,6 +269,39 @@ mod tests {
     fn paths(toml: &str) -> Vec<&'static str> {
         let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\n{toml}")).unwrap();
         check(&Experiment::resolve(&file, 0)).into_iter().map(|p| p.path).collect()
+    }
+
+    #[test]
+    fn robosuite_refuses_what_its_bridge_cannot_serve_and_a_python_without_it() {
+        // `/bin/true` answers the bridge's import probe as a Python that has it would.
+        let run = |task: &str, extra: &str, python: &str| {
+            paths(&format!("task = \"{task}\"\nbackend = \"robosuite\"\n{extra}\n[robosuite]\npython = \"{python}\""))
+        };
+        let (ok, missing) = ("/bin/true", "/nonexistent/bin/python");
+        for task in ["lift", "can", "square", "transport"] {
+            assert_eq!(run(task, "", ok), Vec::<&str>::new(), "{task}");
+        }
+        assert_eq!(run("lift", "", missing), ["robosuite.python"]);
+        assert_eq!(run("pick_cup", "max_steps = 100", ok), ["task"]);
+        // ToolHang: served by the bridge, but its D_h has to come from a dataset.
+        assert_eq!(run("tool_hang", "", ok), ["task"]);
+        assert_eq!(
+            run("lift", "[policy]\ncameras = [\"agentview\"]", ok),
+            ["policy.cameras"],
+            "images are not served, whatever the build"
+        );
+        assert_eq!(run("lift", "[policy]\nobs_keys = [\"robot0_eef_pos\", \"cube_pos\"]", ok), ["policy.obs_keys"]);
+        let file: ExperimentFile = toml::from_str(&format!(
+            "name = \"t\"\ntask = \"lift\"\nbackend = \"robosuite\"\n[robosuite]\npython = \"{missing}\""
+        ))
+        .unwrap();
+        let problem = check(&Experiment::resolve(&file, 0)).remove(0);
+        assert!(
+            problem.message.starts_with("cannot run the robosuite bridge's Python `/nonexistent/bin/python`"),
+            "{}",
+            problem.message
+        );
+        assert!(problem.note.unwrap().contains("bridges/robosuite/setup.sh"));
     }
 
     #[test]

@@ -217,7 +217,7 @@ pub(super) fn expand(file: &ExperimentFile, axes: &[Axis], layers: &Layers) -> R
                 }
                 errors.push(d);
             }
-            let run_id = stable_hash("run", &experiment.to_json());
+            let run_id = stable_hash("run", &experiment.identity_json());
             let mut axes_of_run = axis_values.clone();
             axes_of_run.insert("seed".to_string(), Value::from(seed));
             if let Some(&other) = ids.get(&run_id) {

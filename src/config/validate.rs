@@ -94,7 +94,36 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 }
             }
         }
-        (Backend::Sim, _) => {}
+        (Backend::Sim | Backend::Robosuite, _) => {}
+    }
+    if exp.eval.starts == super::sections::EvalStarts::Dataset {
+        if exp.backend != Backend::Robosuite {
+            push(Problem {
+                path: "eval.starts",
+                message: "`eval.starts = \"dataset\"` restores robosuite states: it needs `backend = \"robosuite\"`"
+                    .into(),
+                note: Some(
+                    "pacl's native simulator and a robot start episodes from seeds; `starts = \"seeds\"` there".into(),
+                ),
+            });
+        }
+        let source = exp.data.source.as_deref().unwrap_or("");
+        if !matches!(crate::formats::DatasetSource::parse(source), crate::formats::DatasetSource::Robomimic { .. }) {
+            push(Problem {
+                path: "eval.starts",
+                message: "`eval.starts = \"dataset\"` reads the recorded starts of `data.source`, which names no robomimic HDF5 file".into(),
+                note: Some("set data.source = \"FILE.hdf5\" (or \"FILE.hdf5#filter\")".into()),
+            });
+        }
+    }
+    if let Some(rs) = &exp.robosuite {
+        if rs.python.trim().is_empty() {
+            push(problem("robosuite.python", "`robosuite.python` is empty: the bridge's Python is needed"));
+        }
+        positive(&mut push, "robosuite.startup_s", rs.startup_s);
+        if rs.watchdog_ms == 0 {
+            push(problem("robosuite.watchdog_ms", "`robosuite.watchdog_ms` must be positive"));
+        }
     }
 
     // A robot's own task has no default horizon (`Experiment::resolve` leaves 0; with the
@@ -322,6 +351,20 @@ mod tests {
         );
         assert_eq!(paths("backend = \"robot\"\n[robot]\naddress = \"10.0.0.2\"\nidentity = \"i\""), ["robot.address"]);
         assert_eq!(paths("backend = \"robot\"\n[robot]\naddress = []\nidentity = \"i\""), ["robot.address"]);
+        // robosuite's bridges and recorded starts.
+        assert_eq!(paths("backend = \"robosuite\""), Vec::<&str>::new());
+        assert_eq!(paths("backend = \"robosuite\"\n[robosuite]\nstartup_s = 0"), ["robosuite.startup_s"]);
+        assert_eq!(paths("backend = \"robosuite\"\n[robosuite]\nwatchdog_ms = 0"), ["robosuite.watchdog_ms"]);
+        assert_eq!(paths("backend = \"robosuite\"\n[robosuite]\npython = \"\""), ["robosuite.python"]);
+        let starts = "[data]\nsource = \"demos.hdf5#train\"\n[eval]\nstarts = \"dataset\"";
+        assert_eq!(paths(&format!("backend = \"robosuite\"\n{starts}")), Vec::<&str>::new());
+        assert_eq!(paths(starts), ["eval.starts"], "the native simulator cannot restore robosuite states");
+        assert_eq!(
+            paths("backend = \"robosuite\"\n[data]\nsource = \"demos/\"\n[eval]\nstarts = \"dataset\""),
+            ["eval.starts"],
+            "episode files record no robosuite states"
+        );
+        assert_eq!(paths("backend = \"robosuite\"\n[eval]\nstarts = \"dataset\""), ["eval.starts"]);
         assert_eq!(paths("[critic]\nexpectile = 1.0"), ["critic.expectile"]);
         assert_eq!(paths("[policy]\nn_groups = 7"), ["policy.n_groups"]);
         assert_eq!(paths("[actor]\nmethod = \"idql\"\n[inference]\ncandidates = 1"), ["inference.candidates"]);

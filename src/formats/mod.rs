@@ -179,6 +179,34 @@ fn inspect_robomimic(file: &Path, _filter: Option<&str>) -> Result<Summary, Form
     Err(not_built(file))
 }
 
+/// The recorded initial states of the demos `source` selects, in order (`eval.starts =
+/// "dataset"`): robomimic files only, the others record no simulator state.
+pub fn recorded_starts(source: &DatasetSource) -> Result<Vec<crate::episode::RecordedStart>, FormatError> {
+    match source {
+        DatasetSource::Robomimic { file, filter } => recorded_starts_robomimic(file, filter.as_deref()),
+        DatasetSource::EpisodeDir(path) | DatasetSource::LeRobot(path) => Err(FormatError::NotBuilt {
+            path: path.clone(),
+            message: "records no simulator states to start from (robomimic HDF5 files do)".into(),
+        }),
+    }
+}
+
+#[cfg(feature = "hdf5")]
+fn recorded_starts_robomimic(
+    file: &Path,
+    filter: Option<&str>,
+) -> Result<Vec<crate::episode::RecordedStart>, FormatError> {
+    robomimic::recorded_starts(file, filter)
+}
+
+#[cfg(not(feature = "hdf5"))]
+fn recorded_starts_robomimic(
+    file: &Path,
+    _filter: Option<&str>,
+) -> Result<Vec<crate::episode::RecordedStart>, FormatError> {
+    Err(not_built(file))
+}
+
 /// robosuite's environment name of a task (robomimic's `env_args.env_name`).
 pub fn robosuite_env(task: &Task) -> Option<&'static str> {
     match task {

@@ -162,6 +162,44 @@ pub fn inspect(path: &Path, filter: Option<&str>) -> Result<Summary, FormatError
     Ok(Summary { task: task_of(&args.env_name), task_name: Some(args.env_name), obs_keys, episodes: selected.len() })
 }
 
+/// The recorded initial state of each demo of `path` that `filter` selects, in the order
+/// [`read`] gives them: `states[0]` (robosuite's flattened MuJoCo state) and the demo's
+/// `model_file` attribute (its MJCF; empty when the file has none). A file of pacl's own export,
+/// whose `states` are pacl's simulator's (`pacl_states` in `env_args`), is refused: robosuite
+/// cannot restore them.
+pub fn recorded_starts(path: &Path, filter: Option<&str>) -> Result<Vec<crate::episode::RecordedStart>, FormatError> {
+    let file = open(path)?;
+    let data = file.group("data").map_err(|_| bad(path, "data", "no `data` group (not a robomimic dataset)"))?;
+    let text = read_string_attr(path, &data, "env_args", "data")?;
+    let raw: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| bad(path, "data/env_args", format!("not robomimic's env_args JSON: {e}")))?;
+    if raw.get("pacl_states").is_some() {
+        return Err(bad(
+            path,
+            "data/env_args",
+            "its `states` are pacl's own simulator's (`pacl_states`: a pacl export), which robosuite cannot restore",
+        ));
+    }
+    let (selected, _) = select(path, &file, filter)?;
+    let mut out = Vec::with_capacity(selected.len());
+    for name in &selected {
+        let part = format!("data/{name}/states");
+        let ds = file.dataset(&part).map_err(|_| bad(path, &part, "missing: the demo has no recorded states"))?;
+        let shape = ds.shape();
+        if shape.len() != 2 || shape[0] == 0 {
+            return Err(bad(path, &part, format!("shape {shape:?}, expected [T, state_dim] with T > 0")));
+        }
+        let values = ds.read_raw::<f64>().map_err(h5(path, &part))?;
+        let demo = file.group(&format!("data/{name}")).map_err(h5(path, &part))?;
+        let model = match demo.attr("model_file") {
+            Ok(_) => read_string_attr(path, &demo, "model_file", &format!("data/{name}"))?,
+            Err(_) => String::new(),
+        };
+        out.push(crate::episode::RecordedStart { state: values[..shape[1]].to_vec(), model });
+    }
+    Ok(out)
+}
+
 /// A `[T, ...]` float dataset as `f32` values and its shape.
 fn read_floats(
     path: &Path,

@@ -89,7 +89,7 @@ pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<Sta
             let offset = e.policy.obs_horizon.get() as usize - 1;
             let spec = rollout_spec(e, offset, 1, rollout::Choice::Best, Source::Rollout, "bench".into());
             let rollouts = |cameras: &sim::Cameras| -> Result<Vec<Episode>, StageError> {
-                let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), cameras)?;
+                let envs = environments(e, seeds.len().clamp(1, MAX_LIVE_ENVS), 1, cameras)?;
                 let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
                     .map_err(|failure| StageError::Other(Box::new(failure)))?;
                 Ok(episodes)

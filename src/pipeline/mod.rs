@@ -20,6 +20,7 @@ pub mod resume;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -27,7 +28,7 @@ use serde::Serialize;
 
 use crate::config::{Conditioning, CriticVariant, Experiment};
 use crate::dataset::{ChunkDataset, DataPart, StepRef, TdRules};
-use crate::episode::{Environment, Episode, Observation, Outcome, Source, StepResult};
+use crate::episode::{Environment, Episode, Fault, Observation, Outcome, RecordedStart, Source, StepResult};
 use crate::episode_file;
 use crate::formats;
 use crate::methods;
@@ -198,6 +199,46 @@ impl Environment for Limited {
     }
 }
 
+/// An environment whose episodes start from recorded states (`eval.starts = "dataset"`): the
+/// episode of seed `s` from `starts[s]`, restored by the environment, which faults (the stage
+/// fails) if it cannot restore one.
+struct FromRecorded {
+    inner: Box<dyn Environment>,
+    starts: Arc<BTreeMap<u64, RecordedStart>>,
+    fault: Option<Fault>,
+}
+
+impl Environment for FromRecorded {
+    fn action_dim(&self) -> usize {
+        self.inner.action_dim()
+    }
+    fn horizon(&self) -> usize {
+        self.inner.horizon()
+    }
+    fn control_hz(&self) -> f64 {
+        self.inner.control_hz()
+    }
+    fn reset(&mut self, seed: u64) -> Observation {
+        let Some(start) = self.starts.get(&seed) else { return self.inner.reset(seed) };
+        self.inner.reset_to_state(seed, start).unwrap_or_else(|| {
+            self.fault = Some(Fault::Failed("this environment cannot restore a recorded state (eval.starts)".into()));
+            Observation::default()
+        })
+    }
+    fn step(&mut self, action: &[f32]) -> StepResult {
+        self.inner.step(action)
+    }
+    fn render(&mut self) -> BTreeMap<String, crate::episode::Image> {
+        self.inner.render()
+    }
+    fn take_fault(&mut self) -> Option<Fault> {
+        self.fault.take().or_else(|| self.inner.take_fault())
+    }
+    fn episode_end(&mut self) -> Option<crate::episode::EnvironmentEnd> {
+        self.inner.episode_end()
+    }
+}
+
 /// How many episodes a rollout stage runs at once (the batch of one policy call).
 const MAX_LIVE_ENVS: usize = 64;
 
@@ -234,10 +275,19 @@ fn recorded_cameras(exp: &Experiment) -> sim::Cameras {
 }
 
 /// `n` environments of the experiment's backend; simulated ones render `cameras` into every
-/// observation (a robot sends what it has).
-fn environments(exp: &Experiment, n: usize, cameras: &sim::Cameras) -> Result<Vec<Box<dyn Environment>>, StageError> {
+/// observation (a robot sends what it has). robosuite's are bridges started now, `jobs` of them
+/// unless `robosuite.workers` says otherwise, stopped when the environments are dropped.
+fn environments(
+    exp: &Experiment,
+    n: usize,
+    jobs: usize,
+    cameras: &sim::Cameras,
+) -> Result<Vec<Box<dyn Environment>>, StageError> {
     if let Some(settings) = robot::client::RobotSettings::of(exp) {
         return Ok(robot::client::environments(&settings, n)?);
+    }
+    if exp.backend == crate::config::Backend::Robosuite {
+        return Ok(robot::robosuite::environments(exp, n, jobs)?);
     }
     let compiled = sim::compile(sim::TaskId::try_from(exp.task.clone())?)?;
     (0..n)
@@ -540,7 +590,9 @@ impl PaclExecutor {
             let max_attempts = 4 * wanted as u64 + 16;
             let robot_settings = robot::client::RobotSettings::of(exp);
             // The simulated task, its scene and cameras; none for a robot, whose own
-            // demonstrator runs there (its task may be one only the robot knows).
+            // demonstrator runs there (its task may be one only the robot knows). robosuite's
+            // bridge has no demonstrator: under `backend = "robosuite"`, D_h without a
+            // `data.source` is the native operators' (docs/robot.md).
             let simulated = match robot_settings {
                 Some(_) => None,
                 None => {
@@ -681,6 +733,7 @@ impl PaclExecutor {
         what: &str,
         kept: resume::Kept,
         cameras: &sim::Cameras,
+        starts: &Arc<BTreeMap<u64, RecordedStart>>,
     ) -> Result<(Vec<Episode>, Option<DecisionRecord>), StageError> {
         let done = kept.rollout_episodes(seeds)?;
         let left = done.iter().filter(|e| e.is_none()).count();
@@ -689,7 +742,16 @@ impl PaclExecutor {
         // Rendering is part of a step, so it runs in parallel the same way (each rayon thread
         // keeps its own renderer, `sim::mj`). A finished rollout needs no environment (nor its
         // robot).
-        let envs = if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), cameras)? };
+        let mut envs =
+            if left == 0 { Vec::new() } else { environments(exp, left.clamp(1, MAX_LIVE_ENVS), self.jobs, cameras)? };
+        if !starts.is_empty() {
+            envs = envs
+                .into_iter()
+                .map(|inner| {
+                    Box::new(FromRecorded { inner, starts: Arc::clone(starts), fault: None }) as Box<dyn Environment>
+                })
+                .collect();
+        }
         // Deploy samples one chunk per decision (and reads no method).
         let choice = if candidates > 1 { methods::choice(exp) } else { rollout::Choice::Best };
         let spec = rollout_spec(exp, policy.opts.action_start(), candidates, choice, source, producer);
@@ -727,8 +789,19 @@ impl PaclExecutor {
         // D_s and D_f are recorded with the cameras the policy's experiment names, every step.
         let cameras = recorded_cameras(exp);
         let kept = resume::Kept::new(ctx.partial_dir);
-        let (episodes, _) =
-            self.rollouts(exp, &seeds, &policy, None, 1, Source::Rollout, producer, "deploy", kept, &cameras)?;
+        let (episodes, _) = self.rollouts(
+            exp,
+            &seeds,
+            &policy,
+            None,
+            1,
+            Source::Rollout,
+            producer,
+            "deploy",
+            kept,
+            &cameras,
+            &Arc::default(),
+        )?;
         let summary = write_episodes(ctx.output_dir, &episodes, seeds)?;
         tracing::info!(episodes = summary.episodes, successes = summary.successes, "deployment rollouts");
         Ok(())
@@ -891,6 +964,27 @@ impl PaclExecutor {
         // the policy reads: the policy's cameras for the last `H_o` frames before each decision
         // (the rollout asks), nothing for a low-dim policy.
         let rendered = recorded_cameras(exp).on_demand();
+        // `eval.starts = "dataset"`: episode i from the dataset's demo i (`check` made sure it
+        // has enough); its seed stays the episode's name.
+        let starts: BTreeMap<u64, RecordedStart> = match exp.eval.starts {
+            crate::config::EvalStarts::Seeds => BTreeMap::new(),
+            crate::config::EvalStarts::Dataset => {
+                let source = formats::DatasetSource::parse(exp.data.source.as_deref().unwrap_or_default());
+                let recorded = formats::recorded_starts(&source)?;
+                if recorded.len() < seeds.len() {
+                    return Err(StageError::Other(
+                        format!(
+                            "`{}` records {} starts, eval.episodes is {}",
+                            exp.data.source.as_deref().unwrap_or_default(),
+                            recorded.len(),
+                            seeds.len()
+                        )
+                        .into(),
+                    ));
+                }
+                seeds.iter().copied().zip(recorded).collect()
+            }
+        };
         let (episodes, decision) = self.rollouts(
             exp,
             &seeds,
@@ -902,6 +996,7 @@ impl PaclExecutor {
             "evaluate",
             kept,
             &rendered,
+            &Arc::new(starts),
         )?;
         let summary = CollectionSummary::of(&episodes, seeds);
         // Episodes of unknown outcome are reported beside the rate, not counted in it.
@@ -919,8 +1014,9 @@ impl PaclExecutor {
             candidates: candidates as u32,
             seconds: started.elapsed().as_secs_f64(),
         };
-        if robot::client::RobotSettings::of(exp).is_some() {
-            // A robot's evaluation episodes are data too (for `pacl label`, for analysis).
+        if exp.backend != crate::config::Backend::Sim {
+            // A robot's evaluation episodes are data too (for `pacl label`, for analysis), and
+            // robosuite's (the native simulator's can be run again from their seeds).
             write_episode_files(ctx.output_dir, &episodes)?;
         }
         tracing::info!(success_rate = ci.rate, ci_low = ci.low, ci_high = ci.high, "evaluation");

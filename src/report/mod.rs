@@ -116,7 +116,7 @@ fn kebab(value: impl serde::Serialize) -> String {
 /// The configuration a run belongs to: the stable hash of its resolved configuration without
 /// `seed`, so that the runs of one sweep point over several seeds share it.
 pub fn config_id(experiment: &Experiment) -> String {
-    let mut json = experiment.to_json();
+    let mut json = experiment.identity_json();
     json.as_object_mut().expect("an experiment is a JSON object").remove("seed");
     crate::config::stable_hash("config", &json)
 }
@@ -131,7 +131,12 @@ pub fn rows(runs: &[StoredRun]) -> Result<Vec<ResultRow>, ReportError> {
         out.push(ResultRow {
             experiment: e.name.clone(),
             run_id: run.run_id.clone(),
-            task: e.task.name().to_string(),
+            // robosuite's runs of a task are another column of the methods × tasks layout than
+            // the native simulator's: the two side by side are the simulator's fidelity gap.
+            task: match e.backend {
+                crate::config::Backend::Robosuite => format!("{} (robosuite)", e.task.name()),
+                crate::config::Backend::Sim | crate::config::Backend::Robot => e.task.name().to_string(),
+            },
             method: kebab(e.actor.method),
             critic: crate::methods::critic(e).map_or_else(|| "-".into(), |c| kebab(c.variant)),
             conditioning: kebab(e.actor.conditioning),

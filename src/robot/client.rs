@@ -23,7 +23,7 @@ use super::{
 use crate::config::{Backend, ChunkBlending, Experiment, RobotMode};
 use crate::episode::{
     EPISODE_SCHEMA_VERSION, Environment, EnvironmentEnd, Episode, EpisodeMeta, Executed, Fault, Observation, Outcome,
-    RealtimeEnvironment, RobotEpisode, Source, StepResult, Timing,
+    RealtimeEnvironment, RecordedStart, RobotEpisode, Source, StepResult, Timing,
 };
 
 /// The client-side safety limits (`[robot]`'s), applied to every action before it is sent.
@@ -400,6 +400,12 @@ impl RobotEnv {
 
     /// Starts an episode from `seed` in `mode`: its first observation becomes [`Self::last`].
     fn begin(&mut self, seed: u64, mode: ControlMode) -> Result<(), Fault> {
+        self.begin_from(seed, mode, None)
+    }
+
+    /// [`Self::begin`], from a recorded state instead of the seed's when `start` is given (the
+    /// robot restores it, or refuses).
+    fn begin_from(&mut self, seed: u64, mode: ControlMode, start: Option<&RecordedStart>) -> Result<(), Fault> {
         self.seed = seed;
         self.last_stamp = 0.0;
         self.chunk = 0;
@@ -412,8 +418,8 @@ impl RobotEnv {
             seed,
             prompt: String::new(),
             max_steps: self.horizon as u32,
-            initial_state: Vec::new(),
-            initial_model: String::new(),
+            initial_state: start.map(|s| s.state.clone()).unwrap_or_default(),
+            initial_model: start.map(|s| s.model.clone()).unwrap_or_default(),
             mode,
             blending: self.settings.blending,
         };
@@ -453,6 +459,13 @@ impl Environment for RobotEnv {
             self.fault = Some(fault);
         }
         self.last.clone()
+    }
+
+    fn reset_to_state(&mut self, seed: u64, start: &RecordedStart) -> Option<Observation> {
+        if let Err(fault) = self.begin_from(seed, ControlMode::Sync, Some(start)) {
+            self.fault = Some(fault);
+        }
+        Some(self.last.clone())
     }
 
     fn step(&mut self, action: &[f32]) -> StepResult {

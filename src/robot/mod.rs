@@ -12,11 +12,15 @@
 //!   control loop executes queued chunks on its own clock), the client-side safety limits and
 //!   watchdog, the sessions shared under a robot's `max_sessions`, and recorded demonstrations.
 //!
+//! - [`robosuite`] starts robosuite bridges for `backend = "robosuite"` and drives them as
+//!   robots in `sync` mode.
+//!
 //! docs/robot.md describes the exchange, the limits and what is and is not built.
 
 pub mod bench;
 pub mod client;
 pub mod prompt;
+pub mod robosuite;
 pub mod sim_server;
 pub mod wire;
 
@@ -270,6 +274,9 @@ pub enum RobotError {
     Rejected { address: String, message: String },
     #[error("could not serve the robot protocol: {0}")]
     Serve(String),
+    /// A robosuite bridge pacl started (`backend = "robosuite"`) did not come up.
+    #[error("the robosuite bridge `{command}` did not start: {message}")]
+    Bridge { command: String, message: String },
 }
 
 impl From<RobotError> for crate::runner::StageError {

@@ -244,7 +244,9 @@ pub static STAGES: [StageSpec; 7] = [
         kind: S::Evaluate,
         version: 5,
         runs_when: When::Always,
-        reads: &["task", "backend", "robot", "max_steps", "inference", "eval"],
+        // `data.source` only with `eval.starts = "dataset"`, whose starts it reads
+        // ([`read_value`]).
+        reads: &["task", "backend", "robot", "max_steps", "inference", "eval", "data.source"],
         // Demos and deploy for the seeds they used: evaluation refuses to reuse one.
         inputs: &[
             (S::Demos, When::Always),
@@ -302,10 +304,31 @@ const ROBOT_REACH: [&str; 3] = ["address", "watchdog_ms", "grace_s"];
 /// the key meant before (the image encoder's defaults), so they move no existing key.
 const ENTERS_WHEN_SET: [&str; 2] = ["policy.crop_size", "policy.image_encoder_width"];
 
-/// The value of a read field as it enters a key: `robot` without where it is reached, and
-/// `data.source` with a digest of what it names.
-fn key_value(path: &str, value: serde_json::Value) -> serde_json::Value {
+/// Whether `kind` reads `path` only in some runs, and so leaves it out of its key in the others
+/// (the evaluate stage's `data.source`, read for `eval.starts = "dataset"`: added after keys
+/// existed, it moved no key of a run that starts from seeds).
+fn read_only_when_used(kind: StageKind, path: &str) -> bool {
+    kind == StageKind::Evaluate && path == "data.source"
+}
+
+/// The value of `path` as `kind`'s key reads it from `json` (the run's [`stage_view`]): `null`
+/// where the run does not use it ([`read_only_when_used`]), else [`key_value`].
+fn read_value(exp: &Experiment, kind: StageKind, path: &str, json: &serde_json::Value) -> serde_json::Value {
+    if read_only_when_used(kind, path) && exp.eval.starts == crate::config::EvalStarts::Seeds {
+        return serde_json::Value::Null;
+    }
+    key_value(kind, path, crate::config::experiment::lookup(json, path))
+}
+
+/// The value of a read field as it enters `kind`'s key: `robot` without where it is reached,
+/// `data.source` with a digest of what it names, and the demos stage's `backend = "robosuite"`
+/// as `sim`: robosuite's bridge has no demonstrator, so its `D_h` is the native simulator's (or
+/// `data.source`'s), the same episodes, and a policy pretrained on them is evaluated on both.
+fn key_value(kind: StageKind, path: &str, value: serde_json::Value) -> serde_json::Value {
     match (path, value) {
+        ("backend", serde_json::Value::String(backend)) if kind == StageKind::Demos && backend == "robosuite" => {
+            serde_json::Value::String("sim".into())
+        }
         ("robot", serde_json::Value::Object(mut fields)) => {
             for field in ROBOT_REACH {
                 fields.remove(field);
@@ -353,8 +376,10 @@ fn stages_with_labels(exp: &Experiment, manifest: &dyn Fn(StageKind, &str) -> Op
         let reads: BTreeMap<String, serde_json::Value> = spec
             .reads
             .iter()
-            .map(|path| (path.to_string(), key_value(path, crate::config::experiment::lookup(&json, path))))
-            .filter(|(path, value)| !(value.is_null() && ENTERS_WHEN_SET.contains(&path.as_str())))
+            .map(|path| (path.to_string(), read_value(exp, spec.kind, path, &json)))
+            .filter(|(path, value)| {
+                !(value.is_null() && (ENTERS_WHEN_SET.contains(&path.as_str()) || read_only_when_used(spec.kind, path)))
+            })
             .collect();
         let inputs: BTreeMap<StageKind, StageKey> = spec
             .inputs
@@ -589,6 +614,28 @@ mod tests {
             assert_ne!(key(&here, kind), key(&other, kind), "{kind} records the robot's identity");
             assert_ne!(key(&here, kind), key(&base, kind), "{kind} records the backend");
         }
+
+        // robosuite: the demos (native, or data.source's) and the pretrained policy are the
+        // simulator's; what runs episodes records the backend; the bridges' settings no key.
+        let robosuite = exp("backend = \"robosuite\"");
+        let workers = exp("backend = \"robosuite\"\n[robosuite]\nworkers = 3\npython = \"/opt/py\"\nstartup_s = 9");
+        assert_eq!(stages_of(&robosuite), stages_of(&workers), "[robosuite] enters no key");
+        for kind in [S::Demos, S::Pretrain] {
+            assert_eq!(key(&robosuite, kind), key(&base, kind), "{kind} is the simulator's");
+        }
+        assert_ne!(key(&robosuite, S::Evaluate), key(&base, S::Evaluate), "evaluate records the backend");
+        // Recorded starts: evaluate reads data.source (its contents) then, and only then.
+        let sourced = exp("backend = \"robosuite\"\n[data]\nsource = \"demos.hdf5\"");
+        let started = exp("backend = \"robosuite\"\n[data]\nsource = \"demos.hdf5\"\n[eval]\nstarts = \"dataset\"");
+        let other_file = exp("backend = \"robosuite\"\n[data]\nsource = \"other.hdf5\"\n[eval]\nstarts = \"dataset\"");
+        let from = |e: &Experiment| stages_of(e).into_iter().find(|s| s.kind == S::Evaluate).unwrap();
+        assert!(!from(&sourced).reads.contains_key("data.source"), "seeds' evaluation reads no dataset");
+        assert_eq!(from(&started).reads["data.source"]["path"], "demos.hdf5");
+        assert_ne!(key(&started, S::Evaluate), key(&sourced, S::Evaluate));
+        assert_ne!(key(&started, S::Evaluate), key(&other_file, S::Evaluate));
+        let rollouts = exp("backend = \"robosuite\"\n[actor]\nmethod = \"pacl\"");
+        let rollouts_sim = exp("[actor]\nmethod = \"pacl\"");
+        assert_ne!(key(&rollouts, S::Deploy), key(&rollouts_sim, S::Deploy), "deploy records the backend");
 
         let other_name = exp("description = \"other\"");
         assert_eq!(stages_of(&base), stages_of(&other_name), "stages never read the description");

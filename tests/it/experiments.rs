@@ -15,6 +15,31 @@ const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features
 /// `obs_keys` observe both of its arms).
 const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
+const WAIT_ROBOSUITE: &str = "cannot run the robosuite bridge's Python `bridges/robosuite/.venv/bin/python`";
+
+/// Whether the robosuite bridge's virtual environment is here (`bridges/robosuite/setup.sh`),
+/// which the shipped `robosuite_lift` needs; `PACL_TEST_ROBOSUITE=1` (set by `.ci/run`, which
+/// makes it) turns its absence into a failure, so that CI never passes without running it.
+fn robosuite_installed() -> bool {
+    let here = root().join(pacl::config::DEFAULT_ROBOSUITE_PYTHON).exists();
+    if std::env::var_os("PACL_TEST_ROBOSUITE").is_some() {
+        assert!(
+            here,
+            "PACL_TEST_ROBOSUITE is set but there is no bridges/robosuite/.venv: run bridges/robosuite/setup.sh"
+        );
+    }
+    here
+}
+
+/// The shipped experiments `check` refuses even by default, for want of something installed
+/// (not built): every profile of each is refused naming it.
+fn refused_by_default() -> BTreeMap<&'static str, &'static str> {
+    let mut out = BTreeMap::new();
+    if !robosuite_installed() {
+        out.insert("robosuite_lift", WAIT_ROBOSUITE);
+    }
+    out
+}
 
 /// The profiles of the shipped experiments that ask for something this build does not have, and
 /// what `check` must name for each. Every other profile must be accepted. A build with `render`
@@ -32,6 +57,9 @@ fn refused() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
 
 fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'static str>> {
     let mut out = BTreeMap::new();
+    for (name, wanted) in refused_by_default() {
+        out.insert((name, "smoke"), vec![wanted]);
+    }
     out.insert(("quickstart", "smoke_images"), vec![WAIT_CAMERAS]);
     out.insert(("quickstart", "images"), vec![WAIT_CAMERAS]);
     let all = |extra: &[&'static str]| {
@@ -98,6 +126,11 @@ fn every_experiment_and_every_profile_not_refused_passes_check() {
     let refused = refused();
     for file in experiment_files() {
         let name = stem(&file);
+        if let Some(wanted) = refused_by_default().get(name.as_str()) {
+            let e = config::load(&file, &Overrides::default()).expect_err("refused by default");
+            assert!(e.rendered.contains(wanted), "{name} does not say {wanted:?}:\n{}", e.rendered);
+            continue;
+        }
         let expanded = config::load(&file, &Overrides::default())
             .unwrap_or_else(|e| panic!("{} is invalid:\n{}", file.display(), e.rendered));
         assert!(!expanded.runs.is_empty());
@@ -114,7 +147,7 @@ fn every_experiment_and_every_profile_not_refused_passes_check() {
             }
         }
     }
-    for (name, profile_name) in refused.keys() {
+    for (name, profile_name) in refused.keys().filter(|(name, _)| !refused_by_default().contains_key(name)) {
         let expanded = config::load(&experiment(name), &Overrides::default()).unwrap();
         assert!(expanded.profiles.iter().any(|p| p == profile_name), "{name} has no profile {profile_name}");
     }
@@ -192,12 +225,13 @@ fn experiments_have_the_papers_run_counts() {
 
 #[test]
 fn cli_check_and_dry_run_accept_every_experiment() {
-    let out = pacl().arg("check").args(experiment_files()).output().unwrap();
+    let files = accepted_experiment_files();
+    let out = pacl().arg("check").args(&files).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(stdout.lines().filter(|l| l.starts_with("ok: ")).count(), experiment_files().len());
+    assert_eq!(stdout.lines().filter(|l| l.starts_with("ok: ")).count(), files.len());
     let out_dir = relative(&scratch("experiments-dry-run"));
-    for file in experiment_files() {
+    for file in files {
         let out = pacl().args(["run", &relative(&file), "--dry-run", "--out", &out_dir]).output().unwrap();
         assert!(out.status.success(), "{} --dry-run:\n{}", file.display(), String::from_utf8_lossy(&out.stderr));
     }
@@ -210,7 +244,7 @@ fn cli_check_and_dry_run_accept_every_experiment() {
 fn every_smoke_profile_runs_end_to_end() {
     let out_dir = relative(&scratch("experiments-smoke"));
     let started = Instant::now();
-    for file in experiment_files() {
+    for file in accepted_experiment_files() {
         let name = stem(&file);
         let runs = config::load(&file, &profile("smoke")).unwrap().runs.len();
         let t = Instant::now();
@@ -225,8 +259,45 @@ fn every_smoke_profile_runs_end_to_end() {
         // One seed per configuration in every smoke profile: as many pooled rows as runs.
         assert_eq!(report["configurations"].as_array().unwrap().len(), runs, "{name}");
         eprintln!("{name} --profile smoke: {runs} runs in {:.1} s", t.elapsed().as_secs_f64());
+        if name == "robosuite_lift" {
+            robosuite_ran(&root().join(&out_dir));
+        }
     }
     eprintln!("every smoke profile: {:.1} s", started.elapsed().as_secs_f64());
+}
+
+/// The shipped experiments less those refused by default ([`refused_by_default`]).
+fn accepted_experiment_files() -> Vec<PathBuf> {
+    let refused = refused_by_default();
+    experiment_files().into_iter().filter(|f| !refused.contains_key(stem(f).as_str())).collect()
+}
+
+/// What `robosuite_lift`'s smoke runs left: its robosuite evaluations' episodes were run by
+/// robosuite's bridge (its identity, robosuite's verdicts), its simulator runs' by the native
+/// simulator (no episode files), and no bridge process outlived the run.
+fn robosuite_ran(out: &Path) {
+    let mut robosuite_episodes = 0;
+    for entry in std::fs::read_dir(out.join("stages").join("evaluate")).unwrap() {
+        let episodes = entry.unwrap().path().join("episodes");
+        if !episodes.is_dir() {
+            continue;
+        }
+        for e in pacl::episode_file::read_dir(&episodes).unwrap() {
+            let robot = e.robot.as_ref().expect("a bridge's episode has its robot record");
+            assert_eq!(robot.identity, "robosuite:lift");
+            assert_eq!(robot.mode, "sync");
+            assert!(e.outcome.name() == "success" || e.outcome.name() == "failure", "robosuite's check decides");
+            robosuite_episodes += 1;
+        }
+    }
+    assert_eq!(robosuite_episodes, 8, "two robosuite evaluations of 4 episodes");
+    let bridges: Vec<String> = std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|p| std::fs::read(p.ok()?.path().join("cmdline")).ok())
+        .map(|c| String::from_utf8_lossy(&c).replace('\0', " "))
+        .filter(|c| c.contains("pacl_robosuite") && c.contains("--exit-with-parent"))
+        .collect();
+    assert!(bridges.is_empty(), "bridges left running: {bridges:?}");
 }
 
 /// A tiny Transport run, end to end on 14-D actions and both arms' observations: scripted
