@@ -83,16 +83,13 @@ def task_name(name):
     raise ValueError(f"task `{name}` is not served by this bridge: one of {known}")
 
 
-def make_env(task, images=False):
-    """The robosuite environment of `task` as robomimic evaluates it."""
-    if not images:
-        os.environ.setdefault("MUJOCO_GL", "disable")
-    import robosuite
+def env_kwargs(task, images=False):
+    """The keyword arguments of `robosuite.make` for `task` as robomimic evaluates it (JSON-able:
+    what a robomimic dataset records as `env_args["env_kwargs"]`, beside `env_name`)."""
     from robosuite.controllers import load_composite_controller_config
 
     spec = TASKS[task]
     kwargs = dict(
-        env_name=spec.env_name,
         robots=["Panda"] * spec.robots,
         controller_configs=load_composite_controller_config(robot="Panda"),
         has_renderer=False,
@@ -110,7 +107,27 @@ def make_env(task, images=False):
         kwargs.update(camera_names=list(spec.cameras), camera_heights=spec.image_size, camera_widths=spec.image_size)
     if spec.robots == 2:
         kwargs["env_configuration"] = spec.env_configuration
-    return robosuite.make(**kwargs)
+    return kwargs
+
+
+def make_env(task, images=False):
+    """The robosuite environment of `task` as robomimic evaluates it."""
+    if not images:
+        os.environ.setdefault("MUJOCO_GL", "disable")
+    import robosuite
+
+    return robosuite.make(env_name=TASKS[task].env_name, **env_kwargs(task, images))
+
+
+def low_dim(obs, arms):
+    """pacl's low-dim observation of a robosuite observation dict: per arm `robotK_eef_pos`,
+    `robotK_eef_quat` (x y z w), `robotK_gripper_qpos`, then `object` (`object-state`)."""
+    out = {}
+    for arm in arms:
+        for key in ("eef_pos", "eef_quat", "gripper_qpos"):
+            out[f"{arm}_{key}"] = obs[f"{arm}_{key}"]
+    out["object"] = obs["object-state"]
+    return out
 
 
 class RobosuiteRobot(Robot):
@@ -160,12 +177,7 @@ class RobosuiteRobot(Robot):
         return RobosuiteSession(self, send)
 
     def _low_dim(self, obs):
-        out = {}
-        for arm in self.arms():
-            for key in ("eef_pos", "eef_quat", "gripper_qpos"):
-                out[f"{arm}_{key}"] = obs[f"{arm}_{key}"]
-        out["object"] = obs["object-state"]
-        return out
+        return low_dim(obs, self.arms())
 
     def observe(self, obs, step, applied_action=()):
         images = []
