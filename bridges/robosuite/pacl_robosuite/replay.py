@@ -20,10 +20,11 @@ the bridge does), until robosuite's `_check_success()` first holds (success) or 
 
 OUT has robomimic's layout (as its `dataset_states_to_obs.py` writes it): `data/demo_<i>/{actions,
 obs/<key>, next_obs/<key>, states, rewards, dones}` with attributes `num_samples` and
-`model_file`; `data` attributes `env_args` (robosuite's `env_name`, `type` 1 and the `env_kwargs`
-of `bridge.env_kwargs`) and `total`; `mask/success`, `mask/failure` and the operator masks of IN
-(`better`, `okay`, `worse`) for the demos replayed. It is written to a temporary file beside OUT,
-renamed at the end.
+`model_file`; `data` attributes `env_args` (robosuite's `env_name` and `env_version`, `type` 1,
+the `env_kwargs` of `bridge.env_kwargs`) and `total`; `mask/success`, `mask/failure` and the
+operator masks of IN (`better`, `okay`, `worse`) for the demos replayed. The observations are
+the ones robosuite returns online (before each step: the previous step's), as a policy served by
+the bridge sees them. It is written to a temporary file beside OUT, renamed at the end.
 
 A bad input (not HDF5, no `data`, a demo without `actions` or `states`, an `env_name` without a
 known pacl scene layout, ...) fails with one line `IN: PART: what is wrong` and exit status 2,
@@ -242,10 +243,15 @@ def write_output(out, task, results, operator):
     try:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
-            kwargs = env_kwargs(task)
-            data.attrs["env_args"] = json.dumps(
-                {"env_name": TASKS[task].env_name, "type": ROBOMIMIC_ENV_TYPE, "env_kwargs": kwargs}
-            )
+            import robosuite
+
+            args = {
+                "env_name": TASKS[task].env_name,
+                "env_version": robosuite.__version__,
+                "type": ROBOMIMIC_ENV_TYPE,
+                "env_kwargs": env_kwargs(task),
+            }
+            data.attrs["env_args"] = json.dumps(args)
             total = 0
             masks = {"success": [], "failure": []}
             for name, (rows, model_file, outcome) in results.items():

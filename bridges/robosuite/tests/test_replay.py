@@ -69,7 +69,7 @@ def test_a_pacl_demo_replays_into_robomimics_layout(pacl_input, tmp_path, capsys
     assert not list(tmp_path.glob(".*tmp")), "the temporary file is gone"
     with h5py.File(out, "r") as f:
         args = json.loads(f["data"].attrs["env_args"])
-        assert args["env_name"] == "Lift" and args["type"] == 1
+        assert (args["env_name"], args["env_version"], args["type"]) == ("Lift", "1.5.2", 1)
         kwargs = args["env_kwargs"]
         assert kwargs["robots"] == ["Panda"] and kwargs["control_freq"] == 20
         assert kwargs["controller_configs"]["body_parts"]["right"]["type"] == "OSC_POSE"
