@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use pacl::config::{self, ExperimentFile, Overrides};
 
-use crate::{experiment_files, pacl, root, scratch};
+use crate::{experiment_files, pacl, robosuite_installed, root, scratch};
 
 const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features render`";
 /// A sweep over tasks with one `cameras` list: Transport's runs need its own cameras (the default
@@ -16,20 +16,6 @@ const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features
 const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
 const WAIT_ROBOSUITE: &str = "cannot run the robosuite bridge's Python `bridges/robosuite/.venv/bin/python`";
-
-/// Whether the robosuite bridge's virtual environment is here (`bridges/robosuite/setup.sh`),
-/// which the shipped `robosuite_lift` needs; `PACL_TEST_ROBOSUITE=1` (set by `.ci/run`, which
-/// makes it) turns its absence into a failure, so that CI never passes without running it.
-fn robosuite_installed() -> bool {
-    let here = root().join(pacl::config::DEFAULT_ROBOSUITE_PYTHON).exists();
-    if std::env::var_os("PACL_TEST_ROBOSUITE").is_some() {
-        assert!(
-            here,
-            "PACL_TEST_ROBOSUITE is set but there is no bridges/robosuite/.venv: run bridges/robosuite/setup.sh"
-        );
-    }
-    here
-}
 
 /// The shipped experiments `check` refuses even by default, for want of something installed
 /// (not built): every profile of each is refused naming it.

@@ -13,6 +13,7 @@ mod label;
 mod output;
 mod replay;
 mod resume;
+mod robosuite;
 mod robot;
 mod schema;
 mod sim;
@@ -62,4 +63,22 @@ pub fn toml_files(dir: &str) -> Vec<PathBuf> {
         .collect();
     files.sort();
     files
+}
+
+/// Whether the robosuite bridge's virtual environment is here (`bridges/robosuite/setup.sh`),
+/// which `backend = "robosuite"` needs; `PACL_TEST_ROBOSUITE=1` (set by `.ci/run`, which makes
+/// it) turns its absence into a failure, so that CI never passes without running what needs it.
+pub fn robosuite_installed() -> bool {
+    let here = root().join(pacl::config::DEFAULT_ROBOSUITE_PYTHON).exists();
+    if std::env::var_os("PACL_TEST_ROBOSUITE").is_some() {
+        assert!(
+            here,
+            "PACL_TEST_ROBOSUITE is set but there is no bridges/robosuite/.venv: run bridges/robosuite/setup.sh"
+        );
+    } else if !here {
+        eprintln!(
+            "no bridges/robosuite/.venv: what needs robosuite is refused (set PACL_TEST_ROBOSUITE=1 to make this an error)"
+        );
+    }
+    here
 }
