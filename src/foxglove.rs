@@ -1,7 +1,8 @@
 //! Camera frames as Foxglove's well-known `foxglove.CompressedImage`: the protobuf message
 //! (prost code that `build.rs` generates from `proto/foxglove/CompressedImage.proto`), its
 //! schema as a serialised `FileDescriptorSet` with its imports (what Foxglove's SDKs write into
-//! an MCAP schema record of encoding `protobuf`), and the PNG bytes it carries.
+//! an MCAP schema record of encoding `protobuf`), and the PNG bytes it carries ([`to_png`],
+//! [`from_png`], which `formats::lerobot` also calls for LeRobot's `image` feature).
 //!
 //! The only module that uses `png`, and the only user of `prost` outside `robot::wire`;
 //! `episode_file` puts these bytes into MCAP and knows neither.
@@ -43,18 +44,7 @@ pub enum ImageMessageError {
 pub fn encode(image: &Image, frame_id: &str, time_ns: u64) -> Vec<u8> {
     use prost::Message;
     assert_eq!(image.rgb.len(), image.width as usize * image.height as usize * 3, "image bytes of {frame_id}");
-    let mut data = Vec::new();
-    {
-        let mut encoder = png::Encoder::new(&mut data, image.width, image.height);
-        encoder.set_color(png::ColorType::Rgb);
-        encoder.set_depth(png::BitDepth::Eight);
-        // Rendered scenes are large flat areas: fdeflate's fast mode already shrinks them
-        // several times, at a fraction of `Balanced`'s time.
-        encoder.set_compression(png::Compression::Fast);
-        let mut writer = encoder.write_header().expect("PNG header of a non-empty RGB image");
-        writer.write_image_data(&image.rgb).expect("PNG data of the size checked above");
-        writer.finish().expect("PNG into memory");
-    }
+    let data = to_png(image);
     let timestamp =
         prost_types::Timestamp { seconds: (time_ns / 1_000_000_000) as i64, nanos: (time_ns % 1_000_000_000) as i32 };
     proto::CompressedImage { timestamp: Some(timestamp), frame_id: frame_id.to_string(), data, format: FORMAT.into() }
@@ -69,7 +59,32 @@ pub fn decode(bytes: &[u8]) -> Result<Image, ImageMessageError> {
     if message.format != FORMAT {
         return Err(ImageMessageError::Format(message.format));
     }
-    let mut reader = png::Decoder::new(std::io::Cursor::new(message.data)).read_info()?;
+    from_png(&message.data)
+}
+
+/// `image` as an 8-bit RGB PNG (lossless): the data of [`encode`]'s message, and of LeRobot's
+/// `image` feature (`formats::lerobot`).
+///
+/// Panics if `image.rgb` does not hold `width × height × 3` bytes.
+pub fn to_png(image: &Image) -> Vec<u8> {
+    assert_eq!(image.rgb.len(), image.width as usize * image.height as usize * 3, "image bytes");
+    let mut data = Vec::new();
+    let mut encoder = png::Encoder::new(&mut data, image.width, image.height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    // Rendered scenes are large flat areas: fdeflate's fast mode already shrinks them
+    // several times, at a fraction of `Balanced`'s time.
+    encoder.set_compression(png::Compression::Fast);
+    let mut writer = encoder.write_header().expect("PNG header of a non-empty RGB image");
+    writer.write_image_data(&image.rgb).expect("PNG data of the size checked above");
+    writer.finish().expect("PNG into memory");
+    data
+}
+
+/// The frame of an 8-bit RGB PNG (what [`to_png`] writes); other PNGs and bytes that are not one
+/// are refused ([`ImageMessageError::Png`], [`ImageMessageError::Layout`]).
+pub fn from_png(data: &[u8]) -> Result<Image, ImageMessageError> {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(data)).read_info()?;
     let info = reader.info();
     let (width, height, color, depth) = (info.width, info.height, info.color_type, info.bit_depth);
     if color != png::ColorType::Rgb || depth != png::BitDepth::Eight {

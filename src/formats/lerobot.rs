@@ -1,5 +1,5 @@
-//! LeRobot v3 dataset directories, in and out, for low-dim episodes; the only module that
-//! touches arrow / parquet.
+//! LeRobot v3 dataset directories, in and out, for low-dim and image episodes; the only module
+//! that touches arrow / parquet.
 //!
 //! The layout (LeRobot's `CODEBASE_VERSION = "v3.0"`): `meta/info.json` (fps, the features with
 //! dtype / shape / names, path templates, counts), `meta/stats.json` (per feature min, max, mean,
@@ -13,7 +13,10 @@
 //! ends are `next.reward`, `next.done`, `next.success`; the task string is pacl's task name. The
 //! episode metadata LeRobot has no field for is kept in `pacl/*` columns of the episodes table.
 //! Reading a dataset without per-key features imports `observation.state` as the key `state`.
-//! Image and video features are refused by name: not read or written yet.
+//! Each camera is a feature `observation.images.<camera>` of LeRobot's `image` dtype: per frame
+//! a struct `{bytes, path}` cell holding the PNG (`foxglove::to_png` / `from_png`), as the
+//! `datasets` library's `Image` feature stores an embedded image. `video` features are refused
+//! by name: pacl builds no video decoder.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -21,17 +24,18 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
-    LargeStringArray, ListArray, RecordBatch, StringArray, UInt64Array,
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
+    LargeBinaryArray, LargeStringArray, ListArray, RecordBatch, StringArray, StructArray, UInt64Array,
 };
-use arrow_schema::{DataType, Field, Schema};
+use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::{FormatError, Summary, bad, io_err, task_of, temp_beside};
-use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Outcome, Source};
+use crate::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Image, Outcome, Source};
+use crate::foxglove;
 
 const CODEBASE_VERSION: &str = "v3.0";
 const DATA_FILE: &str = "data/chunk-000/file-000.parquet";
@@ -72,21 +76,54 @@ struct Mapping {
     action_dim: usize,
     /// Low-dim key → (its feature, its dimension).
     keys: BTreeMap<String, (String, usize)>,
+    /// Camera → (its feature, its frames' width and height).
+    cameras: BTreeMap<String, (String, (u32, u32))>,
+}
+
+/// The prefix of a camera's feature name.
+const IMAGES_PREFIX: &str = "observation.images.";
+
+/// The width and height of an `image` feature's frames: shape `[H, W, 3]`, or `[3, H, W]` where
+/// its names say `channels` first (LeRobot writes both).
+fn image_size(feature: &Feature) -> Option<(u32, u32)> {
+    let channels_first = feature
+        .names
+        .as_ref()
+        .and_then(|n| n.as_array())
+        .and_then(|n| n.first())
+        .is_some_and(|first| first.as_str().is_some_and(|s| s.starts_with("channel")));
+    let (h, w) = match (feature.shape.as_slice(), channels_first) {
+        (&[3, h, w], true) | (&[h, w, 3], false) => (h, w),
+        _ => return None,
+    };
+    Some((u32::try_from(w).ok()?, u32::try_from(h).ok()?))
 }
 
 fn mapping(dir: &Path, info: &Info) -> Result<Mapping, FormatError> {
     let path = dir.join("meta/info.json");
     let mut keys = BTreeMap::new();
+    let mut cameras = BTreeMap::new();
     let mut action_dim = None;
     for (name, feature) in &info.features {
         let part = format!("features/{name}");
         let low_dim = matches!(feature.dtype.as_str(), "float32" | "float64");
-        if matches!(feature.dtype.as_str(), "image" | "video") {
+        if feature.dtype == "video" {
             return Err(bad(
                 &path,
                 part,
-                format!("dtype `{}`: pacl reads LeRobot's low-dim features only", feature.dtype),
+                "dtype `video`: pacl reads LeRobot's `image` features (PNG in the parquet files), not \
+                 videos: it builds no video decoder",
             ));
+        }
+        if feature.dtype == "image" {
+            let camera = name.strip_prefix(IMAGES_PREFIX).filter(|c| !c.is_empty()).ok_or_else(|| {
+                bad(&path, part.clone(), format!("an `image` feature pacl reads only as `{IMAGES_PREFIX}<camera>`"))
+            })?;
+            let size = image_size(feature).ok_or_else(|| {
+                bad(&path, part.clone(), format!("shape {:?} is not an RGB image [height, width, 3]", feature.shape))
+            })?;
+            cameras.insert(camera.to_string(), (name.clone(), size));
+            continue;
         }
         let dim = feature.shape.iter().product::<usize>();
         if name == "action" {
@@ -110,7 +147,7 @@ fn mapping(dir: &Path, info: &Info) -> Result<Mapping, FormatError> {
         keys.remove("state");
     }
     let action_dim = action_dim.ok_or_else(|| bad(&path, "features/action", "missing"))?;
-    Ok(Mapping { action_dim, keys })
+    Ok(Mapping { action_dim, keys, cameras })
 }
 
 fn parquet_files(dir: &Path, under: &str) -> Result<Vec<PathBuf>, FormatError> {
@@ -216,6 +253,61 @@ fn vectors(path: &Path, batch: &RecordBatch, name: &str, dim: usize) -> Result<V
             Ok(out)
         }
     }
+}
+
+/// A camera's column decoded, one frame per row: LeRobot's `image` cells, structs of the PNG's
+/// `bytes` and a `path` (null when the bytes are embedded). Each frame must be `size` (width,
+/// height); a bad cell is named by its episode, frame and row (`first_row` is the batch's first
+/// row in its file).
+fn images(
+    path: &Path,
+    batch: &RecordBatch,
+    name: &str,
+    size: (u32, u32),
+    (episode, frame): (&[i64], &[i64]),
+    first_row: usize,
+) -> Result<Vec<Image>, FormatError> {
+    let col = column(path, batch, name)?;
+    let part = || format!("column `{name}`");
+    let cells = col.as_any().downcast_ref::<StructArray>().ok_or_else(|| {
+        bad(path, part(), format!("type {}, expected LeRobot's image struct {{bytes, path}}", col.data_type()))
+    })?;
+    let bytes = cells.column_by_name("bytes").ok_or_else(|| bad(path, part(), "an image struct without `bytes`"))?;
+    let (small, large) =
+        (bytes.as_any().downcast_ref::<BinaryArray>(), bytes.as_any().downcast_ref::<LargeBinaryArray>());
+    if small.is_none() && large.is_none() {
+        return Err(bad(path, part(), format!("`bytes` of type {}, expected binary", bytes.data_type())));
+    }
+    let paths = cells.column_by_name("path").and_then(|p| p.as_any().downcast_ref::<StringArray>());
+    let mut out = Vec::with_capacity(batch.num_rows());
+    for row in 0..batch.num_rows() {
+        let at = || format!("episode {}, frame {} (row {})", episode[row], frame[row], first_row + row);
+        if cells.is_null(row) || bytes.is_null(row) {
+            let elsewhere = paths
+                .filter(|p| p.is_valid(row))
+                .map(|p| format!(" (it names `{}`: pacl reads only images embedded in the parquet file)", p.value(row)))
+                .unwrap_or_default();
+            return Err(bad(path, part(), format!("{}: no PNG bytes{elsewhere}", at())));
+        }
+        let data = small.map(|b| b.value(row)).or_else(|| large.map(|b| b.value(row))).expect("one of both");
+        let image = foxglove::from_png(data).map_err(|e| bad(path, part(), format!("{}: {e}", at())))?;
+        if (image.width, image.height) != size {
+            return Err(bad(
+                path,
+                part(),
+                format!(
+                    "{}: a {}x{} image (width x height), info.json's shape says {}x{}",
+                    at(),
+                    image.width,
+                    image.height,
+                    size.0,
+                    size.1
+                ),
+            ));
+        }
+        out.push(image);
+    }
+    Ok(out)
 }
 
 fn strings(path: &Path, batch: &RecordBatch, name: &str) -> Result<Vec<String>, FormatError> {
@@ -357,6 +449,7 @@ struct Frames {
     frame_index: Vec<i64>,
     actions: Vec<f32>,
     low_dim: BTreeMap<String, Vec<f32>>,
+    images: BTreeMap<String, Vec<Image>>,
     reward: Vec<f32>,
     success: Vec<bool>,
 }
@@ -370,6 +463,7 @@ pub fn read(dir: &Path) -> Result<Vec<Episode>, FormatError> {
     let rows = read_episode_rows(dir)?;
     let mut frames: BTreeMap<i64, Frames> = BTreeMap::new();
     for path in parquet_files(dir, "data")? {
+        let mut first_row = 0;
         for batch in read_batches(&path)? {
             let episode = ints(&path, &batch, "episode_index")?;
             let frame = ints(&path, &batch, "frame_index")?;
@@ -378,6 +472,12 @@ pub fn read(dir: &Path) -> Result<Vec<Episode>, FormatError> {
             for (key, (feature, dim)) in &map.keys {
                 keys.insert(key, (vectors(&path, &batch, feature, *dim)?, *dim));
             }
+            let mut cameras = Vec::with_capacity(map.cameras.len());
+            for (camera, (feature, size)) in &map.cameras {
+                let decoded = images(&path, &batch, feature, *size, (&episode, &frame), first_row)?;
+                cameras.push((camera, decoded.into_iter()));
+            }
+            first_row += batch.num_rows();
             let reward = match batch.column_by_name("next.reward") {
                 Some(_) => Some(vectors(&path, &batch, "next.reward", 1)?),
                 None => None,
@@ -390,6 +490,9 @@ pub fn read(dir: &Path) -> Result<Vec<Episode>, FormatError> {
                 f.actions.extend_from_slice(&actions[row * map.action_dim..(row + 1) * map.action_dim]);
                 for (key, (values, dim)) in &keys {
                     f.low_dim.entry((*key).clone()).or_default().extend_from_slice(&values[row * dim..(row + 1) * dim]);
+                }
+                for (camera, frames) in &mut cameras {
+                    f.images.entry((*camera).clone()).or_default().push(frames.next().expect("one frame per row"));
                 }
                 if let Some(r) = &reward {
                     f.reward.push(r[row]);
@@ -442,7 +545,7 @@ pub fn read(dir: &Path) -> Result<Vec<Episode>, FormatError> {
             outcome,
             obs_dims,
             low_dim: f.low_dim,
-            images: BTreeMap::new(),
+            images: f.images,
             action_dim: map.action_dim,
             actions: f.actions,
             labelled_by: None,
@@ -500,9 +603,96 @@ fn stats(values: &[f32], dim: usize) -> serde_json::Value {
     json!({ "min": min, "max": max, "mean": mean, "std": std, "count": [rows] })
 }
 
+/// LeRobot's per-channel statistics of an `image` feature: over every pixel of `frames`, scaled
+/// to [0, 1], each `[3, 1, 1]` (channel first, as LeRobot's `compute_episode_stats` keeps
+/// them); `count` is the number of frames. LeRobot samples up to 10,000 frames per episode;
+/// pacl takes all of them, exactly (integer sums).
+fn image_stats<'a>(frames: impl Iterator<Item = &'a Image>) -> serde_json::Value {
+    let (mut min, mut max) = ([u8::MAX; 3], [0u8; 3]);
+    let (mut sum, mut squares) = ([0u128; 3], [0u128; 3]);
+    let (mut pixels, mut count) = (0u128, 0usize);
+    for frame in frames {
+        count += 1;
+        for pixel in frame.rgb.chunks_exact(3) {
+            for c in 0..3 {
+                let v = pixel[c];
+                min[c] = min[c].min(v);
+                max[c] = max[c].max(v);
+                sum[c] += u128::from(v);
+                squares[c] += u128::from(v) * u128::from(v);
+            }
+            pixels += 1;
+        }
+    }
+    let n = pixels.max(1);
+    let scaled = |v: [f64; 3]| json!(v.map(|x| [[x / 255.0]]));
+    let mean = sum.map(|s| s as f64 / n as f64);
+    // n² var = n Σx² − (Σx)², exact in integers.
+    let std = [0, 1, 2].map(|c| ((n * squares[c] - sum[c] * sum[c]) as f64 / (n * n) as f64).sqrt());
+    json!({
+        "min": scaled(min.map(f64::from)),
+        "max": scaled(max.map(f64::from)),
+        "mean": scaled(mean),
+        "std": scaled(std),
+        "count": [count],
+    })
+}
+
+/// The cameras of `episodes` and each one's frame size (width, height): every episode has one
+/// frame per step of each of its cameras, every episode with steps the same cameras, all of one
+/// size per camera.
+fn camera_sizes(out: &Path, episodes: &[Episode]) -> Result<BTreeMap<String, (u32, u32)>, FormatError> {
+    let mut sizes: Option<BTreeMap<String, (u32, u32)>> = None;
+    for (i, e) in episodes.iter().enumerate() {
+        let part = || format!("episode {i} ({})", e.meta.episode_id);
+        for (camera, frames) in &e.images {
+            if frames.len() != e.len() {
+                return Err(bad(
+                    out,
+                    part(),
+                    format!("camera `{camera}`: {} frames for {} steps", frames.len(), e.len()),
+                ));
+            }
+        }
+        if e.is_empty() {
+            continue;
+        }
+        let names: Vec<&String> = e.images.keys().collect();
+        let sizes = sizes.get_or_insert_with(|| {
+            e.images.iter().map(|(camera, frames)| (camera.clone(), (frames[0].width, frames[0].height))).collect()
+        });
+        if !names.iter().copied().eq(sizes.keys()) {
+            return Err(bad(
+                out,
+                part(),
+                format!("cameras {names:?}, the first episode's {:?}", sizes.keys().collect::<Vec<_>>()),
+            ));
+        }
+        for (camera, frames) in &e.images {
+            let (w, h) = sizes[camera];
+            for (t, frame) in frames.iter().enumerate() {
+                let size = (frame.width, frame.height) == (w, h) && w > 0 && h > 0;
+                if !size || frame.rgb.len() != w as usize * h as usize * 3 {
+                    return Err(bad(
+                        out,
+                        part(),
+                        format!(
+                            "camera `{camera}` frame {t}: {}x{} ({} bytes), the camera's frames are {w}x{h} RGB",
+                            frame.width,
+                            frame.height,
+                            frame.rgb.len()
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(sizes.unwrap_or_default())
+}
+
 /// Writes `episodes` as a LeRobot v3 dataset at `out`, atomically: a temporary directory beside
 /// it, then renamed. `out` must not exist. Every episode must be of one task, with one set of
-/// low-dim keys and no camera images.
+/// low-dim keys and one set of cameras (each an `image` feature of one frame size).
 pub fn write(out: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
     if out.exists() {
         return Err(bad(out, "output", "already exists; pacl does not write over a dataset"));
@@ -517,20 +707,18 @@ pub fn write(out: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
                 "its task, observation keys or action dimension differ from the first episode's",
             ));
         }
-        if !e.images.is_empty() {
-            return Err(bad(out, part, "has camera images, which pacl's LeRobot export does not write yet"));
-        }
     }
+    let cameras = camera_sizes(out, episodes)?;
     let tmp = temp_beside(out);
     let _ = fs::remove_dir_all(&tmp);
-    let result = write_to(&tmp, episodes).and_then(|()| fs::rename(&tmp, out).map_err(io_err(out)));
+    let result = write_to(&tmp, episodes, &cameras).and_then(|()| fs::rename(&tmp, out).map_err(io_err(out)));
     if result.is_err() {
         let _ = fs::remove_dir_all(&tmp);
     }
     result
 }
 
-fn write_to(dir: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
+fn write_to(dir: &Path, episodes: &[Episode], cameras: &BTreeMap<String, (u32, u32)>) -> Result<(), FormatError> {
     let first = &episodes[0];
     let (a, dims) = (first.action_dim, &first.obs_dims);
     let state_dim: usize = dims.values().sum();
@@ -578,6 +766,24 @@ fn write_to(dir: &Path, episodes: &[Episode]) -> Result<(), FormatError> {
     stats_json.insert("observation.state".into(), stats(&state, state_dim));
     fields.push(vector_field("observation.state", state_dim));
     columns.push(vector_column(state, state_dim));
+    // Each camera as the `datasets` library's embedded `Image`: {bytes: PNG, path: null}.
+    let image_fields =
+        Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+    for (camera, &(w, h)) in cameras {
+        let name = format!("{IMAGES_PREFIX}{camera}");
+        let frames = || episodes.iter().flat_map(|e| e.images.get(camera).into_iter().flatten());
+        let pngs: Vec<Vec<u8>> = frames().map(foxglove::to_png).collect();
+        let bytes = BinaryArray::from_iter_values(pngs.iter());
+        let paths = StringArray::new_null(total);
+        let cells = StructArray::new(image_fields.clone(), vec![Arc::new(bytes), Arc::new(paths)], None);
+        features.insert(
+            name.clone(),
+            json!({ "dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"] }),
+        );
+        stats_json.insert(name.clone(), image_stats(frames()));
+        fields.push(Field::new(name, DataType::Struct(image_fields.clone()), true));
+        columns.push(Arc::new(cells));
+    }
     features.insert("action".into(), json!({ "dtype": "float32", "shape": [a], "names": null }));
     stats_json.insert("action".into(), stats(&action, a));
     fields.push(vector_field("action", a));
@@ -832,16 +1038,19 @@ mod tests {
     }
 
     #[test]
-    fn unknown_and_image_features_are_refused_by_name() {
-        for (feature, dtype, expect) in [
-            ("observation.label", r#""string""#, "is not a low-dim observation"),
-            ("observation.images.agentview", r#""video""#, "pacl reads LeRobot's low-dim features only"),
+    fn unknown_video_and_misplaced_image_features_are_refused_by_name() {
+        for (feature, dtype, shape, expect) in [
+            ("observation.label", "string", "[1]", "is not a low-dim observation"),
+            ("observation.images.agentview", "video", "[84, 84, 3]", "it builds no video decoder"),
+            ("observation.top_image", "image", "[84, 84, 3]", "only as `observation.images.<camera>`"),
+            ("observation.images.agentview", "image", "[84, 84]", "shape [84, 84] is not an RGB image"),
+            ("observation.images.agentview", "image", "[84, 84, 4]", "is not an RGB image"),
         ] {
             let dir = broken_copy("lerobot-features");
             let info_path = dir.join("meta/info.json");
             let mut info: serde_json::Value = serde_json::from_str(&fs::read_to_string(&info_path).unwrap()).unwrap();
             info["features"][feature] =
-                serde_json::from_str(&format!(r#"{{"dtype": {dtype}, "shape": [1], "names": null}}"#)).unwrap();
+                serde_json::from_str(&format!(r#"{{"dtype": "{dtype}", "shape": {shape}, "names": null}}"#)).unwrap();
             fs::write(&info_path, info.to_string()).unwrap();
             let err = error_of(&dir);
             assert!(err.contains(&format!("features/{feature}")) && err.contains(expect), "{err}");
@@ -857,5 +1066,151 @@ mod tests {
         let err = write(&dir.join("ds"), &episodes).unwrap_err().to_string();
         assert!(err.contains("episode 1"), "{err}");
         assert_eq!(fs::read_dir(&dir).unwrap().count(), 0, "no directory, no temporary");
+    }
+
+    /// The synthetic episodes with two cameras of different sizes, byte values spread over 0..=255.
+    fn with_images(mut episodes: Vec<Episode>) -> Vec<Episode> {
+        for (i, e) in episodes.iter_mut().enumerate() {
+            for (c, (camera, (w, h))) in
+                [("agentview", (5u32, 3u32)), ("robot0_eye_in_hand", (4, 4))].into_iter().enumerate()
+            {
+                let frame = |t: usize| Image {
+                    width: w,
+                    height: h,
+                    rgb: (0..(w * h * 3) as usize).map(|k| ((k * 37 + t * 101 + i * 53 + c * 7) % 256) as u8).collect(),
+                };
+                e.images.insert(camera.into(), (0..e.len()).map(frame).collect());
+            }
+        }
+        episodes
+    }
+
+    fn json_of(path: &Path) -> serde_json::Value {
+        serde_json::from_str(&fs::read_to_string(path).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn images_round_trip_byte_for_byte_as_lerobot_image_features() {
+        let dir = scratch("lerobot-images");
+        let episodes = with_images(synthetic_episodes());
+        let out = dir.join("ds");
+        write(&out, &episodes).unwrap();
+        assert_eq!(read(&out).unwrap(), episodes, "every image byte and low-dim value");
+        assert_eq!(inspect(&out).unwrap().obs_keys, ["object", "robot0_eef_pos"]);
+
+        let info = json_of(&out.join("meta/info.json"));
+        assert_eq!(
+            info["features"]["observation.images.agentview"],
+            json!({ "dtype": "image", "shape": [3, 5, 3], "names": ["height", "width", "channels"] })
+        );
+        assert_eq!(info["features"]["observation.images.robot0_eye_in_hand"]["shape"], json!([4, 4, 3]));
+
+        // The data file holds `datasets`' embedded Image: {bytes: PNG, path: null}.
+        let batch = &read_batches(&out.join(DATA_FILE)).unwrap()[0];
+        let cells = batch.column_by_name("observation.images.agentview").unwrap();
+        let cells = cells.as_any().downcast_ref::<StructArray>().unwrap();
+        assert_eq!(cells.column_names(), ["bytes", "path"]);
+        let bytes = cells.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
+        assert_eq!(bytes.len(), 11);
+        assert!((0..11).all(|r| bytes.value(r).starts_with(b"\x89PNG\r\n\x1a\n")));
+        assert_eq!(cells.column(1).null_count(), 11);
+        assert_eq!(*cells.column(1).data_type(), DataType::Utf8);
+
+        // Stats: per channel over all pixels, scaled to [0, 1], shaped [3, 1, 1].
+        let stats = json_of(&out.join("meta/stats.json"));
+        let agentview = &stats["observation.images.agentview"];
+        assert_eq!(agentview["count"], json!([11]));
+        let pixels: Vec<&[u8]> =
+            episodes.iter().flat_map(|e| e.images["agentview"].iter()).flat_map(|f| f.rgb.chunks(3)).collect();
+        for c in 0..3 {
+            let values: Vec<f64> = pixels.iter().map(|p| p[c] as f64 / 255.0).collect();
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
+            let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = values.iter().copied().fold(0.0, f64::max);
+            for (name, want) in [("mean", mean), ("std", std), ("min", min), ("max", max)] {
+                let got = agentview[name][c][0][0].as_f64().unwrap();
+                assert!((got - want).abs() < 1e-12, "{name}[{c}] = {got}, computed {want}");
+            }
+            assert_eq!(agentview["mean"][c].as_array().unwrap().len(), 1);
+        }
+    }
+
+    /// The data file of an image export with one camera cell replaced by `bytes`.
+    fn with_cell(name: &str, row: usize, bytes: &[u8]) -> PathBuf {
+        let dir = scratch(name).join("ds");
+        write(&dir, &with_images(synthetic_episodes())).unwrap();
+        rewrite(&dir.join(DATA_FILE), |b| {
+            let i = b.schema().index_of("observation.images.agentview").unwrap();
+            let cells = b.column(i).as_any().downcast_ref::<StructArray>().unwrap();
+            let old = cells.column(0).as_any().downcast_ref::<BinaryArray>().unwrap();
+            let new: Vec<&[u8]> = (0..old.len()).map(|r| if r == row { bytes } else { old.value(r) }).collect();
+            let new = StructArray::new(
+                cells.fields().clone(),
+                vec![Arc::new(BinaryArray::from_vec(new)), cells.column(1).clone()],
+                None,
+            );
+            let mut columns = b.columns().to_vec();
+            columns[i] = Arc::new(new);
+            RecordBatch::try_new(b.schema(), columns).unwrap()
+        });
+        dir
+    }
+
+    #[test]
+    fn a_corrupt_png_cell_is_named_with_its_file_feature_and_row() {
+        // Row 6 is episode 1's frame 2 (episode 0 has 4 frames).
+        let dir = with_cell("lerobot-corrupt-png", 6, b"\x89PNG\r\n\x1a\n truncated");
+        let err = error_of(&dir);
+        let data = dir.join(DATA_FILE).display().to_string();
+        assert!(err.contains(&data), "{err}");
+        assert!(
+            err.contains("column `observation.images.agentview`: episode 1, frame 2 (row 6): bad PNG data"),
+            "{err}"
+        );
+        let dir = with_cell("lerobot-not-png", 0, b"GIF89a");
+        assert!(error_of(&dir).contains("episode 0, frame 0 (row 0): bad PNG data"), "{}", error_of(&dir));
+    }
+
+    #[test]
+    fn a_frame_of_another_size_is_named_with_its_feature_and_row() {
+        let other = foxglove::to_png(&Image { width: 3, height: 5, rgb: vec![7; 45] });
+        let dir = with_cell("lerobot-wrong-size", 10, &other);
+        let err = error_of(&dir);
+        assert!(
+            err.contains(&dir.join(DATA_FILE).display().to_string())
+                && err.contains("column `observation.images.agentview`: episode 2, frame 0 (row 10): a 3x5 image (width x height), info.json's shape says 5x3"),
+            "{err}"
+        );
+        // A shape in info.json that the frames do not have fails on the first frame.
+        let dir = scratch("lerobot-wrong-shape").join("ds");
+        write(&dir, &with_images(synthetic_episodes())).unwrap();
+        let info_path = dir.join("meta/info.json");
+        let mut info = json_of(&info_path);
+        info["features"]["observation.images.robot0_eye_in_hand"]["shape"] = json!([8, 8, 3]);
+        fs::write(&info_path, info.to_string()).unwrap();
+        let err = error_of(&dir);
+        assert!(
+            err.contains("column `observation.images.robot0_eye_in_hand`: episode 0, frame 0 (row 0): a 4x4 image"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn an_export_refuses_cameras_that_differ_between_episodes() {
+        let dir = scratch("lerobot-camera-mismatch");
+        let mut episodes = with_images(synthetic_episodes());
+        episodes[1].images.remove("agentview");
+        let err = write(&dir.join("ds"), &episodes).unwrap_err().to_string();
+        assert!(err.contains("episode 1 (11): cameras [\"robot0_eye_in_hand\"]"), "{err}");
+        let mut episodes = with_images(synthetic_episodes());
+        episodes[0].images.get_mut("agentview").unwrap().pop();
+        let err = write(&dir.join("ds"), &episodes).unwrap_err().to_string();
+        assert!(err.contains("episode 0 (10): camera `agentview`: 3 frames for 4 steps"), "{err}");
+        let mut episodes = with_images(synthetic_episodes());
+        episodes[2].images.get_mut("robot0_eye_in_hand").unwrap()[0] = Image { width: 2, height: 8, rgb: vec![0; 48] };
+        let err = write(&dir.join("ds"), &episodes).unwrap_err().to_string();
+        assert!(err.contains("episode 2 (12): camera `robot0_eye_in_hand` frame 0: 2x8"), "{err}");
+        assert_eq!(fs::read_dir(&dir).unwrap().count(), 0, "nothing written");
     }
 }

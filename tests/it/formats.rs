@@ -39,6 +39,34 @@ fn lerobot_export_reads_back_as_the_episodes() {
     assert!(String::from_utf8_lossy(&again.stderr).contains("already exists"));
 }
 
+/// Camera images through `pacl export --format lerobot`: real demonstrations given synthetic
+/// frames (recording rendered ones needs the `render` feature), written as episode files, come
+/// back from the LeRobot export byte for byte, with every low-dim value.
+#[test]
+fn lerobot_export_carries_camera_images() {
+    use pacl::episode::Image;
+    use pacl::episode_file;
+    let dir = scratch("formats-lerobot-images");
+    let mut episodes = demos(&dir.join("demos"), "2");
+    let recorded = dir.join("with_images");
+    std::fs::create_dir_all(&recorded).unwrap();
+    for (i, e) in episodes.iter_mut().enumerate() {
+        let frame = |t: usize| Image {
+            width: 6,
+            height: 4,
+            rgb: (0..72usize).map(|k| (k * 29 + t * 13 + i * 7) as u8).collect(),
+        };
+        e.images.insert("agentview".into(), (0..e.len()).map(frame).collect());
+        episode_file::write_episode(&recorded.join(episode_file::episode_file_name(e)), e).unwrap();
+    }
+    let out = dir.join("lerobot");
+    let run = export(&recorded, "lerobot", &out);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(formats::read_source(&DatasetSource::LeRobot(out.clone())).unwrap(), episodes);
+    let info = std::fs::read_to_string(out.join("meta/info.json")).unwrap();
+    assert!(info.contains("\"observation.images.agentview\""), "{info}");
+}
+
 #[cfg(feature = "hdf5")]
 #[test]
 fn robomimic_export_reads_back_with_the_simulators_states() {
