@@ -1,4 +1,4 @@
-//! `pacl bench sim`, `pacl bench model` and `pacl bench robot`: the figures that speed goals are
+//! `pacl bench sim`, `model`, `robot`, `stages` and `backends`: the figures that speed goals are
 //! stated in. What they measure lives with what is measured (`sim::bench`, `model::bench`,
 //! `robot::bench`); this file parses the flags and prints.
 
@@ -18,7 +18,8 @@ pub const EXAMPLES: &str = "Examples:
   pacl bench sim --task lift --json
   pacl bench model --json --threads 2 --only train_step_b256,sample_n12_ddim10
   pacl bench model --only train_step_img_b64 --image-size 84 --crop 76
-  pacl bench robot experiments/quickstart.toml --candidates 12 --json";
+  pacl bench robot experiments/quickstart.toml --candidates 12 --json
+  pacl bench backends experiments/robosuite_lift.toml --episodes 16 --json";
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -45,6 +46,35 @@ pub enum BenchCommand {
         after_help = "Examples:\n  pacl bench stages experiments/quickstart.toml --cameras agentview,robot0_eye_in_hand --json   # --features render"
     )]
     Stages(BenchStagesArgs),
+    /// The same evaluation rollouts on each backend an experiment sweeps (the native simulator
+    /// and robosuite's bridges): wall time per control step, side by side.
+    #[command(
+        after_help = "Examples:\n  pacl bench backends experiments/robosuite_lift.toml --episodes 16 --threads 2 --json   # bridges/robosuite/setup.sh first"
+    )]
+    Backends(BenchBackendsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchBackendsArgs {
+    /// Experiment whose task and horizon are timed: its first run on each backend it sweeps (the
+    /// native simulator is the ratios' anchor).
+    #[arg(value_name = "FILE", default_value = "experiments/robosuite_lift.toml")]
+    pub file: PathBuf,
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Evaluation episodes on each backend.
+    #[arg(long, default_value_t = 8)]
+    pub episodes: usize,
+    /// Alternations of the backends (each figure is its fastest run).
+    #[arg(long, default_value_t = 2)]
+    pub repeats: usize,
+    /// Worker threads of the rollouts, and robosuite's bridges unless `robosuite.workers` says
+    /// otherwise (0: the machine's cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Print the figures as one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -177,6 +207,7 @@ pub fn run(command: &BenchCommand, printer: &Printer) -> anyhow::Result<ExitStat
         BenchCommand::Model(args) => bench_model(args, printer),
         BenchCommand::Robot(args) => bench_robot(args, printer),
         BenchCommand::Stages(args) => bench_stages(args, printer),
+        BenchCommand::Backends(args) => bench_backends(args, printer),
     }
 }
 
@@ -291,6 +322,41 @@ fn bench_stages(args: &BenchStagesArgs, printer: &Printer) -> anyhow::Result<Exi
         "deploy's episode files: {} bytes low-dim, {} with cameras",
         r.deploy_bytes_lowdim, r.deploy_bytes_cameras
     )?;
+    Ok(ExitStatus::Success)
+}
+
+fn bench_backends(args: &BenchBackendsArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
+    let expanded = match super::load_or_report(&args.file, &args.config) {
+        Ok(expanded) => expanded,
+        Err(status) => return Ok(status),
+    };
+    let mut runs: Vec<crate::config::Experiment> = Vec::new();
+    for run in expanded.runs {
+        if !runs.iter().any(|e| e.backend == run.experiment.backend) {
+            runs.push(run.experiment);
+        }
+    }
+    if args.threads > 0 {
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();
+    }
+    let options = crate::pipeline::bench::BackendBenchOptions { episodes: args.episodes, repeats: args.repeats };
+    let r = crate::pipeline::bench::bench_backends(&runs, &options)?;
+    if args.json {
+        writeln!(printer, "{}", serde_json::to_string(&r)?)?;
+        return Ok(ExitStatus::Success);
+    }
+    writeln!(
+        printer,
+        "{}: {} evaluation episodes on each backend, {} threads, no cameras",
+        r.task, r.episodes, r.threads
+    )?;
+    for b in &r.backends {
+        writeln!(
+            printer,
+            "{:<10} {:>7.2} ms per control step ({} steps in {:.2} s; environments made in {:.2} s): {:.2}×",
+            b.backend, b.ms_per_step, b.steps, b.rollouts_s, b.startup_s, b.ratio
+        )?;
+    }
     Ok(ExitStatus::Success)
 }
 

@@ -152,3 +152,103 @@ fn dir_bytes(dir: &std::path::Path) -> Result<u64, StageError> {
     }
     Ok(total)
 }
+
+/// What `pacl bench backends` runs.
+#[derive(Debug, Clone)]
+pub struct BackendBenchOptions {
+    /// Evaluation episodes on each backend.
+    pub episodes: usize,
+    /// Alternations of the backends (each figure is the fastest of its runs).
+    pub repeats: usize,
+}
+
+/// One backend's evaluation rollouts.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BackendTimes {
+    pub backend: String,
+    /// Wall time of making the environments (for robosuite: starting its bridges until each
+    /// listens), seconds, fastest run.
+    pub startup_s: f64,
+    /// Wall time of the rollouts themselves, fastest run.
+    pub rollouts_s: f64,
+    /// Control steps of the rollouts.
+    pub steps: usize,
+    /// `rollouts_s` per control step, in ms of wall time (the parallel environments share it).
+    pub ms_per_step: f64,
+    /// `ms_per_step` over the native simulator's (the first backend's where it is not timed).
+    pub ratio: f64,
+}
+
+/// The figures of `pacl bench backends`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BackendsBench {
+    pub task: String,
+    pub episodes: usize,
+    /// Rayon threads the rollouts' steps ran on (and robosuite's default bridge count).
+    pub threads: usize,
+    pub backends: Vec<BackendTimes>,
+}
+
+/// Times the same evaluation rollouts (no cameras, seeded starts, the noise policy of
+/// [`bench_stages`], one candidate a decision) on each of `runs`' backends, side by side, against
+/// the native simulator's:
+/// alternated `repeats` times, the fastest run of each kept. The runs should differ only in
+/// their backend (`experiments/robosuite_lift.toml` sweeps it).
+pub fn bench_backends(runs: &[Experiment], options: &BackendBenchOptions) -> Result<BackendsBench, StageError> {
+    let Some(first) = runs.first() else {
+        return Err(StageError::Other("no backend to time".into()));
+    };
+    let seeds: Vec<u64> = (0..options.episodes.max(1) as u64).map(|i| sim::episode_seed(0xBE4D, i)).collect();
+    let threads = rayon::current_num_threads();
+    // As the evaluate stage makes them: up to `MAX_LIVE_ENVS` environments, stepped on `threads`
+    // rayon threads; robosuite's bridges are `robosuite.workers` processes (default `threads`).
+    let live = seeds.len().clamp(1, MAX_LIVE_ENVS);
+    let mut best = vec![(f64::INFINITY, f64::INFINITY, 0usize); runs.len()];
+    for _ in 0..options.repeats.max(1) {
+        for (k, e) in runs.iter().enumerate() {
+            let mut e = e.clone();
+            e.policy.cameras.clear();
+            let policy = NoisePolicy { prediction_horizon: e.policy.prediction_horizon.get() as usize };
+            let offset = e.policy.obs_horizon.get() as usize - 1;
+            let spec = rollout_spec(&e, offset, 1, rollout::Choice::Best, Source::Rollout, "bench".into());
+            let started = Instant::now();
+            let envs = environments(&e, live, threads, &sim::Cameras::default())?;
+            let startup = started.elapsed().as_secs_f64();
+            let started = Instant::now();
+            let (episodes, _) = rollout::run_episodes(envs, &seeds, &policy, None, &spec, &|_| {})
+                .map_err(|failure| StageError::Other(Box::new(failure)))?;
+            let elapsed = started.elapsed().as_secs_f64();
+            let steps = episodes.iter().map(|e| e.len()).sum();
+            let slot = &mut best[k];
+            *slot = (slot.0.min(startup), slot.1.min(elapsed), steps);
+        }
+    }
+    let per_step = |(_, rollouts, steps): (f64, f64, usize)| 1000.0 * rollouts / steps.max(1) as f64;
+    let anchor =
+        per_step(runs.iter().position(|e| e.backend == crate::config::Backend::Sim).map_or(best[0], |k| best[k]));
+    Ok(BackendsBench {
+        task: first.task.name().to_string(),
+        episodes: seeds.len(),
+        threads,
+        backends: runs
+            .iter()
+            .zip(&best)
+            .map(|(e, &b)| BackendTimes {
+                backend: backend_name(e.backend).into(),
+                startup_s: b.0,
+                rollouts_s: b.1,
+                steps: b.2,
+                ms_per_step: per_step(b),
+                ratio: per_step(b) / anchor,
+            })
+            .collect(),
+    })
+}
+
+fn backend_name(backend: crate::config::Backend) -> &'static str {
+    match backend {
+        crate::config::Backend::Sim => "sim",
+        crate::config::Backend::Robot => "robot",
+        crate::config::Backend::Robosuite => "robosuite",
+    }
+}

@@ -72,3 +72,49 @@ fn an_evaluation_from_recorded_starts_begins_where_the_dataset_does() {
 
 #[cfg(feature = "hdf5")]
 use std::path::Path;
+
+/// `pacl bench backends` runs the same evaluation rollouts on each backend an experiment sweeps,
+/// against the native simulator's: on the quickstart (the simulator only) one figure at ratio 1; on
+/// `robosuite_lift` (where the bridge's venv is) the simulator's and robosuite's, the bridges
+/// started and stopped by the benchmark.
+#[test]
+fn bench_backends_times_each_backend_on_the_same_rollouts() {
+    use crate::{pacl, robosuite_installed, root};
+
+    let bench = |file: &str| -> serde_json::Value {
+        let out = pacl()
+            .args(["bench", "backends"])
+            .arg(root().join(file))
+            .args(["--profile", "smoke", "--episodes", "2", "--repeats", "1", "--threads", "1", "--json"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let check = |r: &serde_json::Value, backends: &[&str]| {
+        let got: Vec<&str> = r["backends"].as_array().unwrap().iter().map(|b| b["backend"].as_str().unwrap()).collect();
+        assert_eq!(got, backends);
+        assert_eq!((r["episodes"].as_u64(), r["threads"].as_u64()), (Some(2), Some(1)));
+        for b in r["backends"].as_array().unwrap() {
+            // Two episodes of the smoke profile's 50-step horizon; the noise policy rarely lifts.
+            let steps = b["steps"].as_u64().unwrap();
+            assert!((2..=100).contains(&steps), "{b}");
+            let (rollouts, per_step) = (b["rollouts_s"].as_f64().unwrap(), b["ms_per_step"].as_f64().unwrap());
+            assert!(rollouts > 0.0 && (per_step - 1000.0 * rollouts / steps as f64).abs() < 1e-9, "{b}");
+        }
+    };
+    let r = bench("experiments/quickstart.toml");
+    check(&r, &["sim"]);
+    assert_eq!(r["backends"][0]["ratio"].as_f64(), Some(1.0));
+    if robosuite_installed() {
+        let r = bench("experiments/robosuite_lift.toml");
+        check(&r, &["robosuite", "sim"]);
+        let (rs, sim) = (&r["backends"][0], &r["backends"][1]);
+        assert_eq!(sim["ratio"].as_f64(), Some(1.0));
+        let ratio = rs["ms_per_step"].as_f64().unwrap() / sim["ms_per_step"].as_f64().unwrap();
+        assert!((rs["ratio"].as_f64().unwrap() - ratio).abs() < 1e-9, "{r}");
+        // A bridge is a Python process that imports robosuite: it starts far slower than an
+        // in-process simulator is made.
+        assert!(rs["startup_s"].as_f64().unwrap() > sim["startup_s"].as_f64().unwrap(), "{r}");
+    }
+}

@@ -15,6 +15,9 @@ package's own `LeRobotDataset`, offline, and checks what a user of it relies on:
   `LeRobotDataset` with `delta_timestamps` (an action chunk and the previous state, as a policy
   trains on) passes LeRobot's `check_delta_timestamps` and gives, at the ends of each episode,
   the frames clamped to the episode with `*_is_pad` set past them;
+- images (LeRobot's `image` feature, PNG bytes in parquet): each comes out as float32 [3, H, W]
+  whose pixels times 255 are Pillow's decode of the parquet cell, exactly; `meta.camera_keys` are
+  the image features, each a VISUAL policy feature, with per-channel [3, 1, 1] stats;
 - a torch `DataLoader` batches it.
 
     tools/formats/setup_lerobot.sh
@@ -77,6 +80,29 @@ def check_item(item, i, rows, features, what):
         expect(np.array_equal(got.numpy(), want), f"{what} {i}: {name} is {got.numpy()}, the parquet file has {want}")
 
 
+def check_images(item, i, rows, images, what):
+    """An image feature comes out of LeRobotDataset as torchvision's ToTensor of the PNG: float32
+    [3, H, W] in [0, 1]; its pixels times 255 are the cell's PNG decoded by Pillow, exactly."""
+    import io
+
+    from PIL import Image
+
+    for name, feature in images.items():
+        expect(name in item, f"{what} {i}: no {name}")
+        got = item[name]
+        h, w, c = feature["shape"]
+        expect(str(got.dtype) == "torch.float32", f"{what} {i}: {name} is {got.dtype}, LeRobot gives images as float32")
+        expect(tuple(got.shape) == (c, h, w), f"{what} {i}: {name} has shape {tuple(got.shape)}, expected {(c, h, w)}")
+        cell = rows[name][i]
+        expect(isinstance(cell, dict) and cell.get("bytes"), f"{what} {i}: {name}'s parquet cell is not a {{bytes, path}} struct with PNG bytes")
+        with Image.open(io.BytesIO(cell["bytes"])) as png:
+            expect(png.format == "PNG" and png.mode == "RGB" and png.size == (w, h), f"{what} {i}: {name}'s cell is {png.format} {png.mode} {png.size}")
+            want = np.asarray(png).transpose(2, 0, 1)
+        pixels = got.numpy() * 255.0
+        expect(np.abs(pixels - np.rint(pixels)).max() < 1e-3, f"{what} {i}: {name} is not a whole number of 1/255 steps")
+        expect(np.array_equal(np.rint(pixels).astype(np.uint8), want), f"{what} {i}: {name}'s pixels differ from the PNG cell's")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("root", type=pathlib.Path, help="the export's directory (the one with meta/info.json)")
@@ -118,7 +144,10 @@ def main():
 
 def check(ds, root, info, args, repo_id, LeRobotDataset, torch):
     features = {k: v for k, v in info["features"].items() if v["dtype"] not in {"image", "video"}}
-    expect(len(features) == len(info["features"]), "image or video features: this script checks pacl's low-dim exports")
+    images = {k: v for k, v in info["features"].items() if v["dtype"] == "image"}
+    expect(len(features) + len(images) == len(info["features"]), "video features: pacl exports images as LeRobot's image feature")
+    for name, feature in images.items():
+        expect(len(feature["shape"]) == 3 and feature["shape"][2] == 3, f"image feature {name}: shape {feature['shape']} is not [height, width, 3]")
     for name, feature in features.items():
         expect(feature["dtype"] in TORCH_DTYPES, f"feature {name}: dtype {feature['dtype']} not checked here")
 
@@ -163,9 +192,13 @@ def check(ds, root, info, args, repo_id, LeRobotDataset, torch):
     ends = sorted({i for e in episodes for i in (e["dataset_from_index"], e["dataset_to_index"] - 1)})
     picks = sorted(set(ends) | set(random.Random(0).sample(range(frames), min(args.frames, frames))))
     for i in picks:
-        item = ds[i]
+        try:
+            item = ds[i]
+        except Exception as e:  # e.g. a corrupt PNG cell: Pillow's error, named by the frame
+            fail(f"frame {i}: LeRobotDataset[{i}] raised {type(e).__name__}: {e}")
         check_item(item, i, rows, features, "frame")
-        extra = set(item) - set(features) - {"task"}
+        check_images(item, i, rows, images, "frame")
+        extra = set(item) - set(features) - set(images) - {"task"}
         expect(not extra, f"frame {i}: keys info.json has no feature for: {sorted(extra)}")
         expect(item["task"] == tasks[int(item["task_index"])], f"frame {i}: task {item['task']!r}")
         ep = episodes[int(item["episode_index"])]
@@ -176,13 +209,17 @@ def check(ds, root, info, args, repo_id, LeRobotDataset, torch):
     from lerobot.datasets.utils import dataset_to_policy_features
 
     meta = ds.meta
-    expect(meta.camera_keys == [] and meta.video_path is None, f"camera keys {meta.camera_keys}, video_path {meta.video_path}")
+    expect(sorted(meta.camera_keys) == sorted(images) and meta.video_keys == [], f"camera keys {meta.camera_keys}, video keys {meta.video_keys}, image features {sorted(images)}")
     props = (meta.robot_type, meta.data_path, meta.chunks_size, meta.data_files_size_in_mb, meta.video_files_size_in_mb)
     expect(all(v is not None for v in props), f"robot_type, data_path, chunks_size, data/video_files_size_in_mb: {props}")
     policy = dataset_to_policy_features(ds.features)
     expect(policy["action"].type == FeatureType.ACTION and policy["action"].shape == tuple(features["action"]["shape"]), f"policy feature action: {policy.get('action')}")
     observed = sorted(k for k in features if k.startswith("observation."))
     expect(sorted(k for k, f in policy.items() if f.type == FeatureType.STATE) == observed, f"policy STATE features {sorted(policy)}, observation features {observed}")
+    for name, feature in images.items():
+        ih, iw, ic = feature["shape"]
+        got = policy.get(name)
+        expect(got is not None and got.type == FeatureType.VISUAL and tuple(got.shape) == (ic, ih, iw), f"policy feature {name}: {got}, expected VISUAL {(ic, ih, iw)}")
 
     # Stats LeRobot's normalisers read.
     for name, feature in features.items():
@@ -192,6 +229,11 @@ def check(ds, root, info, args, repo_id, LeRobotDataset, torch):
         for stat in ("min", "max", "mean", "std"):
             got = np.asarray(ds.meta.stats[name][stat])
             expect(got.shape == tuple(feature["shape"]), f"meta.stats {name}/{stat} has shape {got.shape}, the feature {tuple(feature['shape'])}")
+    for name in images:
+        expect(ds.meta.stats is not None and name in ds.meta.stats, f"meta.stats lacks {name}")
+        for stat in ("min", "max", "mean", "std"):
+            got = np.asarray(ds.meta.stats[name][stat])
+            expect(got.shape == (3, 1, 1), f"meta.stats {name}/{stat} has shape {got.shape}, LeRobot's per-channel (3, 1, 1)")
 
     # delta_timestamps as a policy's config gives them: an action chunk, the previous and current state.
     h = args.horizon
@@ -213,8 +255,14 @@ def check(ds, root, info, args, repo_id, LeRobotDataset, torch):
     for name, feature in features.items():
         shape = (min(8, frames),) + (() if feature["shape"] == [1] else tuple(feature["shape"]))
         expect(tuple(batch[name].shape) == shape, f"DataLoader batch: {name} has shape {tuple(batch[name].shape)}, expected {shape}")
+    for name, feature in images.items():
+        ih, iw, ic = feature["shape"]
+        shape = (min(8, frames), ic, ih, iw)
+        expect(tuple(batch[name].shape) == shape, f"DataLoader batch: {name} has shape {tuple(batch[name].shape)}, expected {shape}")
 
     shapes = ", ".join(f"{k} {feature['dtype']}{list(feature['shape'])}" for k, feature in features.items())
+    if images:
+        shapes += "; images " + ", ".join(f"{k} {list(f['shape'])} -> float32[3, H, W] equal to Pillow's decode of the PNG cell / 255" for k, f in images.items())
     return (
         f"{ds.num_episodes} episodes (lengths {lengths}), {ds.num_frames} frames at {fps} fps, task {sorted(tasks.values())}; "
         f"{len(picks)} frames equal to pyarrow's in all {len(features)} features ({shapes}); "
