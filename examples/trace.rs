@@ -20,11 +20,15 @@ fn main() {
     let all = args.iter().any(|a| a == "--all");
     let base_seed: u64 =
         args.iter().position(|a| a == "--seed").and_then(|i| args.get(i + 1)).and_then(|s| s.parse().ok()).unwrap_or(1);
+    if let Err(e) = Operator::new(task, profile, 0) {
+        eprintln!("{e}");
+        std::process::exit(2)
+    }
     let mut env = sim::make_env(task).expect("the scene compiles");
     let (mut successes, mut total_len) = (0, 0);
     for i in 0..n {
         let seed = sim::episode_seed(base_seed, i);
-        let mut operator = Operator::new(task, profile, seed);
+        let mut operator = Operator::new(task, profile, seed).expect("checked above");
         let mut obs = env.reset(seed);
         let (mut timeline, mut last, mut len, mut success) = (String::new(), String::new(), 0, false);
         for step in 0..env.horizon() {

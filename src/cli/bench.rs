@@ -288,7 +288,7 @@ fn bench_stages(args: &BenchStagesArgs, printer: &Printer) -> anyhow::Result<Exi
         exp.policy.cameras = args.cameras.clone();
     }
     if let Some(size) = args.image_size {
-        exp.policy.image_size = std::num::NonZeroU32::new(size).context("--image-size must be at least 1")?;
+        exp.policy.image_size = Some(std::num::NonZeroU32::new(size).context("--image-size must be at least 1")?);
     }
     if args.threads > 0 {
         let _ = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global();

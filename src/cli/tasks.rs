@@ -41,7 +41,7 @@ pub fn run(args: &TasksArgs, printer: &Printer) -> anyhow::Result<ExitStatus> {
     match &args.command {
         None => {
             for task in TaskId::ALL {
-                writeln!(printer, "{:<8} {}", task.name(), task.description())?;
+                writeln!(printer, "{:<9} {}", task.name(), task.description())?;
             }
         }
         Some(TasksCommand::Show { task, mjcf: true }) => printer.write_str(&sim::scene_mjcf(*task))?,

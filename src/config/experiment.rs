@@ -78,9 +78,10 @@ impl Experiment {
             max_steps: file.max_steps.map(NonZeroU32::get).or(file.task.default_max_steps()).unwrap_or(0),
             data: file.data.clone(),
             // The default `obs_keys` observe every arm of a simulated task (Transport's two).
-            policy: file
-                .policy
-                .resolved(crate::sim::TaskId::try_from(file.task.clone()).ok().map(|t| t.low_dim_keys()).as_deref()),
+            policy: file.policy.resolved(
+                crate::sim::TaskId::try_from(file.task.clone()).ok().map(|t| t.low_dim_keys()).as_deref(),
+                &file.task,
+            ),
             pretrain: file.pretrain.clone(),
             critic: file.critic.clone(),
             actor: ResolvedActor {

@@ -64,6 +64,15 @@ impl Task {
             Task::Robot(_) => None,
         }
     }
+
+    /// The side of the task's camera images in robomimic's image datasets, the default
+    /// `policy.image_size`: 84, ToolHang's 240 (its `sideview` and eye-in-hand cameras).
+    pub fn default_image_size(&self) -> u32 {
+        match self {
+            Task::ToolHang => 240,
+            Task::Lift | Task::Can | Task::Square | Task::Transport | Task::Robot(_) => DEFAULT_IMAGE_SIZE,
+        }
+    }
 }
 
 impl std::fmt::Display for Task {
@@ -298,8 +307,10 @@ pub struct Policy {
     pub obs_keys: Option<Vec<String>>,
     /// Cameras rendered and fed to the image encoder; empty means a low-dim policy and no rendering.
     pub cameras: Vec<String>,
-    /// Side length in pixels of the square camera images (robomimic: 84).
-    pub image_size: NonZeroU32,
+    /// Side length in pixels of the square camera images; unset: the task's robomimic size, 84
+    /// (ToolHang's 240).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<NonZeroU32>,
     /// Side length of the square random crop in training (a centre crop at run time); unset:
     /// Diffusion Policy's ratio, 76 of 84, of `image_size`, rounded.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -309,6 +320,9 @@ pub struct Policy {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub image_encoder_width: Option<NonZeroU32>,
 }
+
+/// robomimic's camera image size for every task but ToolHang (and pacl's for a robot's own).
+pub const DEFAULT_IMAGE_SIZE: u32 = 84;
 
 /// Proprioception of the one-arm tasks: what an image policy observes besides its cameras.
 pub const PROPRIOCEPTION: [&str; 3] = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"];
@@ -333,19 +347,27 @@ impl Policy {
     /// `task_keys`: the low-dim keys of the run's simulated task (every arm's proprioception,
     /// then `object`), whose arms the default observes; `None` (a robot's own task) keeps the
     /// one-arm default of [`obs_keys`](Self::obs_keys).
-    pub fn resolved(&self, task_keys: Option<&[String]>) -> Policy {
+    /// `task`: the run's task, whose image size is the default.
+    pub fn resolved(&self, task_keys: Option<&[String]>, task: &Task) -> Policy {
         let keys = match (&self.obs_keys, task_keys) {
             (None, Some(task_keys)) => {
                 task_keys.iter().filter(|k| self.cameras.is_empty() || k.as_str() != "object").cloned().collect()
             }
             _ => self.obs_keys().to_vec(),
         };
-        Policy { obs_keys: Some(keys), ..self.clone() }
+        let image_size = Some(self.image_size.unwrap_or(nz(task.default_image_size())));
+        Policy { obs_keys: Some(keys), image_size, ..self.clone() }
+    }
+
+    /// The camera images' side length: `image_size`, else 84 (a resolved run's policy always
+    /// holds its task's, [`resolved`](Self::resolved)).
+    pub fn image_size(&self) -> u32 {
+        self.image_size.map_or(DEFAULT_IMAGE_SIZE, NonZeroU32::get)
     }
 
     /// The training crop's side length: `crop_size`, else 76/84 of `image_size` (76 at 84).
     pub fn crop(&self) -> u32 {
-        self.crop_size.map_or_else(|| (self.image_size.get() as f64 * 76.0 / 84.0).round() as u32, NonZeroU32::get)
+        self.crop_size.map_or_else(|| (self.image_size() as f64 * 76.0 / 84.0).round() as u32, NonZeroU32::get)
     }
 
     /// The first ResNet stage's width of the image encoders (64 unless set).
@@ -367,7 +389,7 @@ impl Default for Policy {
             diffusion_step_embed_dim: nz(128),
             obs_keys: None,
             cameras: Vec::new(),
-            image_size: nz(84),
+            image_size: None,
             crop_size: None,
             image_encoder_width: None,
         }

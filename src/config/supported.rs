@@ -16,13 +16,28 @@ use super::experiment::Experiment;
 use super::sections::{Backend, Task};
 use super::validate::Problem;
 
-/// Whether `task` has a simulated scene and scripted demonstrator in this build
-/// (`sim::TaskId::try_from` succeeds exactly for these). A robot's own task never has.
+/// Whether `task` has a simulated scene in this build (`sim::TaskId::try_from` succeeds exactly
+/// for these). A robot's own task never has.
 pub fn simulated(task: &Task) -> bool {
+    match task {
+        Task::Lift | Task::Can | Task::Square | Task::Transport | Task::ToolHang => true,
+        Task::Robot(_) => false,
+    }
+}
+
+/// Whether pacl has a scripted operator for `task` in this build, the source of `D_h` when no
+/// `data.source` is set (`sim::TaskId::has_operator` agrees). ToolHang's scene is simulated, its
+/// demonstrations come from a dataset.
+pub fn operated(task: &Task) -> bool {
     match task {
         Task::Lift | Task::Can | Task::Square | Task::Transport => true,
         Task::ToolHang | Task::Robot(_) => false,
     }
+}
+
+/// Whether `exp` names no `data.source` (its `D_h` would be the scripted operator's).
+fn no_source(exp: &Experiment) -> bool {
+    exp.data.source.as_deref().is_none_or(|s| s.trim().is_empty())
 }
 
 /// The experiment-file names of every value of the enum field `field` that passes `keep`,
@@ -64,6 +79,17 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
                 simulated_names.join(", ")
             ),
             note: Some(note),
+        });
+    }
+    if exp.backend == Backend::Sim && simulated(&exp.task) && !operated(&exp.task) && no_source(exp) {
+        out.push(Problem {
+            path: "task",
+            message: format!(
+                "task `{}` needs `data.source`: its D_h would come from pacl's scripted operator, which {} does not \
+                 have in this build",
+                exp.task, exp.task
+            ),
+            note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
         });
     }
     if exp.backend == Backend::Robosuite {
@@ -168,16 +194,14 @@ fn robosuite_problems(exp: &Experiment) -> Vec<Problem> {
             message: format!("the robosuite backend serves robomimic's tasks ({served}), not `{name}`"),
             note: Some("a task of your own runs with `backend = \"robot\"`".into()),
         }),
-        task if !simulated(task) && exp.data.source.as_deref().is_none_or(|s| s.trim().is_empty()) => {
-            out.push(Problem {
-                path: "task",
-                message: format!(
-                    "task `{task}` with `backend = \"robosuite\"` needs `data.source`: its D_h would come from pacl's \
+        task if !operated(task) && no_source(exp) => out.push(Problem {
+            path: "task",
+            message: format!(
+                "task `{task}` with `backend = \"robosuite\"` needs `data.source`: its D_h would come from pacl's \
                      native operator, which {task} does not have in this build"
-                ),
-                note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
-            })
-        }
+            ),
+            note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
+        }),
         _ => {}
     }
     if !exp.policy.cameras.is_empty() {
@@ -355,7 +379,7 @@ mod tests {
         assert_eq!(problems.iter().map(|p| p.path).collect::<Vec<_>>(), ["task"]);
         assert_eq!(
             problems[0].message,
-            "task `squre` is not simulated in this build (simulated: lift, can, square, transport)"
+            "task `squre` is not simulated in this build (simulated: lift, can, square, transport, tool_hang)"
         );
         assert_eq!(
             problems[0].note.as_deref(),
@@ -433,9 +457,13 @@ mod tests {
         let problems = check(&Experiment::resolve(&file, 0));
         assert_eq!(
             problems[0].message,
-            "task `tool_hang` is not simulated in this build (simulated: lift, can, square, transport)"
+            "task `tool_hang` needs `data.source`: its D_h would come from pacl's scripted operator, which \
+             tool_hang does not have in this build"
         );
-        assert_eq!(problems[0].note.as_deref(), Some("not built yet: tool_hang"));
+        assert_eq!(
+            problems[0].note.as_deref(),
+            Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)")
+        );
         assert_eq!(problems.len(), 1);
     }
 }

@@ -203,10 +203,10 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             format!("`n_groups = {}` does not divide the U-Net width {d} (GroupNorm)", policy.n_groups),
         ));
     }
-    if policy.crop() > policy.image_size.get() {
+    if policy.crop() > policy.image_size() {
         push(problem(
             "policy.crop_size",
-            format!("`crop_size = {}` exceeds `image_size = {}`", policy.crop(), policy.image_size),
+            format!("`crop_size = {}` exceeds `image_size = {}`", policy.crop(), policy.image_size()),
         ));
     }
     if let Some(w) = policy.image_encoder_width.filter(|w| w.get() != 8 && w.get() % 16 != 0) {

@@ -128,7 +128,7 @@ pub fn bench_stages(exp: &Experiment, options: &StageBenchOptions) -> Result<Sta
     Ok(StagesBench {
         task: exp.task.name().to_string(),
         cameras: exp.policy.cameras.clone(),
-        image_size: exp.policy.image_size.get(),
+        image_size: exp.policy.image_size(),
         episodes: seeds.len(),
         steps: steps[1],
         threads: rayon::current_num_threads(),

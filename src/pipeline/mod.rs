@@ -271,7 +271,7 @@ pub(crate) fn rollout_spec(
 /// The cameras a stage that records episodes renders into every step: the policy's
 /// `policy.cameras` at `policy.image_size` (none for a low-dim policy).
 fn recorded_cameras(exp: &Experiment) -> sim::Cameras {
-    sim::Cameras::square(&exp.policy.cameras, exp.policy.image_size.get())
+    sim::Cameras::square(&exp.policy.cameras, exp.policy.image_size())
 }
 
 /// `n` environments of the experiment's backend; simulated ones render `cameras` into every
@@ -309,7 +309,7 @@ const IMAGE_FEATURE: usize = 64;
 fn encoder_options(exp: &Experiment, state_dim: usize) -> EncoderOptions {
     let p = &exp.policy;
     let mut encoder = EncoderOptions::lowdim(p.obs_horizon.get() as usize, state_dim, ENCODER_HIDDEN, ENCODER_FEATURE);
-    let (size, crop) = (p.image_size.get() as usize, p.crop() as usize);
+    let (size, crop) = (p.image_size() as usize, p.crop() as usize);
     encoder.cameras = p
         .cameras
         .iter()
@@ -505,7 +505,7 @@ impl PaclExecutor {
 /// step, or holds it at another size than `policy.image_size`: found here, at the first stage,
 /// rather than when pretraining decodes the frames. Names the episode (its id and seed).
 fn check_recorded_cameras(source: &str, episodes: &[Episode], exp: &Experiment) -> Result<(), StageError> {
-    let size = exp.policy.image_size.get();
+    let size = exp.policy.image_size();
     for camera in &exp.policy.cameras {
         for e in episodes {
             let which = format!("{source}: episode {} (seed {})", e.meta.episode_id, e.meta.seed);
@@ -597,6 +597,9 @@ impl PaclExecutor {
                 Some(_) => None,
                 None => {
                     let task = sim::TaskId::try_from(exp.task.clone())?;
+                    if !task.has_operator() {
+                        return Err(sim::SimError::NoOperator(task).into());
+                    }
                     let compiled = sim::compile(task)?;
                     let cameras = recorded_cameras(exp);
                     // Checked once here, so that workers cannot fail on it.
@@ -640,7 +643,7 @@ impl PaclExecutor {
                             .map_init(
                                 || cameras.apply(sim::SimEnv::new(compiled)).expect("cameras checked above"),
                                 |env, &i| {
-                                    let e = sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i);
+                                    let e = sim::run_demo(env, task, profile, sim::episode_seed(exp.data.seed, i), i)?;
                                     keep(&e).map(|()| e)
                                 },
                             )

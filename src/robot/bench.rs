@@ -114,7 +114,7 @@ pub enum RobotBenchError {
 pub fn bench_robot(exp: &Experiment, opts: &RobotBenchOptions, device: &Device) -> Result<RobotBench, RobotBenchError> {
     let task = TaskId::try_from(exp.task.clone())?;
     let compiled = sim::compile(task)?;
-    let demo = sim::run_demo(&mut SimEnv::new(&compiled), task, Profile::Better, exp.seed, 0);
+    let demo = sim::run_demo(&mut SimEnv::new(&compiled), task, Profile::Better, exp.seed, 0)?;
     let (policy, scorer) = crate::pipeline::untrained_decider(exp, &[demo], device)?;
 
     let robot = SimRobot::new(task, 2)?.with_cameras(opts.cameras.clone())?;

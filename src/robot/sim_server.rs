@@ -312,7 +312,13 @@ impl SimSession {
         };
         (self.running, self.async_ended) = (None, false);
         let horizon = self.horizon(max_steps);
-        let mut operator = sim::demo::Operator::new(self.task, profile, seed);
+        let mut operator = match sim::demo::Operator::new(self.task, profile, seed) {
+            Ok(operator) => operator,
+            Err(e) => {
+                send(Event::Error(Refusal::unsupported(e.to_string())));
+                return;
+            }
+        };
         let mut observation = self.env.reset(seed);
         let mut steps = 0u64;
         while steps < horizon {

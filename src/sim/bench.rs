@@ -1,5 +1,6 @@
 //! `pacl bench sim`: control steps per second of a task on one thread (scripted-operator
-//! episodes: OSC at every substep, observations, success checks), beside bare MuJoCo stepping of
+//! episodes: OSC at every substep, observations, success checks; for a task without an operator,
+//! ToolHang, episodes of [`sweep_action`]), beside bare MuJoCo stepping of
 //! the same scene; with cameras, the same episodes again rendering them, and the rendered frames
 //! per second that the difference gives. The command line is in `cli::bench`.
 
@@ -54,11 +55,16 @@ fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> (usize, usize,
     let (mut done_steps, mut observations) = (0, 0);
     let mut episode = 0u64;
     while done_steps < steps {
-        let mut op = demo::Operator::new(task, Profile::Okay, episode);
+        let mut op = demo::Operator::new(task, Profile::Okay, episode).ok();
         let mut obs = env.reset(episode);
         observations += 1;
+        let mut t = 0;
         loop {
-            let action = op.act(&obs);
+            let action = match op.as_mut() {
+                Some(op) => op.act(&obs),
+                None => sweep_action(env.action_dim(), episode, t),
+            };
+            t += 1;
             let r = env.step(&action);
             obs = r.observation;
             done_steps += 1;
@@ -71,6 +77,21 @@ fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> (usize, usize,
     }
     let cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
     (done_steps, observations, start.elapsed().as_secs_f64(), cpu)
+}
+
+/// The action at control step `t` of episode `episode` for a task without a scripted operator:
+/// each dimension a sine of its own period (1.6 to 6.4 s) and a phase drawn per episode, at
+/// 0.6 of the action range, so that the arm sweeps the workspace over the table and the
+/// gripper opens and closes; the same for every run.
+pub fn sweep_action(dim: usize, episode: u64, t: usize) -> Vec<f32> {
+    let mut rng = super::rng::Rng::new(episode ^ 0x5157_4545_5020);
+    (0..dim)
+        .map(|k| {
+            let period = 32.0 * (1 + k % 4) as f64;
+            let phase = rng.uniform(0.0, std::f64::consts::TAU);
+            (0.6 * (std::f64::consts::TAU * t as f64 / period + phase).sin()) as f32
+        })
+        .collect()
 }
 
 /// CPU time of this thread (s), from `/proc/thread-self/stat` (Linux; `None` elsewhere). The

@@ -314,20 +314,27 @@ impl Phase {
     }
 }
 
-/// A scripted operator for one episode of any task: the shared one-arm pick-and-place machine,
-/// or Transport's two-arm hand-over.
+/// A scripted operator for one episode of a task that has one ([`TaskId::has_operator`]): the
+/// shared one-arm pick-and-place machine, or Transport's two-arm hand-over.
 pub enum Operator {
     PickPlace(Box<PickPlaceOperator>),
     Transport(Box<super::tasks::transport::TransportOperator>),
 }
 
 impl Operator {
-    pub fn new(task: TaskId, profile: Profile, seed: u64) -> Self {
-        match task.script() {
-            Some(script) => {
-                Operator::PickPlace(Box::new(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed)))
+    /// The task's operator; [`SimError::NoOperator`](super::SimError::NoOperator) for ToolHang.
+    pub fn new(task: TaskId, profile: Profile, seed: u64) -> Result<Self, super::SimError> {
+        match (task, task.script()) {
+            (TaskId::Transport, _) => {
+                Ok(Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))))
             }
-            None => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
+            (_, Some(script)) => Ok(Operator::PickPlace(Box::new(PickPlaceOperator::new(
+                script,
+                task.object_pose_index(),
+                profile,
+                seed,
+            )))),
+            (_, None) => Err(super::SimError::NoOperator(task)),
         }
     }
 
@@ -620,10 +627,10 @@ mod tests {
     #[test]
     fn scripted_demos_are_deterministic_per_seed() {
         let mut failures = Vec::new();
-        for task in TaskId::ALL {
+        for task in TaskId::ALL.into_iter().filter(|t| t.has_operator()) {
             let mut env = sim::make_env(task).unwrap();
             for &(_, profile, i, length, success, hash) in GOLDEN.iter().filter(|g| g.0 == task) {
-                let e = sim::run_demo(&mut env, task, profile, sim::episode_seed(17, i), i);
+                let e = sim::run_demo(&mut env, task, profile, sim::episode_seed(17, i), i).unwrap();
                 let got = (e.len(), e.outcome == Outcome::Success, fingerprint(&e.actions));
                 if got != (length, success, hash) {
                     failures.push(format!(

@@ -107,6 +107,12 @@ impl Model {
     pub fn geom_size(&self, geom: usize) -> Vec3 {
         self.inner.geom_size()[geom]
     }
+
+    /// The geoms attached to `body` itself (not to its children), in id order.
+    pub fn body_geoms(&self, body: usize) -> Vec<usize> {
+        let owner = body as i32;
+        self.inner.geom_bodyid().iter().enumerate().filter(|&(_, &b)| b == owner).map(|(g, _)| g).collect()
+    }
 }
 
 /// One simulation state over a private copy of a [`Model`] (the copy lets a task change

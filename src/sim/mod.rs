@@ -38,11 +38,12 @@ pub enum TaskId {
     Can,
     Square,
     Transport,
+    ToolHang,
 }
 
 impl TaskId {
     /// Every task this module provides, in the order `pacl tasks` lists them.
-    pub const ALL: [TaskId; 4] = [TaskId::Lift, TaskId::Can, TaskId::Square, TaskId::Transport];
+    pub const ALL: [TaskId; 5] = [TaskId::Lift, TaskId::Can, TaskId::Square, TaskId::Transport, TaskId::ToolHang];
 
     /// The name used in experiment files, episode metadata and on the command line.
     pub fn name(self) -> &'static str {
@@ -51,6 +52,7 @@ impl TaskId {
             TaskId::Can => "can",
             TaskId::Square => "square",
             TaskId::Transport => "transport",
+            TaskId::ToolHang => "tool_hang",
         }
     }
 
@@ -63,6 +65,9 @@ impl TaskId {
             TaskId::Transport => {
                 "Hand a hammer from a lidded bin over into a target bin, trash out of it; 2 Pandas, horizon 700"
             }
+            TaskId::ToolHang => {
+                "Put a hook frame into a stand, hang a wrench on it; 1 Panda, horizon 700 (no scripted operator)"
+            }
         }
     }
 
@@ -73,6 +78,7 @@ impl TaskId {
             TaskId::Can => Box::new(tasks::can::Can::default()),
             TaskId::Square => Box::new(tasks::square::Square::default()),
             TaskId::Transport => Box::new(tasks::transport::Transport::default()),
+            TaskId::ToolHang => Box::new(tasks::tool_hang::ToolHang::default()),
         }
     }
 
@@ -82,6 +88,7 @@ impl TaskId {
         match self {
             TaskId::Lift | TaskId::Can | TaskId::Square => &["agentview", "robot0_eye_in_hand"],
             TaskId::Transport => &["shouldercamera0", "shouldercamera1", "robot0_eye_in_hand", "robot1_eye_in_hand"],
+            TaskId::ToolHang => &["sideview", "robot0_eye_in_hand"],
         }
     }
 
@@ -105,18 +112,29 @@ impl TaskId {
         match self {
             TaskId::Lift | TaskId::Transport => 0,
             TaskId::Can | TaskId::Square => tasks::POSE_IN_GRIPPER_OBS,
+            // The wrench's pose (the third object's).
+            TaskId::ToolHang => 2 * 14 + tasks::POSE_IN_GRIPPER_OBS,
         }
     }
 
     /// The task's decisions for the one-arm pick-and-place operator ([`demo::Operator`]);
     /// `None` for Transport, whose two arms have their own operator
-    /// ([`tasks::transport::TransportOperator`]).
+    /// ([`tasks::transport::TransportOperator`]), and for ToolHang, which has none.
     pub fn script(self) -> Option<&'static dyn demo::Script> {
         match self {
             TaskId::Lift => Some(&tasks::lift::LiftScript),
             TaskId::Can => Some(&tasks::can::CanScript),
             TaskId::Square => Some(&tasks::square::SquareScript),
-            TaskId::Transport => None,
+            TaskId::Transport | TaskId::ToolHang => None,
+        }
+    }
+
+    /// Whether the task has a scripted operator ([`demo::Operator`]): what `pacl demos` and the
+    /// `demos` stage need. ToolHang's demonstrations come from a dataset.
+    pub fn has_operator(self) -> bool {
+        match self {
+            TaskId::Lift | TaskId::Can | TaskId::Square | TaskId::Transport => true,
+            TaskId::ToolHang => false,
         }
     }
 }
@@ -146,7 +164,8 @@ impl TryFrom<crate::config::Task> for TaskId {
             Task::Can => Ok(TaskId::Can),
             Task::Square => Ok(TaskId::Square),
             Task::Transport => Ok(TaskId::Transport),
-            Task::ToolHang | Task::Robot(_) => Err(SimError::NotSimulated(task)),
+            Task::ToolHang => Ok(TaskId::ToolHang),
+            Task::Robot(_) => Err(SimError::NotSimulated(task)),
         }
     }
 }
@@ -162,6 +181,12 @@ pub enum SimError {
         TaskId::ALL.map(TaskId::name).join(", ")
     )]
     NotSimulated(crate::config::Task),
+    #[error(
+        "task `{0}` has no scripted operator in this version (operated: {ops}); its demonstrations come from a \
+         dataset (`data.source`, docs/formats.md)",
+        ops = TaskId::ALL.into_iter().filter(|t| t.has_operator()).map(TaskId::name).collect::<Vec<_>>().join(", ")
+    )]
+    NoOperator(TaskId),
     #[error(transparent)]
     MuJoCo(#[from] mj::MjError),
     #[error(transparent)]
@@ -245,8 +270,14 @@ pub fn episode_seed(seed: u64, index: u64) -> u64 {
 
 /// Runs one scripted demonstration of `task` in `env` (an environment of that task): reset
 /// with `seed`, act until success or the horizon.
-pub fn run_demo(env: &mut SimEnv, task: TaskId, profile: Profile, seed: u64, episode_id: u64) -> Episode {
-    let mut operator = demo::Operator::new(task, profile, seed);
+pub fn run_demo(
+    env: &mut SimEnv,
+    task: TaskId,
+    profile: Profile,
+    seed: u64,
+    episode_id: u64,
+) -> Result<Episode, SimError> {
+    let mut operator = demo::Operator::new(task, profile, seed)?;
     let mut observation = env.reset(seed);
     let meta = EpisodeMeta {
         task: task.name().to_string(),
@@ -270,7 +301,7 @@ pub fn run_demo(env: &mut SimEnv, task: TaskId, profile: Profile, seed: u64, epi
             break;
         }
     }
-    episode
+    Ok(episode)
 }
 
 /// Collects `n` scripted demonstrations in parallel on `jobs` threads (0: all cores). Episode
@@ -285,6 +316,9 @@ pub fn collect_demos_with(
     cameras: &Cameras,
     on_done: &(dyn Fn(&Episode) + Sync),
 ) -> Result<Vec<Episode>, SimError> {
+    if !task.has_operator() {
+        return Err(SimError::NoOperator(task));
+    }
     let compiled = compile(task)?;
     // Check the camera request once here, so that workers cannot fail on it.
     cameras.apply(SimEnv::new(&compiled))?;
@@ -296,7 +330,8 @@ pub fn collect_demos_with(
             .map_init(
                 || cameras.apply(SimEnv::new(&compiled)).expect("cameras checked above"),
                 |env, i| {
-                    let episode = run_demo(env, task, profile, episode_seed(seed, i), i);
+                    let episode =
+                        run_demo(env, task, profile, episode_seed(seed, i), i).expect("the operator checked above");
                     on_done(&episode);
                     episode
                 },
@@ -347,12 +382,15 @@ mod tests {
             assert_eq!(task.to_string(), task.name());
         }
         let err = "stack".parse::<TaskId>().unwrap_err().to_string();
-        assert_eq!(err, "unknown task `stack` (known: lift, can, square, transport)");
-        for task in [Task::Lift, Task::Can, Task::Square, Task::Transport] {
+        assert_eq!(err, "unknown task `stack` (known: lift, can, square, transport, tool_hang)");
+        for task in Task::ROBOMIMIC {
             assert_eq!(TaskId::try_from(task.clone()).unwrap().name(), serde_name(&task));
         }
-        let err = TaskId::try_from(Task::ToolHang).unwrap_err().to_string();
-        assert_eq!(err, "task `tool_hang` is not simulated in this version (simulated: lift, can, square, transport)");
+        let err = TaskId::try_from(Task::Robot("pick_cup".into())).unwrap_err().to_string();
+        assert_eq!(
+            err,
+            "task `pick_cup` is not simulated in this version (simulated: lift, can, square, transport, tool_hang)"
+        );
     }
 
     /// `pacl check` refuses the tasks that `config::supported::simulated` says are not simulated;
@@ -362,7 +400,10 @@ mod tests {
         // Every task an experiment file can name, from the schema.
         for name in &crate::config::fields::get("task").unwrap().allowed {
             let task: Task = serde_json::from_value(serde_json::Value::String(name.clone())).unwrap();
-            assert_eq!(crate::config::supported::simulated(&task), TaskId::try_from(task).is_ok(), "{name}");
+            assert_eq!(crate::config::supported::simulated(&task), TaskId::try_from(task.clone()).is_ok(), "{name}");
+            if let Ok(id) = TaskId::try_from(task.clone()) {
+                assert_eq!(crate::config::supported::operated(&task), id.has_operator(), "{name}");
+            }
         }
         let robots = Task::Robot("pick_cup".into());
         assert!(!crate::config::supported::simulated(&robots) && TaskId::try_from(robots).is_err());

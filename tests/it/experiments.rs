@@ -14,7 +14,8 @@ const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features
 /// A sweep over tasks with one `cameras` list: Transport's runs need its own cameras (the default
 /// `obs_keys` observe both of its arms).
 const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
-const WAIT_TOOL_HANG: &str = "task `tool_hang` is not simulated in this build";
+const TOOL_HANG_CAMERA: &str = "task `tool_hang` has no camera `agentview`";
+const WAIT_TOOL_HANG: &str = "task `tool_hang` needs `data.source`";
 const WAIT_ROBOSUITE: &str = "cannot run the robosuite bridge's Python `bridges/robosuite/.venv/bin/python`";
 
 /// The shipped experiments `check` refuses even by default, for want of something installed
@@ -57,9 +58,9 @@ fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'stat
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
         out.insert((name, "tool_hang"), vec![WAIT_TOOL_HANG]);
     }
-    out.insert(("main_results", "full"), all(&[TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("main_results", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("main_results", "full-can"), all(&[]));
-    out.insert(("component_ablation", "full"), all(&[TRANSPORT_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("component_ablation", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA, WAIT_TOOL_HANG]));
     out.insert(("component_ablation", "full-can"), all(&[]));
     for name in ["critic_ablation", "data_composition"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);

@@ -250,10 +250,10 @@ fn unknown_cameras_and_tasks_are_refused_by_name() {
 /// from the rotation matrix with `w ≥ 0` forced flips sign near a top-down hand (w ≈ 0).
 #[test]
 fn eef_quaternion_is_continuous_along_scripted_episodes() {
-    for task in TaskId::ALL {
+    for task in TaskId::ALL.into_iter().filter(|t| t.has_operator()) {
         let mut env = sim::make_env(task).unwrap();
         for i in 0..2 {
-            let e = sim::run_demo(&mut env, task, Profile::Worse, sim::episode_seed(5, i), i);
+            let e = sim::run_demo(&mut env, task, Profile::Worse, sim::episode_seed(5, i), i).unwrap();
             let flips = (1..e.len())
                 .filter(|&t| {
                     let (a, b) = (e.obs("robot0_eef_quat", t - 1).unwrap(), e.obs("robot0_eef_quat", t).unwrap());
@@ -494,4 +494,86 @@ fn transport_hammer_starts_lying_flat_in_the_start_bin() {
         }
     }
     assert!(toward_robot1.contains(&true) && toward_robot1.contains(&false), "head directions {toward_robot1:?}");
+}
+
+/// ToolHang's goal state holds under physics: a frame put into the stand and a wrench hung on
+/// its arm stay there, and the success check stays true, over two seconds of the arm holding
+/// still away from them (it swings aside first: at home its hand is where the frame stands).
+#[test]
+fn tool_hang_success_holds_under_physics() {
+    use pacl::sim::env::Task;
+    use pacl::sim::tasks::tool_hang::{self, ToolHang};
+    let compiled = sim::compile(TaskId::ToolHang).unwrap();
+    let mut env = sim::SimEnv::new(&compiled);
+    let mut aside = panda::HOME_QPOS;
+    aside[0] = 1.5;
+    env.reset_to_joints(3, &aside).unwrap();
+    let mut task = ToolHang::default();
+    task.bind(&compiled.model).unwrap();
+    let [stand, frame, tool] = task.objects();
+    let s = env.sim_mut();
+    let stand_pos = stand.pos(s);
+    let (frame_pos, frame_quat) = tool_hang::assembled_frame_pose(stand_pos, 0.002);
+    frame.set_pose(s, frame_pos, frame_quat);
+    let (tool_pos, tool_quat) = tool_hang::hanging_tool_pose(frame_pos, 0.3, tool_hang::resting_drop());
+    tool.set_pose(s, tool_pos, tool_quat);
+    s.forward();
+    let mut last = None;
+    for step in 0..40 {
+        let r = env.step(&[0.0; 7]);
+        let state = task.hang_state(env.sim());
+        assert!(state.frame_assembled(), "step {step}: {state:?}");
+        last = Some((r.success, state));
+    }
+    let (success, state) = last.unwrap();
+    assert!(success && state.tool_on_frame(), "{state:?}");
+    // `frame_is_assembled` and `tool_on_frame`, the object vector's last two entries.
+    let object = &env.step(&[0.0; 7]).observation.low_dim["object"];
+    assert_eq!((object.len(), object[42], object[43]), (44, 1.0, 1.0));
+}
+
+/// A ToolHang episode of `steps` control steps of `bench::sweep_action` (the task has no scripted
+/// operator), seeded with `seed`.
+fn tool_hang_sweep(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::episode::Episode {
+    use pacl::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Source};
+    let mut observation = env.reset(seed);
+    let meta = EpisodeMeta {
+        task: "tool_hang".into(),
+        source: Source::Rollout,
+        seed,
+        episode_id: seed,
+        control_hz: env.control_hz(),
+        schema_version: EPISODE_SCHEMA_VERSION,
+        producer: "sweep".into(),
+    };
+    let mut episode = Episode::new(meta, env.action_dim(), &observation);
+    for t in 0..steps {
+        let action = sim::bench::sweep_action(env.action_dim(), seed, t);
+        episode.push(&observation, &action);
+        observation = env.step(&action).observation;
+    }
+    episode
+}
+
+/// ToolHang's episodes are deterministic per seed (two environments, the same seed: the same
+/// episode; another seed: another placement) and read back from MCAP with every topic.
+#[test]
+fn tool_hang_episodes_are_deterministic_per_seed_and_read_back() {
+    let dir = std::env::temp_dir().join(format!("pacl-it-tool-hang-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut a, mut b) = (sim::make_env(TaskId::ToolHang).unwrap(), sim::make_env(TaskId::ToolHang).unwrap());
+    let one = tool_hang_sweep(&mut a, 4, 30);
+    assert_eq!(one, tool_hang_sweep(&mut b, 4, 30));
+    let other = tool_hang_sweep(&mut b, 5, 30);
+    assert_ne!(one.obs("object", 0).unwrap(), other.obs("object", 0).unwrap());
+    for (i, episode) in [&one, &other].into_iter().enumerate() {
+        pacl::episode_file::write_episode(&dir.join(format!("tool_hang_{i}.mcap")), episode).unwrap();
+    }
+    let back = pacl::episode_file::read_dir(&dir).unwrap();
+    assert_eq!(back, [one, other]);
+    for (key, dim) in [("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2), ("object", 44)] {
+        assert_eq!(back[0].obs_dims.get(key), Some(&dim), "{key} in {:?}", back[0].obs_dims);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }

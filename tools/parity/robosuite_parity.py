@@ -1,18 +1,19 @@
 #!/usr/bin/env python3
 """pacl's simulated tasks beside robosuite 1.5.2's, measured (issue 11, item 5).
 
-For Lift, Can and Square this builds the robosuite environment as robomimic evaluates it (Panda,
+For Lift, Can, Square and ToolHang this builds the robosuite environment as robomimic evaluates it (Panda,
 OSC_POSE with robosuite 1.5's default_panda.json, which robomimic's v1.5 datasets record: kp 150,
-damping ratio 1, deltas in the base frame, ×0.05 m / ×0.5 rad; 20 Hz control; the ph horizon 400)
+damping ratio 1, deltas in the base frame, ×0.05 m / ×0.5 rad; 20 Hz control; the ph horizon, 400, ToolHang's 700)
 and compares it with `pacl replay` and `pacl tasks show`:
 
 1. observation keys, dimensions and order (pacl's `object` is robosuite's `object-state`);
-2. the task object's geoms (type, size, friction, condim) and mass;
+2. the task objects' geoms (type, size, friction, condim) and masses;
 3. the end effector's response to one 20-step action sequence in free space, both arms starting
    from robosuite's Panda `init_qpos` without noise (`pacl replay --qpos`): distance and
    orientation difference after each step;
 4. success checks on matched states: every state of a scripted pacl demonstration (the object's
-   pose and the gripper's position as pacl reports them) judged by robosuite's own check.
+   pose and the gripper's position as pacl reports them) judged by robosuite's own check; for
+   ToolHang, which has no scripted operator, the goal state and near misses of pacl's unit tests.
 
 Run `tools/parity/setup.sh` first, then:
     tools/parity/.venv/bin/python tools/parity/robosuite_parity.py --pacl target/debug/pacl
@@ -36,13 +37,19 @@ import numpy as np  # noqa: E402
 import robosuite  # noqa: E402
 from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
-TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
-HORIZON = 400  # robomimic's ph horizon for all three
+TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare", "tool_hang": "ToolHang"}
+# robomimic's ph horizons.
+HORIZON = {"lift": 400, "can": 400, "square": 400, "tool_hang": 700}
 # Where pacl's `object` vector holds the object's world pose (position, quaternion x y z w):
 # `TaskId::object_pose_index` in src/sim/mod.rs.
 POSE_INDEX = {"lift": 0, "can": 7, "square": 7}
-# The object's root body: robosuite's name, pacl's name.
-OBJECT_BODY = {"lift": ("cube_main", "cube"), "can": ("Can_main", "Can"), "square": ("SquareNut_main", "SquareNut")}
+# The objects' root bodies: robosuite's name, pacl's name.
+OBJECT_BODY = {
+    "lift": [("cube_main", "cube")],
+    "can": [("Can_main", "Can")],
+    "square": [("SquareNut_main", "SquareNut")],
+    "tool_hang": [("stand_root", "stand"), ("frame_root", "frame"), ("tool_root", "tool")],
+}
 
 
 def make_env(task, hard_reset=True):
@@ -58,7 +65,7 @@ def make_env(task, hard_reset=True):
         use_object_obs=True,
         reward_shaping=False,
         control_freq=20,
-        horizon=HORIZON,
+        horizon=HORIZON[task],
         ignore_done=True,
         initialization_noise=None,
     )
@@ -134,9 +141,25 @@ def geoms_of(model, body_name):
     return rows, float(model.body_subtreemass[root])
 
 
+def collision_keys(model, body_name):
+    """The collision geoms under `body_name` as sorted (type, size, condim, friction) tuples,
+    rounded to 1 µm (what the printed rows show to 0.1 mm)."""
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    keys = []
+    for g in range(model.ngeom):
+        b = model.geom_bodyid[g]
+        while b != 0 and b != root:
+            b = model.body_parentid[b]
+        if b != root or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        n = {mujoco.mjtGeom.mjGEOM_BOX: 3, mujoco.mjtGeom.mjGEOM_CYLINDER: 2}.get(model.geom_type[g], 3)
+        size = tuple(round(float(x), 6) for x in model.geom_size[g][:n])
+        keys.append((int(model.geom_type[g]), size, int(model.geom_condim[g]), tuple(round(float(f), 6) for f in model.geom_friction[g])))
+    return sorted(keys)
+
+
 def compare_objects(task, env, pacl):
-    section(f"{task}: the object's geoms and mass (collision geoms; visual ones marked)")
-    rs_body, pacl_body = OBJECT_BODY[task]
+    section(f"{task}: the objects' geoms and masses (collision geoms; visual ones marked)")
     # MuJoCo 3.3 refuses fixed bodies whose geoms are all massless (the arm's base), which 3.17
     # (pacl's) accepts: give those a negligible inertial, for this compile only.
     xml = re.sub(
@@ -145,14 +168,17 @@ def compare_objects(task, env, pacl):
         pacl.out("tasks", "show", task, "--mjcf"),
     )
     pacl_model = mujoco.MjModel.from_xml_string(xml)
-    for side, model, body in [("robosuite", env.sim.model._model, rs_body), ("pacl", pacl_model, pacl_body)]:
-        rows, mass = geoms_of(model, body)
-        collision = [r for r in rows if not r.endswith("(visual)")]
-        print(f"{side}: {body}, mass {mass * 1000:.1f} g, {len(collision)} collision geoms of {len(rows)}")
-        for row in collision[:12]:
-            print("   ", row)
-        if len(collision) > 12:
-            print(f"    ... {len(collision) - 12} more")
+    for rs_body, pacl_body in OBJECT_BODY[task]:
+        for side, model, body in [("robosuite", env.sim.model._model, rs_body), ("pacl", pacl_model, pacl_body)]:
+            rows, mass = geoms_of(model, body)
+            collision = [r for r in rows if not r.endswith("(visual)")]
+            print(f"{side}: {body}, mass {mass * 1000:.2f} g, {len(collision)} collision geoms of {len(rows)}")
+            for row in collision[:12]:
+                print("   ", row)
+            if len(collision) > 12:
+                print(f"    ... {len(collision) - 12} more")
+        same = collision_keys(env.sim.model._model, rs_body) == collision_keys(pacl_model, pacl_body)
+        print(f"  collision geoms (type, size to 1 µm, condim, friction) as a multiset: {'the same' if same else 'DIFFERENT'}")
 
 
 def free_space_actions():
@@ -240,7 +266,7 @@ def robosuite_success(task, env, pos, quat_xyzw, eef):
     sim.data.qpos[start : start + 3] = pos
     sim.data.qpos[start + 3 : start + 7] = [quat_xyzw[3], *quat_xyzw[:3]]
     sim.forward()
-    obj_pos = sim.data.body_xpos[sim.model.body_name2id(OBJECT_BODY[task][0])]
+    obj_pos = sim.data.body_xpos[sim.model.body_name2id(OBJECT_BODY[task][0][0])]
     if task == "lift":
         return bool(env._check_success())
     # Can and Square also ask that the gripper is away (1 - tanh(10 d) < 0.6, d the distance from
@@ -276,6 +302,66 @@ def compare_success(task, env, pacl, workdir):
         print(f"  step {step}: pacl {ours}, robosuite {theirs}")
 
 
+def tool_hang_goal(env, frame_shift=(0.0, 0.0, 0.0), lift=0.002, fraction=0.3, drop_extra=0.0):
+    """Puts robosuite's frame into its stand and hangs its wrench on the frame's arm, at the poses
+    pacl's `tool_hang::assembled_frame_pose` and `hanging_tool_pose` compute (the same formulas,
+    on robosuite's own geometry), with the arm swung aside; returns robosuite's two checks."""
+    sim = env.sim
+    m = sim.model._model
+    stand = sim.data.qpos[sim.model.get_joint_qpos_addr("stand_joint0")[0] :][:3].copy()
+    stand[2] = 0.8 + 0.001 + 0.08
+    base_top = stand[2] - 0.08 + 0.01
+    site = lambda name: m.site_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)]
+    tip, hang, corner = site("frame_tip_site"), site("frame_hang_site"), site("frame_intersection_site")
+    frame = np.array([stand[0] - tip[0], stand[1] + 0.045, base_top + lift - tip[2]]) + np.array(frame_shift)
+    ring_body = m.body_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "tool_hole1_root")]
+    # The ring's inner apothem (its boxes' inner faces) less half the arm's thickness, +50 µm.
+    box = m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tool_hole1_hc_0")]
+    apothem = abs(m.geom_pos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tool_hole1_hc_0")][0]) - box[0]
+    drop = apothem - 0.0075 / 2 + 5e-5 + drop_extra
+    ring = frame + hang + np.array([fraction * (corner[0] - hang[0]), 0.0, -drop])
+    quat = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])  # a quarter turn about y
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    tool = ring - rot.reshape(3, 3) @ ring_body
+    for joint, pos, q in [("stand_joint0", stand, [1, 0, 0, 0]), ("frame_joint0", frame, [1, 0, 0, 0]), ("tool_joint0", tool, quat)]:
+        start = sim.model.get_joint_qpos_addr(joint)[0]
+        sim.data.qpos[start : start + 7] = [*pos, *q]
+        vel = sim.model.get_joint_qvel_addr(joint)[0]
+        sim.data.qvel[vel : vel + 6] = 0
+    sim.forward()
+    return bool(env._check_frame_assembled()), bool(env._check_tool_on_frame())
+
+
+def compare_tool_hang_success(env):
+    """robosuite's checks on the states pacl's unit tests judge (src/sim/tasks/tool_hang.rs):
+    the goal state, its near misses, and the goal state after two seconds of physics."""
+    section("tool_hang: robosuite's checks on the states pacl's tests judge (frame_assembled, tool_on_frame)")
+    env.reset()
+    arm = env.robots[0]
+    qpos = np.array(arm.init_qpos, dtype=float)
+    qpos[0] = 1.5
+    env.sim.data.qpos[arm._ref_joint_pos_indexes] = qpos
+    cases = [
+        ("goal", {}, (True, True)),
+        ("frame tip 6 cm above the base", {"lift": 0.06}, (False, True)),
+        ("rod 1 cm beside the tube", {"frame_shift": (0.01, 0.0, 0.0)}, (False, True)),
+        ("ring 2 mm above resting", {"drop_extra": -0.002}, (True, False)),
+        ("ring beyond the arm's free end", {"fraction": -0.1}, (True, False)),
+    ]
+    for name, kwargs, pacl_says in cases:
+        got = tool_hang_goal(env, **kwargs)
+        verdict = "agrees" if got == pacl_says else "DIFFERS"
+        print(f"  {name:<32} robosuite {got}, pacl {pacl_says}: {verdict}")
+    tool_hang_goal(env)
+    # Two seconds with the arm held where it is (robosuite's OSC with zero deltas).
+    held = 0
+    for _ in range(40):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        held += bool(env._check_success())
+    print(f"  goal held under physics: success on {held} of 40 steps (pacl: 40 of 40)")
+
+
 EMPTY = None
 
 
@@ -299,7 +385,11 @@ def main():
             compare_keys(task, env, obs, pacl)
             compare_objects(task, env, pacl)
             compare_free_space(task, env, pacl, actions_file, actions)
-            compare_success(task, env, pacl, workdir)
+            if task == "tool_hang":
+                # No scripted operator to record a demonstration from: the states pacl's tests judge.
+                compare_tool_hang_success(env)
+            else:
+                compare_success(task, env, pacl, workdir)
             env.close()
 
 

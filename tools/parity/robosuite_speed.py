@@ -2,7 +2,8 @@
 """`pacl bench sim` beside the same episode loop in robosuite 1.5.2, on one core (issue 11, item 6).
 
 The episode loop: pacl's scripted `okay` operator's episodes (`pacl demos`), each a reset and its
-control steps until success or the horizon. `pacl bench sim --task T --json` runs it closed loop;
+control steps until success or the horizon (ToolHang, which has no operator: sine sweeps of the
+action space, `sweep_episodes`). `pacl bench sim --task T --json` runs it closed loop;
 here robosuite replays the same episodes' actions open loop (reset, then `env.step` per action,
 robosuite's own OSC_POSE at every substep, observations and its success check), built as
 robomimic evaluates the task (see robosuite_parity.py). Both run pinned to one core
@@ -39,8 +40,24 @@ def pacl_out(binary, *args, core):
     return done.stdout
 
 
+def sweep_episodes(steps, horizon=700, dim=7):
+    """For a task without a scripted operator (ToolHang): episodes of the kind of actions
+    `pacl bench sim` steps it with (`sim::bench::sweep_action`: each dimension a sine of period
+    32, 64, 96 or 128 control steps at 0.6 of the range, phases drawn per episode; numpy draws
+    the phases here, so the trajectories are alike, not the same)."""
+    rng = np.random.default_rng(0)
+    episodes = []
+    while sum(map(len, episodes)) < steps:
+        phase = rng.uniform(0, 2 * np.pi, dim)
+        period = np.array([32.0 * (1 + k % 4) for k in range(dim)])
+        episodes.append([list(0.6 * np.sin(2 * np.pi * t / period + phase)) for t in range(horizon)])
+    return episodes
+
+
 def episodes_of(binary, task, steps, workdir, core):
     """The actions of scripted `okay` episodes of `task`, enough for `steps` control steps."""
+    if task == "tool_hang":
+        return sweep_episodes(steps)
     n = 4
     while True:
         out = Path(workdir) / f"{task}_{n}"

@@ -1,10 +1,11 @@
 //! The task definitions, one module each: Lift, Can (PickPlaceCan), Square (NutAssemblySquare),
-//! Transport (TwoArmTransport), after robomimic's versions of robosuite 1.5's environments. Shared helpers for free objects
+//! Transport (TwoArmTransport), ToolHang, after robomimic's versions of robosuite 1.5's environments. Shared helpers for free objects
 //! and object-relative observations live here.
 
 pub mod can;
 pub mod lift;
 pub mod square;
+pub mod tool_hang;
 pub mod transport;
 
 use super::env::ArmState;
