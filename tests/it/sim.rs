@@ -577,3 +577,44 @@ fn tool_hang_episodes_are_deterministic_per_seed_and_read_back() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// With its `D_h` recorded (`data.source`: four ToolHang episodes written as MCAP and marked
+/// human successes, their actions sine sweeps, for lack of an operator), a ToolHang experiment
+/// runs every stage natively: the quickstart's smoke sweep (DP and PACL) pretrains on them,
+/// deploys in the simulated ToolHang, trains the critic, post-trains and evaluates. What
+/// `pacl check` accepts for ToolHang runs.
+#[test]
+fn tool_hang_runs_every_stage_from_a_recorded_dataset() {
+    use pacl::episode::Source;
+    let dir = crate::scratch("tool-hang-recorded");
+    let data = dir.join("recorded");
+    std::fs::create_dir_all(&data).unwrap();
+    let mut env = sim::make_env(TaskId::ToolHang).unwrap();
+    for seed in 100..104 {
+        let mut episode = tool_hang_sweep(&mut env, seed, 24);
+        (episode.meta.source, episode.outcome, episode.meta.episode_id) = (Source::Human, Outcome::Success, seed - 100);
+        let name = pacl::episode_file::episode_file_name(&episode);
+        pacl::episode_file::write_episode(&data.join(name), &episode).unwrap();
+    }
+    let out = dir.join("runs");
+    let sets = ["task=\"tool_hang\"".to_string(), format!("data.source=\"{}\"", data.display()), "max_steps=24".into()];
+    let mut run = crate::pacl();
+    run.args(["-q", "run", "experiments/quickstart.toml", "--profile", "smoke", "--out"]).arg(&out);
+    for set in &sets {
+        run.args(["--set", set]);
+    }
+    let run = run.output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let report = crate::pacl()
+        .args(["report", out.join("quickstart").to_str().unwrap(), "--format", "json", "--no-figures"])
+        .output()
+        .unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let runs: Vec<&serde_json::Value> =
+        report["runs"].as_array().unwrap().iter().filter(|r| r["run_id"].is_string()).collect();
+    assert_eq!(runs.len(), 2, "DP and PACL evaluated: {report}");
+    for r in runs {
+        assert_eq!(r["task"].as_str(), Some("tool_hang"), "{r}");
+    }
+}
