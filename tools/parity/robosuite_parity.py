@@ -124,33 +124,38 @@ def compare_keys(task, env, obs, pacl):
     print("  robosuite's object-state parts:", ", ".join(f"{n}[{d}]" for n, d in parts))
 
 
-def geoms_of(model, body_name):
+def geoms_under(model, body_name):
+    """The ids of the geoms of `body_name` and of its descendants."""
     root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
-    rows = []
     for g in range(model.ngeom):
         b = model.geom_bodyid[g]
         while b != 0 and b != root:
             b = model.body_parentid[b]
-        if b != root:
-            continue
-        collides = model.geom_contype[g] or model.geom_conaffinity[g]
+        if b == root:
+            yield g
+
+
+def collides(model, g):
+    return bool(model.geom_contype[g] or model.geom_conaffinity[g])
+
+
+def geoms_of(model, body_name):
+    rows = []
+    for g in geoms_under(model, body_name):
         kind = mujoco.mjtGeom(model.geom_type[g]).name.removeprefix("mjGEOM_").lower()
         size = " ".join(f"{s:.4f}" for s in model.geom_size[g][: {"box": 3, "cylinder": 2}.get(kind, 3)])
         friction = " ".join(f"{f:g}" for f in model.geom_friction[g])
-        rows.append(f"{kind:<8} size {size:<22} condim {model.geom_condim[g]} friction {friction}" + ("" if collides else " (visual)"))
+        rows.append(f"{kind:<8} size {size:<22} condim {model.geom_condim[g]} friction {friction}" + ("" if collides(model, g) else " (visual)"))
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
     return rows, float(model.body_subtreemass[root])
 
 
 def collision_keys(model, body_name):
     """The collision geoms under `body_name` as sorted (type, size, condim, friction) tuples,
     rounded to 1 µm (what the printed rows show to 0.1 mm)."""
-    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
     keys = []
-    for g in range(model.ngeom):
-        b = model.geom_bodyid[g]
-        while b != 0 and b != root:
-            b = model.body_parentid[b]
-        if b != root or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+    for g in geoms_under(model, body_name):
+        if not collides(model, g):
             continue
         n = {mujoco.mjtGeom.mjGEOM_BOX: 3, mujoco.mjtGeom.mjGEOM_CYLINDER: 2}.get(model.geom_type[g], 3)
         size = tuple(round(float(x), 6) for x in model.geom_size[g][:n])
