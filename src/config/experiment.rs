@@ -216,4 +216,23 @@ mod tests {
         assert_eq!(sim.robosuite, None);
         assert_eq!(sim.to_json(), resolve("").to_json());
     }
+
+    /// `policy.image_size` unset is the task's robomimic size, written into the resolved run (so
+    /// an 84-pixel run's configuration reads as it did when the field was always written).
+    #[test]
+    fn the_image_size_defaults_to_the_tasks() {
+        let size = |toml: &str| {
+            let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\n{toml}")).unwrap();
+            let exp = Experiment::resolve(&file, 0);
+            (exp.policy.image_size(), exp.to_json()["policy"]["image_size"].as_u64())
+        };
+        assert_eq!(size("task = \"lift\""), (84, Some(84)));
+        assert_eq!(size("task = \"transport\""), (84, Some(84)));
+        assert_eq!(size("task = \"tool_hang\""), (240, Some(240)));
+        assert_eq!(size("task = \"tool_hang\"\n[policy]\nimage_size = 84"), (84, Some(84)));
+        assert_eq!(size("task = \"pick_cup\"\nmax_steps = 10"), (84, Some(84)));
+        // The crop follows: Diffusion Policy's 76 of 84 of ToolHang's 240.
+        let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"tool_hang\"").unwrap();
+        assert_eq!(Experiment::resolve(&file, 0).policy.crop(), 217);
+    }
 }
