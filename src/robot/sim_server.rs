@@ -51,7 +51,8 @@ impl SimRobot {
             cameras: Vec::new(),
             observation_keys: first.low_dim.iter().map(|(k, v)| (k.clone(), v.len())).collect(),
             success_detector: true,
-            demonstrator: Demonstrator::Scripted,
+            // ToolHang has no scripted operator: the server says so up front.
+            demonstrator: if task.has_operator() { Demonstrator::Scripted } else { Demonstrator::None },
             max_steps: env.horizon() as u32,
             max_sessions,
         };
@@ -412,6 +413,15 @@ mod tests {
 
     fn queue_of(r: &Realtime) -> Vec<Option<f32>> {
         r.queue.iter().map(|a| a.as_ref().map(|a| a[0])).collect()
+    }
+
+    /// A task without a scripted operator (ToolHang) is served without a demonstrator.
+    #[test]
+    fn the_demonstrator_is_the_tasks_scripted_operator_if_it_has_one() {
+        for task in TaskId::ALL {
+            let want = if task.has_operator() { Demonstrator::Scripted } else { Demonstrator::None };
+            assert_eq!(SimRobot::new(task, 1).unwrap().capabilities().demonstrator, want, "{task}");
+        }
     }
 
     fn realtime(blending: Blending) -> Realtime {
