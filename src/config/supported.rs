@@ -40,6 +40,20 @@ fn no_source(exp: &Experiment) -> bool {
     exp.data.source.as_deref().is_none_or(|s| s.trim().is_empty())
 }
 
+/// The refusal of a task without a scripted operator and without a `data.source`: `context`
+/// follows the task's name in the message (the backend, where it matters), `operator` names
+/// what would have given `D_h`.
+fn needs_source(task: &Task, context: &str, operator: &str) -> Problem {
+    Problem {
+        path: "task",
+        message: format!(
+            "task `{task}`{context} needs `data.source`: its D_h would come from pacl's {operator}, which {task} does \
+             not have in this build"
+        ),
+        note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
+    }
+}
+
 /// The experiment-file names of every value of the enum field `field` that passes `keep`,
 /// comma-separated, in the schema's order (read off the schema, so no value is forgotten).
 fn names<T: serde::de::DeserializeOwned>(field: &str, keep: impl Fn(T) -> bool) -> String {
@@ -82,15 +96,7 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
         });
     }
     if exp.backend == Backend::Sim && simulated(&exp.task) && !operated(&exp.task) && no_source(exp) {
-        out.push(Problem {
-            path: "task",
-            message: format!(
-                "task `{}` needs `data.source`: its D_h would come from pacl's scripted operator, which {} does not \
-                 have in this build",
-                exp.task, exp.task
-            ),
-            note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
-        });
+        out.push(needs_source(&exp.task, "", "scripted operator"));
     }
     if exp.backend == Backend::Robosuite {
         out.extend(robosuite_problems(exp));
@@ -194,14 +200,9 @@ fn robosuite_problems(exp: &Experiment) -> Vec<Problem> {
             message: format!("the robosuite backend serves robomimic's tasks ({served}), not `{name}`"),
             note: Some("a task of your own runs with `backend = \"robot\"`".into()),
         }),
-        task if !operated(task) && no_source(exp) => out.push(Problem {
-            path: "task",
-            message: format!(
-                "task `{task}` with `backend = \"robosuite\"` needs `data.source`: its D_h would come from pacl's \
-                     native operator, which {task} does not have in this build"
-            ),
-            note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
-        }),
+        task if !operated(task) && no_source(exp) => {
+            out.push(needs_source(task, " with `backend = \"robosuite\"`", "native operator"))
+        }
         _ => {}
     }
     if !exp.policy.cameras.is_empty() {

@@ -324,18 +324,15 @@ pub enum Operator {
 impl Operator {
     /// The task's operator; [`SimError::NoOperator`](super::SimError::NoOperator) for ToolHang.
     pub fn new(task: TaskId, profile: Profile, seed: u64) -> Result<Self, super::SimError> {
-        match (task, task.script()) {
-            (TaskId::Transport, _) => {
-                Ok(Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))))
-            }
-            (_, Some(script)) => Ok(Operator::PickPlace(Box::new(PickPlaceOperator::new(
-                script,
-                task.object_pose_index(),
-                profile,
-                seed,
-            )))),
-            (_, None) => Err(super::SimError::NoOperator(task)),
+        if !task.has_operator() {
+            return Err(super::SimError::NoOperator(task));
         }
+        Ok(match task.script() {
+            Some(script) => {
+                Operator::PickPlace(Box::new(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed)))
+            }
+            None => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
+        })
     }
 
     /// The action for the next control step.

@@ -262,7 +262,7 @@ impl ToolHang {
             "density=\"{STAND_DENSITY}\" solref=\"{SOLREF}\" solimp=\"{SOLIMP}\" friction=\"1 0.005 0.0001\" \
              rgba=\"0.55 0.4 0.2 1\""
         );
-        let mut xml = format!("<body name=\"stand\" pos=\"{} {} 1.5\">\n<freejoint name=\"stand_joint\"/>\n", 0.0, 0.0);
+        let mut xml = String::from("<body name=\"stand\" pos=\"0 0 1.5\">\n<freejoint name=\"stand_joint\"/>\n");
         xml.push_str(&box_geom(
             "stand_base",
             [0.0, 0.0, -(sz - BASE_THICKNESS) / 2.0],
