@@ -608,10 +608,7 @@ impl PaclExecutor {
                 }
             };
             let profile = sim::Profile::from(exp.data.profile);
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(self.jobs)
-                .build()
-                .map_err(|e| StageError::Other(Box::new(e)))?;
+            let pool = sim::RenderPool::new(self.jobs).map_err(|e| StageError::Other(Box::new(e)))?;
             // Attempts an earlier, interrupted execution finished: taken as they are.
             let resumed = resume::Kept::new(ctx.partial_dir);
             let mut finished = resumed.episodes(|i| (i < max_attempts).then(|| sim::episode_seed(exp.data.seed, i)))?;

@@ -176,10 +176,8 @@ pub enum RunError {
 pub fn execute(plan: &Plan, store: &Store, executor: &dyn StageExecutor, jobs: usize) -> Result<Summary, RunError> {
     write_runs(plan, store)?;
 
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(jobs.max(1))
-        .build()
-        .map_err(|e| RunError::Pool { jobs, message: e.to_string() })?;
+    // Its workers run the stages, whose rollouts may render cameras.
+    let pool = crate::sim::RenderPool::new(jobs.max(1)).map_err(|e| RunError::Pool { jobs, message: e.to_string() })?;
 
     let results: Vec<Mutex<Option<NodeResult>>> = plan
         .nodes

@@ -363,8 +363,8 @@ pub fn run_task(
     let level = manifest.levels.iter().find(|l| l.stage == stage).ok_or_else(no_task)?;
     let task = level.tasks.get(index).ok_or_else(no_task)?;
     let store = Store::new(&manifest.store);
-    let pool =
-        rayon::ThreadPoolBuilder::new().num_threads(level.threads.max(1)).build().map_err(std::io::Error::other)?;
+    // Its workers run the stages, whose rollouts may render cameras.
+    let pool = crate::sim::RenderPool::new(level.threads.max(1)).map_err(std::io::Error::other)?;
     // A stage that panics is a failed stage with the panic's message (and its backtrace in the
     // log), not a task that vanished.
     let result = pool.install(|| {

@@ -239,6 +239,64 @@ impl Cameras {
     }
 }
 
+/// A rayon thread pool whose workers may render camera images, and whose drop returns only when
+/// every worker has exited. A worker that rendered holds EGL state (its renderers, Mesa's
+/// per-thread data), which it frees when it exits; rayon's own pool lets its workers exit at
+/// no set time after it is dropped, and one still exiting while the process exits runs a
+/// destructor of a library `exit` has already unloaded: a segfault or "double free or
+/// corruption" after all the work was done (docs/sim.md). Every pool that runs simulated
+/// episodes is one of these.
+pub struct RenderPool {
+    pool: Option<rayon::ThreadPool>,
+    workers: Arc<Mutex<Vec<std::thread::JoinHandle<()>>>>,
+}
+
+impl RenderPool {
+    /// A pool of `threads` workers (0: rayon's default, one per core).
+    pub fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
+        let workers: Arc<Mutex<Vec<std::thread::JoinHandle<()>>>> = Arc::default();
+        let spawned = workers.clone();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .spawn_handler(move |worker| {
+                let mut builder = std::thread::Builder::new();
+                if let Some(name) = worker.name() {
+                    builder = builder.name(name.to_owned());
+                }
+                if let Some(size) = worker.stack_size() {
+                    builder = builder.stack_size(size);
+                }
+                let handle = builder.spawn(move || worker.run())?;
+                spawned.lock().expect("workers lock").push(handle);
+                Ok(())
+            })
+            .build()?;
+        Ok(Self { pool: Some(pool), workers })
+    }
+}
+
+impl std::ops::Deref for RenderPool {
+    type Target = rayon::ThreadPool;
+    fn deref(&self) -> &rayon::ThreadPool {
+        self.pool.as_ref().expect("the pool lives until drop")
+    }
+}
+
+impl Drop for RenderPool {
+    fn drop(&mut self) {
+        // Ends the workers (nothing is queued: `install` returns when its work is done), then
+        // waits until each thread has finished, its thread-local destructors included.
+        drop(self.pool.take());
+        let workers = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|e| e.into_inner()));
+        let current = std::thread::current().id();
+        for worker in workers {
+            if worker.thread().id() != current {
+                let _ = worker.join();
+            }
+        }
+    }
+}
+
 /// The full scene MJCF of a task.
 pub fn scene_mjcf(task: TaskId) -> String {
     env::scene_xml(task.definition().as_ref())
@@ -322,7 +380,7 @@ pub fn collect_demos_with(
     let compiled = compile(task)?;
     // Check the camera request once here, so that workers cannot fail on it.
     cameras.apply(SimEnv::new(&compiled))?;
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(jobs).build().expect("thread pool");
+    let pool = RenderPool::new(jobs).expect("thread pool");
     let compiled = Arc::new(compiled);
     let episodes = pool.install(|| {
         (0..n as u64)
@@ -354,6 +412,29 @@ pub fn collect_demos(
 
 #[cfg(test)]
 mod tests {
+
+    /// Dropping a [`RenderPool`] returns after every worker has run its thread-local
+    /// destructors (where a worker frees its renderers and Mesa its per-thread state), so none
+    /// is still exiting when the process does.
+    #[test]
+    fn a_render_pool_is_dropped_when_its_workers_have_exited() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        static EXITED: AtomicUsize = AtomicUsize::new(0);
+        struct OnExit;
+        impl Drop for OnExit {
+            fn drop(&mut self) {
+                // Slower than a worker's wake-up, so that a drop that did not wait would miss it.
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                EXITED.fetch_add(1, Ordering::SeqCst);
+            }
+        }
+        thread_local! { static GUARD: std::cell::RefCell<Option<OnExit>> = const { std::cell::RefCell::new(None) }; }
+        let pool = RenderPool::new(3).unwrap();
+        pool.broadcast(|_| GUARD.with(|g| *g.borrow_mut() = Some(OnExit)));
+        assert_eq!(EXITED.load(Ordering::SeqCst), 0);
+        drop(pool);
+        assert_eq!(EXITED.load(Ordering::SeqCst), 3, "every worker has exited");
+    }
 
     #[test]
     fn the_static_observation_keys_are_the_observed_ones() {
