@@ -329,6 +329,13 @@ fn key_value(kind: StageKind, path: &str, value: serde_json::Value) -> serde_jso
         ("backend", serde_json::Value::String(backend)) if kind == StageKind::Demos && backend == "robosuite" => {
             serde_json::Value::String("sim".into())
         }
+        // A task's scene revision, once it has one (`sim::TaskId::scene_revision`).
+        ("task", serde_json::Value::String(name)) => {
+            match name.parse::<crate::sim::TaskId>().map(crate::sim::TaskId::scene_revision) {
+                Ok(revision) if revision > 0 => serde_json::json!({ "name": name, "scene_revision": revision }),
+                _ => serde_json::Value::String(name),
+            }
+        }
         ("robot", serde_json::Value::Object(mut fields)) => {
             for field in ROBOT_REACH {
                 fields.remove(field);
@@ -476,6 +483,27 @@ mod tests {
         let label_stage = stages_in(&e, &store).into_iter().find(|s| s.kind == S::Label).unwrap();
         assert_eq!(label_stage.relabels.keys().collect::<Vec<_>>(), ["deploy"]);
         std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// A task's scene revision enters the keys of the stages that read `task` once it is above
+    /// 0, and leaves every other task's keys as they were.
+    #[test]
+    fn a_tasks_scene_revision_enters_the_keys_of_its_stages() {
+        let keys = |task: &str| -> Vec<StageInstance> {
+            let file: ExperimentFile = toml::from_str(&format!("name = \"t\"\ntask = \"{task}\"\n")).unwrap();
+            stages_of(&Experiment::resolve(&file, 0))
+        };
+        assert!(crate::sim::TaskId::Transport.scene_revision() > 0);
+        let transport = keys("transport");
+        assert!(transport.iter().any(|s| s.kind == S::Demos && s.reads.contains_key("task")));
+        for stage in transport {
+            if let Some(task) = stage.reads.get("task") {
+                assert_eq!(task, &serde_json::json!({ "name": "transport", "scene_revision": 1 }), "{}", stage.kind);
+            }
+        }
+        assert_eq!(crate::sim::TaskId::Square.scene_revision(), 0);
+        let demos = keys("square").into_iter().find(|s| s.kind == S::Demos).unwrap();
+        assert_eq!(demos.reads["task"], serde_json::json!("square"));
     }
 
     #[test]

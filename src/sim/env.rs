@@ -107,8 +107,8 @@ pub fn scene_xml(task: &dyn Task) -> String {
          <light name=\"top\" pos=\"0 0 3\" dir=\"0 0 -1\" directional=\"true\" castshadow=\"false\"/>\n",
     );
     xml.push_str(&task.world_xml());
-    for mount in &arms {
-        xml.push_str(&panda::arm_body_xml(mount));
+    for (index, mount) in arms.iter().enumerate() {
+        xml.push_str(&panda::arm_body_xml(mount, index, arms.len()));
     }
     xml.push_str("</worldbody>\n<actuator>\n");
     for mount in &arms {

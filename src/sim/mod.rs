@@ -82,6 +82,21 @@ impl TaskId {
         }
     }
 
+    /// The revision of the task's episodes: bumped with any change of the task alone that
+    /// changes what its episodes are (its scene, dynamics, placement, observation or success
+    /// check), so that no store reuses a demonstration, rollout or anything trained on them from
+    /// an earlier revision. A stage that reads `task` hashes it beside the name once it is above 0
+    /// (`runner::stages`), so the other tasks' keys, and their stores, stay as they were. A change
+    /// of every task bumps the stages' versions instead.
+    ///
+    /// Transport 1: its two arms collide with each other (session 14).
+    pub fn scene_revision(self) -> u32 {
+        match self {
+            TaskId::Transport => 1,
+            TaskId::Lift | TaskId::Can | TaskId::Square | TaskId::ToolHang => 0,
+        }
+    }
+
     /// The cameras robomimic records for the task (its image datasets' `camera_names`): what an
     /// experiment's `policy.cameras` may name.
     pub fn cameras(self) -> &'static [&'static str] {

@@ -133,15 +133,33 @@ fn link_shape(link: usize) -> (Vec3, Vec3, f64) {
     }
 }
 
-/// The `<body>` tree of one Panda with gripper, to be placed inside `<worldbody>`.
-pub fn arm_body_xml(mount: &ArmMount) -> String {
+/// The collision bits of arm `index` of a scene with `arms` arms, as `contype` / `conaffinity`
+/// attributes: none with one arm (the classes' `contype 2`, `conaffinity 1`: the arm touches
+/// everything of `contype 1`, the table, fixtures and objects, and never itself). With several,
+/// arm `i` has its own `contype` bit `2 << i` and its `conaffinity` has bit 1 and every other
+/// arm's bit, so arms collide with each other as robosuite's do, and still not with themselves:
+/// our link capsules overlap near the joints, where robosuite's meshes do not (its every geom
+/// has `contype` = `conaffinity` = 1).
+fn collision_bits(index: usize, arms: usize) -> String {
+    if arms <= 1 {
+        return String::new();
+    }
+    let own = 2u32 << index;
+    let others = (0..arms).filter(|&i| i != index).fold(0, |m, i| m | (2u32 << i));
+    format!(" contype=\"{own}\" conaffinity=\"{}\"", 1 | others)
+}
+
+/// The `<body>` tree of arm `index` of a scene of `arms` Pandas with grippers, to be placed
+/// inside `<worldbody>`.
+pub fn arm_body_xml(mount: &ArmMount, index: usize, arms: usize) -> String {
     let p = &mount.prefix;
+    let bits = collision_bits(index, arms);
     let mut xml = String::new();
     let base_q = math::quat_from_axis_angle([0.0, 0.0, 1.0], mount.base_yaw);
     xml.push_str(&format!("<body name=\"{p}base\" pos=\"{}\" quat=\"{}\">\n", fmt_v(mount.base_pos), fmt_q(base_q)));
     let (a, b, r) = link_shape(0);
     xml.push_str(&format!(
-        "<geom class=\"panda_link\" type=\"capsule\" fromto=\"{} {}\" size=\"{r}\"/>\n",
+        "<geom class=\"panda_link\" type=\"capsule\" fromto=\"{} {}\" size=\"{r}\"{bits}/>\n",
         fmt_v(a),
         fmt_v(b)
     ));
@@ -163,7 +181,7 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
              <inertial pos=\"{}\" mass=\"{mass}\" diaginertia=\"{inertia} {inertia} {inertia}\"/>\n\
              <joint name=\"{p}joint{link}\" class=\"panda_joint\" range=\"{lo} {hi}\" damping=\"{damping}\" \
              armature=\"{armature:.6}\" frictionloss=\"{JOINT_FRICTIONLOSS}\"/>\n\
-             <geom class=\"panda_link\" type=\"capsule\" fromto=\"{} {}\" size=\"{r}\"/>\n",
+             <geom class=\"panda_link\" type=\"capsule\" fromto=\"{} {}\" size=\"{r}\"{bits}/>\n",
             fmt_v(*xyz),
             fmt_q(q),
             fmt_v(com),
@@ -180,8 +198,8 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
     xml.push_str(&format!(
         "<body name=\"{p}hand\" pos=\"{}\" quat=\"{}\">\n\
          <inertial pos=\"{}\" mass=\"{}\" diaginertia=\"{hand_i} {hand_i} {hand_i}\"/>\n\
-         <geom class=\"panda_collision\" type=\"box\" pos=\"0 0 0.03\" size=\"0.025 0.095 0.028\"/>\n\
-         <geom class=\"panda_collision\" type=\"cylinder\" pos=\"0 0 0.004\" size=\"0.045 0.004\"/>\n\
+         <geom class=\"panda_collision\" type=\"box\" pos=\"0 0 0.03\" size=\"0.025 0.095 0.028\"{bits}/>\n\
+         <geom class=\"panda_collision\" type=\"cylinder\" pos=\"0 0 0.004\" size=\"0.045 0.004\"{bits}/>\n\
          <site name=\"{p}ee\" pos=\"0 0 {TCP_OFFSET}\" size=\"0.005\" rgba=\"1 0 0 0.5\" group=\"3\"/>\n\
          <camera name=\"{p}eye_in_hand\" pos=\"0.05 0 0.0\" quat=\"0 0.7071068 0.7071068 0\" fovy=\"75\"/>\n\
          <body name=\"{p}gripper\" quat=\"{}\">\n\
@@ -206,9 +224,9 @@ pub fn arm_body_xml(mount: &ArmMount) -> String {
              <inertial pos=\"0 0 0.05\" mass=\"0.1\" diaginertia=\"0.01 0.01 0.005\"/>\n\
              <joint name=\"{p}finger_joint{finger}\" type=\"slide\" axis=\"0 1 0\" range=\"{range}\" \
              damping=\"100\" armature=\"1\" frictionloss=\"1\"/>\n\
-             <geom class=\"panda_collision\" type=\"box\" pos=\"0 {:.4} 0.022\" size=\"0.012 0.008 0.022\"/>\n\
+             <geom class=\"panda_collision\" type=\"box\" pos=\"0 {:.4} 0.022\" size=\"0.012 0.008 0.022\"{bits}/>\n\
              <geom name=\"{p}finger{finger}_pad\" class=\"panda_pad\" type=\"box\" pos=\"0 {:.4} {:.4}\" \
-             size=\"0.008 0.004 0.008\"/>\n\
+             size=\"0.008 0.004 0.008\"{bits}/>\n\
              <body name=\"{p}finger{finger}_tip\" pos=\"0 {:.4} 0.056\">\n\
              <inertial pos=\"0 0 0\" mass=\"0.01\" diaginertia=\"0.01 0.01 0.01\"/>\n\
              </body>\n\

@@ -393,6 +393,40 @@ fn transport_has_robosuites_layout_and_two_independent_arms() {
     }
 }
 
+/// Transport's arms collide with each other, as robosuite's do (and not with themselves: their
+/// link capsules overlap at the joints): both driven forward at full speed, the hands meet over
+/// the gap between the tables (after about 28 steps) and are pushed back instead of passing
+/// through each other, as they did before. (Pushed on long enough, the two arms buckle and
+/// slide past each other after about 50 steps.)
+#[test]
+fn transport_arms_collide_with_each_other() {
+    let compiled = sim::compile(TaskId::Transport).unwrap();
+    let model = &compiled.model;
+    let bodies = ["base", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand", "finger1", "finger2"];
+    let geoms = |arm: &str| -> Vec<usize> {
+        bodies.iter().flat_map(|b| model.body_geoms(model.id(Obj::Body, &format!("{arm}_{b}")).unwrap())).collect()
+    };
+    let (arm0, arm1) = (geoms("robot0"), geoms("robot1"));
+    let mut env = sim::SimEnv::new(&compiled);
+    env.reset(2);
+    // Forward is +x of each base: robot0's hand goes to +y, robot1's to −y.
+    let mut action = vec![0.0f32; 14];
+    action[0] = 1.0;
+    action[7] = 1.0;
+    let (mut touched, mut closest) = (0, f32::INFINITY);
+    for step in 0..40 {
+        let obs = env.step(&action).observation;
+        let (y0, y1) = (obs.low_dim["robot0_eef_pos"][1], obs.low_dim["robot1_eef_pos"][1]);
+        closest = closest.min(y1 - y0);
+        assert!(y0 < y1, "step {step}: the hands passed through each other (y {y0} vs {y1})");
+        if env.sim().any_contact(&arm0, &arm1) {
+            touched += 1;
+        }
+        assert!(!env.sim().any_contact(&arm0, &arm0) && !env.sim().any_contact(&arm1, &arm1), "an arm touched itself");
+    }
+    assert!(touched > 0, "the arms never touched (closest hands {closest} m apart in y)");
+}
+
 #[test]
 fn transport_hammer_head_is_redrawn_per_episode_with_its_mass() {
     use pacl::sim::tasks::transport::{HEAD_HALF_RANGE, hammer_inertial};

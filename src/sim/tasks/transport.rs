@@ -535,13 +535,15 @@ enum Item {
 /// Where along the hammer's axis (toward the head) from the handle's centre the arms grip (m):
 /// each arm on its own side (robot0 toward −y, robot1 toward +y), whichever way the head
 /// points, so that no arm has to turn the hammer end for end (a half turn of the wrist that its
-/// last joint's limit may not allow). The grips are 10 cm apart, so that both hands fit on the
-/// 20 cm handle at once, and shifted toward the head, whose weight puts the centre of mass
-/// about 5.5 cm from the handle's centre: the arm on the head's side holds it there, the other
-/// 8.5 cm from it, where a 10.5 cm lever twisted the hammer out of the fingers.
-const HAMMER_GRIPS: (f64, f64) = (-0.035, 0.065);
+/// last joint's limit may not allow). The grips are 12 cm apart, so that both hands fit on the
+/// 20 cm handle at once with their wrists apart (the arms collide: 10 cm apart, the two link 7
+/// capsules, 5 cm in radius, touched through the hand-over and 40% of `better`'s episodes
+/// failed), and shifted toward the head, whose weight puts the centre of mass about 5.5 cm from
+/// the handle's centre: the arm on the head's side holds it 3 cm beyond, 1.5 cm short of the
+/// head, the other 9 cm from it, where a 10.5 cm lever twisted the hammer out of the fingers.
+const HAMMER_GRIPS: (f64, f64) = (-0.035, 0.085);
 /// Where robot0 holds the hammer for the hand-over (its grip point): 5 cm on its side of y = 0,
-/// robot1's grip 10 cm further along the handle.
+/// robot1's grip 12 cm further along the handle.
 const HAND_OVER: Vec3 = [0.0, -0.05, 1.05];
 
 impl Item {
@@ -704,6 +706,9 @@ const LID_DROP: Vec3 = [-0.2, TABLE_Y[0], TABLE_TOP + 0.06];
 /// How far above the hand-over point robot0's tool centre point rises, straight up, before
 /// either arm moves across: clear of the handle with its fingers open.
 const HAND_OVER_CLEARANCE: f64 = 0.08;
+/// How far (m) robot0 backs away along y from the hand-over point before robot1 carries the
+/// hammer off.
+const HAND_OVER_BACKOFF: f64 = 0.1;
 /// Where robot1 waits for the hammer: above its grip point at the hand-over.
 const READY: Vec3 = [0.0, HAND_OVER[1] + HAMMER_GRIPS.1 - HAMMER_GRIPS.0, HAND_OVER[2] + 0.1];
 
@@ -945,12 +950,12 @@ impl TransportOperator {
                     }
                     (HAND_OVER, a.carry_yaw, close)
                 } else {
-                    // robot1 holds still until robot0 has let go and risen clear.
-                    let released = match self.arms[0].phase {
-                        Phase::Retreat(_) => s.eef[0][2] > HAND_OVER[2] + HAND_OVER_CLEARANCE,
-                        Phase::Done => true,
-                        _ => false,
-                    };
+                    // robot1 holds still until robot0 has let go, risen clear and backed away
+                    // toward its base: the arms collide, and robot1's wrist rising with the
+                    // hammer caught robot0's hand hovering above the hand-over point.
+                    let clear = s.eef[0][2] > HAND_OVER[2] + HAND_OVER_CLEARANCE
+                        && s.eef[0][1] < HAND_OVER[1] - HAND_OVER_BACKOFF;
+                    let released = matches!(self.arms[0].phase, Phase::Retreat(_) | Phase::Done) && clear;
                     if released {
                         self.enter(arm, Phase::Carry(Item::HammerFromHand));
                     }
