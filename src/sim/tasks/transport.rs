@@ -706,8 +706,11 @@ const LID_DROP: Vec3 = [-0.2, TABLE_Y[0], TABLE_TOP + 0.06];
 /// How far above the hand-over point robot0's tool centre point rises, straight up, before
 /// either arm moves across: clear of the handle with its fingers open.
 const HAND_OVER_CLEARANCE: f64 = 0.08;
-/// How far (m) robot0 backs away along y from the hand-over point before robot1 carries the
-/// hammer off.
+/// Where along y robot0's hand backs away to after the hand-over (toward its base), while
+/// retreating and once done.
+const BACK_AWAY_Y: f64 = -0.35;
+/// How far (m) robot0 has backed away along y from the hand-over point (on its way to
+/// [`BACK_AWAY_Y`]) before robot1 carries the hammer off.
 const HAND_OVER_BACKOFF: f64 = 0.1;
 /// Where robot1 waits for the hammer: above its grip point at the hand-over.
 const READY: Vec3 = [0.0, HAND_OVER[1] + HAMMER_GRIPS.1 - HAMMER_GRIPS.0, HAND_OVER[2] + 0.1];
@@ -918,7 +921,7 @@ impl TransportOperator {
                     if eef[2] < HAND_OVER[2] + HAND_OVER_CLEARANCE {
                         [HAND_OVER[0], HAND_OVER[1], rise_to]
                     } else {
-                        [eef[0], -0.35, rise_to]
+                        [eef[0], BACK_AWAY_Y, rise_to]
                     }
                 } else {
                     [eef[0], eef[1], rise_to]
@@ -963,7 +966,7 @@ impl TransportOperator {
                 }
             }
             Phase::Done => {
-                let target = if arm == 0 { [eef[0], -0.35, 1.15] } else { [eef[0], eef[1], 1.15] };
+                let target = if arm == 0 { [eef[0], BACK_AWAY_Y, 1.15] } else { [eef[0], eef[1], 1.15] };
                 (target, eef_yaw, open)
             }
         }
