@@ -26,31 +26,12 @@ pub fn simulated(task: &Task) -> bool {
 }
 
 /// Whether pacl has a scripted operator for `task` in this build, the source of `D_h` when no
-/// `data.source` is set (`sim::TaskId::has_operator` agrees). ToolHang's scene is simulated, its
-/// demonstrations come from a dataset.
+/// `data.source` is set (`sim::TaskId::has_operator` agrees): every simulated task has one, so
+/// no simulated task needs a dataset.
 pub fn operated(task: &Task) -> bool {
     match task {
-        Task::Lift | Task::Can | Task::Square | Task::Transport => true,
-        Task::ToolHang | Task::Robot(_) => false,
-    }
-}
-
-/// Whether `exp` names no `data.source` (its `D_h` would be the scripted operator's).
-fn no_source(exp: &Experiment) -> bool {
-    exp.data.source.as_deref().is_none_or(|s| s.trim().is_empty())
-}
-
-/// The refusal of a task without a scripted operator and without a `data.source`: `context`
-/// follows the task's name in the message (the backend, where it matters), `operator` names
-/// what would have given `D_h`.
-fn needs_source(task: &Task, context: &str, operator: &str) -> Problem {
-    Problem {
-        path: "task",
-        message: format!(
-            "task `{task}`{context} needs `data.source`: its D_h would come from pacl's {operator}, which {task} does \
-             not have in this build"
-        ),
-        note: Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)".into()),
+        Task::Lift | Task::Can | Task::Square | Task::Transport | Task::ToolHang => true,
+        Task::Robot(_) => false,
     }
 }
 
@@ -94,9 +75,6 @@ pub fn check(exp: &Experiment) -> Vec<Problem> {
             ),
             note: Some(note),
         });
-    }
-    if exp.backend == Backend::Sim && simulated(&exp.task) && !operated(&exp.task) && no_source(exp) {
-        out.push(needs_source(&exp.task, "", "scripted operator"));
     }
     if exp.backend == Backend::Robosuite {
         out.extend(robosuite_problems(exp));
@@ -186,24 +164,19 @@ fn start_problems(exp: &Experiment) -> Vec<Problem> {
     }
 }
 
-/// What `backend = "robosuite"` cannot run: a task robosuite's bridge does not serve, ToolHang
-/// without a dataset (`D_h` comes from pacl's native operators, which have no ToolHang), camera
+/// What `backend = "robosuite"` cannot run: a task robosuite's bridge does not serve, camera
 /// observations (the bridge renders only with an offscreen GL, untested), and a
 /// `robosuite.python` without the bridge (`robot::robosuite::probe` imports it once).
 fn robosuite_problems(exp: &Experiment) -> Vec<Problem> {
     let mut out = Vec::new();
     let served =
         names("task", |t: Task| matches!(t, Task::Lift | Task::Can | Task::Square | Task::Transport | Task::ToolHang));
-    match &exp.task {
-        Task::Robot(name) => out.push(Problem {
+    if let Task::Robot(name) = &exp.task {
+        out.push(Problem {
             path: "task",
             message: format!("the robosuite backend serves robomimic's tasks ({served}), not `{name}`"),
             note: Some("a task of your own runs with `backend = \"robot\"`".into()),
-        }),
-        task if !operated(task) && no_source(exp) => {
-            out.push(needs_source(task, " with `backend = \"robosuite\"`", "native operator"))
-        }
-        _ => {}
+        });
     }
     if !exp.policy.cameras.is_empty() {
         out.push(Problem {
@@ -303,13 +276,11 @@ mod tests {
             paths(&format!("task = \"{task}\"\nbackend = \"robosuite\"\n{extra}\n[robosuite]\npython = \"{python}\""))
         };
         let (ok, missing) = ("/bin/true", "/nonexistent/bin/python");
-        for task in ["lift", "can", "square", "transport"] {
+        for task in ["lift", "can", "square", "transport", "tool_hang"] {
             assert_eq!(run(task, "", ok), Vec::<&str>::new(), "{task}");
         }
         assert_eq!(run("lift", "", missing), ["robosuite.python"]);
         assert_eq!(run("pick_cup", "max_steps = 100", ok), ["task"]);
-        // ToolHang: served by the bridge, but its D_h has to come from a dataset.
-        assert_eq!(run("tool_hang", "", ok), ["task"]);
         assert_eq!(
             run("lift", "[policy]\ncameras = [\"agentview\"]", ok),
             ["policy.cameras"],
@@ -331,7 +302,7 @@ mod tests {
 
     #[test]
     fn the_built_configurations_pass() {
-        for task in ["lift", "can", "square"] {
+        for task in ["lift", "can", "square", "tool_hang"] {
             assert_eq!(paths(&format!("task = \"{task}\"")), Vec::<&str>::new());
         }
         assert_eq!(paths(&format!("task = \"transport\"\n[policy]\nobs_keys = {TRANSPORT_KEYS}")), Vec::<&str>::new());
@@ -342,7 +313,7 @@ mod tests {
 
     #[test]
     fn each_refusal_blames_its_field() {
-        assert_eq!(paths("task = \"tool_hang\""), ["task"]);
+        assert_eq!(paths("task = \"pick_cup\"\nmax_steps = 100"), ["task"]);
         let robot =
             "task = \"lift\"\nbackend = \"robot\"\n[robot]\naddress = \"10.0.0.2:5000\"\nidentity = \"sim:lift\"";
         assert_eq!(paths(robot), Vec::<&str>::new(), "sync mode runs");
@@ -450,21 +421,5 @@ mod tests {
         // One key of the arm is enough to see it (a choice of the experiment's).
         let one = "task = \"transport\"\n[policy]\nobs_keys = [\"robot0_eef_pos\", \"robot1_eef_pos\", \"object\"]";
         assert_eq!(paths(one), Vec::<&str>::new());
-    }
-
-    #[test]
-    fn messages_name_what_is_built() {
-        let file: ExperimentFile = toml::from_str("name = \"t\"\ntask = \"tool_hang\"").unwrap();
-        let problems = check(&Experiment::resolve(&file, 0));
-        assert_eq!(
-            problems[0].message,
-            "task `tool_hang` needs `data.source`: its D_h would come from pacl's scripted operator, which \
-             tool_hang does not have in this build"
-        );
-        assert_eq!(
-            problems[0].note.as_deref(),
-            Some("set data.source to a robomimic HDF5 of the task (docs/formats.md)")
-        );
-        assert_eq!(problems.len(), 1);
     }
 }

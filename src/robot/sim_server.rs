@@ -51,7 +51,7 @@ impl SimRobot {
             cameras: Vec::new(),
             observation_keys: first.low_dim.iter().map(|(k, v)| (k.clone(), v.len())).collect(),
             success_detector: true,
-            // ToolHang has no scripted operator: the server says so up front.
+            // A task without a scripted operator would be served without a demonstrator.
             demonstrator: if task.has_operator() { Demonstrator::Scripted } else { Demonstrator::None },
             max_steps: env.horizon() as u32,
             max_sessions,
@@ -415,7 +415,8 @@ mod tests {
         r.queue.iter().map(|a| a.as_ref().map(|a| a[0])).collect()
     }
 
-    /// A task without a scripted operator (ToolHang) is served without a demonstrator.
+    /// A task without a scripted operator would be served without a demonstrator (every task
+    /// has one since ToolHang's).
     #[test]
     fn the_demonstrator_is_the_tasks_scripted_operator_if_it_has_one() {
         for task in TaskId::ALL {

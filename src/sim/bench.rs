@@ -1,6 +1,6 @@
 //! `pacl bench sim`: control steps per second of a task on one thread (scripted-operator
 //! episodes: OSC at every substep, observations, success checks; for a task without an operator,
-//! ToolHang, episodes of [`sweep_action`]), beside bare MuJoCo stepping of
+//! episodes of [`sweep_action`]), beside bare MuJoCo stepping of
 //! the same scene; with cameras, the same episodes again rendering them, and the rendered frames
 //! per second that the difference gives. The command line is in `cli::bench`.
 

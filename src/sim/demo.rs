@@ -143,6 +143,22 @@ impl Hand {
         grip: f64,
         near: bool,
     ) -> [f64; 7] {
+        self.action_to(skill, rng, eef, rot, target, &down_rot(yaw), grip, near)
+    }
+
+    /// [`Hand::action`] toward any gripper orientation `target_rot`, not only pointing down.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn action_to(
+        &mut self,
+        skill: &Skill,
+        rng: &mut Rng,
+        eef: Vec3,
+        rot: &Mat3,
+        target: Vec3,
+        target_rot: &Mat3,
+        grip: f64,
+        near: bool,
+    ) -> [f64; 7] {
         let mut action = [0.0f64; 7];
         action[6] = grip;
         if self.pause > 0 {
@@ -156,7 +172,7 @@ impl Hand {
                 a = math::scale(a, skill.speed / n);
             }
             action[..3].copy_from_slice(&a);
-            let rot_err = math::orientation_error(&down_rot(yaw), rot);
+            let rot_err = math::orientation_error(target_rot, rot);
             for k in 0..3 {
                 action[3 + k] = (rot_err[k] / 0.5 * 1.2).clamp(-0.8, 0.8);
             }
@@ -315,23 +331,29 @@ impl Phase {
 }
 
 /// A scripted operator for one episode of a task that has one ([`TaskId::has_operator`]): the
-/// shared one-arm pick-and-place machine, or Transport's two-arm hand-over.
+/// shared one-arm pick-and-place machine, Transport's two-arm hand-over, or ToolHang's frame
+/// insertion and wrench hanging.
 pub enum Operator {
     PickPlace(Box<PickPlaceOperator>),
     Transport(Box<super::tasks::transport::TransportOperator>),
+    ToolHang(Box<super::tasks::tool_hang::ToolHangOperator>),
 }
 
 impl Operator {
-    /// The task's operator; [`SimError::NoOperator`](super::SimError::NoOperator) for ToolHang.
+    /// The task's operator; [`SimError::NoOperator`](super::SimError::NoOperator) for a task
+    /// without one.
     pub fn new(task: TaskId, profile: Profile, seed: u64) -> Result<Self, super::SimError> {
         if !task.has_operator() {
             return Err(super::SimError::NoOperator(task));
         }
-        Ok(match task.script() {
-            Some(script) => {
+        Ok(match (task.script(), task) {
+            (Some(script), _) => {
                 Operator::PickPlace(Box::new(PickPlaceOperator::new(script, task.object_pose_index(), profile, seed)))
             }
-            None => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
+            (None, TaskId::ToolHang) => {
+                Operator::ToolHang(Box::new(super::tasks::tool_hang::ToolHangOperator::new(profile, seed)))
+            }
+            (None, _) => Operator::Transport(Box::new(super::tasks::transport::TransportOperator::new(profile, seed))),
         })
     }
 
@@ -340,6 +362,7 @@ impl Operator {
         match self {
             Operator::PickPlace(op) => op.act(obs),
             Operator::Transport(op) => op.act(obs),
+            Operator::ToolHang(op) => op.act(obs),
         }
     }
 
@@ -349,6 +372,7 @@ impl Operator {
         match self {
             Operator::PickPlace(op) => op.phase_name().to_string(),
             Operator::Transport(op) => op.phase_name(),
+            Operator::ToolHang(op) => op.phase_name(),
         }
     }
 }
@@ -569,11 +593,12 @@ mod tests {
     /// can, gripper, arm dynamics and collision, Square's round peg, OSC in the base frame); the
     /// indices cover regrasps after a failed grasp (lift okay 7, most worse episodes), drops
     /// while carrying (can worse 19, square worse 24) and failed episodes (can worse 19, square
-    /// worse 6), as `examples/trace.rs TASK 40 worse --seed 17` shows them.
+    /// worse 6), as `examples/trace.rs TASK 40 worse --seed 17` shows them; ToolHang's (added
+    /// with its operator) a success of each profile and a failed `worse` episode.
     /// The numbers depend on MuJoCo's and libm's floating point: a new MuJoCo version or
     /// platform may change them without any change here (then re-record, after checking the
     /// lengths and outcomes still look like the operators').
-    const GOLDEN: [(TaskId, Profile, u64, usize, bool, u64); 45] = [
+    const GOLDEN: [(TaskId, Profile, u64, usize, bool, u64); 49] = [
         (TaskId::Lift, Profile::Better, 0, 47, true, 0xe17283218bf4ee6b),
         (TaskId::Lift, Profile::Better, 5, 37, true, 0x08e440aa2a1fe028),
         (TaskId::Lift, Profile::Better, 7, 39, true, 0xdb8d821f071d3a4e),
@@ -619,6 +644,10 @@ mod tests {
         (TaskId::Square, Profile::Worse, 7, 310, true, 0xeedf39f138a53e6e),
         (TaskId::Square, Profile::Worse, 13, 400, false, 0xdd5719037e07c9eb),
         (TaskId::Square, Profile::Worse, 21, 400, false, 0xbe062becf082dfd2),
+        (TaskId::ToolHang, Profile::Better, 0, 463, true, 0x0c33ecaf253ca75d),
+        (TaskId::ToolHang, Profile::Okay, 5, 600, true, 0x728bee4e14fc5580),
+        (TaskId::ToolHang, Profile::Worse, 0, 669, true, 0xadf24da3eca84b2f),
+        (TaskId::ToolHang, Profile::Worse, 1, 700, false, 0xffde9c051727b63c),
     ];
 
     #[test]

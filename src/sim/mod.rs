@@ -65,9 +65,7 @@ impl TaskId {
             TaskId::Transport => {
                 "Hand a hammer from a lidded bin over into a target bin, trash out of it; 2 Pandas, horizon 700"
             }
-            TaskId::ToolHang => {
-                "Put a hook frame into a stand, hang a wrench on it; 1 Panda, horizon 700 (no scripted operator)"
-            }
+            TaskId::ToolHang => "Put a hook frame into a stand, hang a wrench on it; 1 Panda, horizon 700",
         }
     }
 
@@ -134,7 +132,8 @@ impl TaskId {
 
     /// The task's decisions for the one-arm pick-and-place operator ([`demo::Operator`]);
     /// `None` for Transport, whose two arms have their own operator
-    /// ([`tasks::transport::TransportOperator`]), and for ToolHang, which has none.
+    /// ([`tasks::transport::TransportOperator`]), and for ToolHang, whose frame insertion and
+    /// wrench hanging have theirs ([`tasks::tool_hang::ToolHangOperator`]).
     pub fn script(self) -> Option<&'static dyn demo::Script> {
         match self {
             TaskId::Lift => Some(&tasks::lift::LiftScript),
@@ -145,11 +144,11 @@ impl TaskId {
     }
 
     /// Whether the task has a scripted operator ([`demo::Operator`]): what `pacl demos` and the
-    /// `demos` stage need. ToolHang's demonstrations come from a dataset.
+    /// `demos` stage need. Every simulated task has one; a task added without one would take its
+    /// demonstrations from a dataset (`data.source`).
     pub fn has_operator(self) -> bool {
         match self {
-            TaskId::Lift | TaskId::Can | TaskId::Square | TaskId::Transport => true,
-            TaskId::ToolHang => false,
+            TaskId::Lift | TaskId::Can | TaskId::Square | TaskId::Transport | TaskId::ToolHang => true,
         }
     }
 }

@@ -15,7 +15,6 @@ const WAIT_CAMERAS: &str = "camera observations need pacl built with `--features
 /// `obs_keys` observe both of its arms).
 const TRANSPORT_CAMERA: &str = "task `transport` has no camera `agentview`";
 const TOOL_HANG_CAMERA: &str = "task `tool_hang` has no camera `agentview`";
-const WAIT_TOOL_HANG: &str = "task `tool_hang` needs `data.source`";
 const WAIT_ROBOSUITE: &str = "cannot run the robosuite bridge's Python `bridges/robosuite/.venv/bin/python`";
 
 /// The shipped experiments `check` refuses even by default, for want of something installed
@@ -56,11 +55,10 @@ fn refused_without_render() -> BTreeMap<(&'static str, &'static str), Vec<&'stat
     };
     for name in ["main_results", "component_ablation"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
-        out.insert((name, "tool_hang"), vec![WAIT_TOOL_HANG]);
     }
-    out.insert(("main_results", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("main_results", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA]));
     out.insert(("main_results", "full-can"), all(&[]));
-    out.insert(("component_ablation", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA, WAIT_TOOL_HANG]));
+    out.insert(("component_ablation", "full"), all(&[TRANSPORT_CAMERA, TOOL_HANG_CAMERA]));
     out.insert(("component_ablation", "full-can"), all(&[]));
     for name in ["critic_ablation", "data_composition"] {
         out.insert((name, "visual"), vec![WAIT_CAMERAS]);
@@ -159,12 +157,12 @@ fn cli_check_refuses_what_is_not_built_by_name() {
     // `run` loads the same way: it refuses before writing anything.
     let out_dir = scratch("experiments-refused-run");
     let out = pacl()
-        .args(["run", "experiments/main_results.toml", "--profile", "tool_hang", "--dry-run", "--out"])
+        .args(["run", "experiments/main_results.toml", "--profile", "full", "--dry-run", "--out"])
         .arg(relative(&out_dir))
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains(WAIT_TOOL_HANG));
+    assert!(String::from_utf8_lossy(&out.stderr).contains(TRANSPORT_CAMERA));
     assert_eq!(std::fs::read_dir(&out_dir).unwrap().count(), 0, "nothing is written");
 }
 

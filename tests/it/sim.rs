@@ -566,8 +566,8 @@ fn tool_hang_success_holds_under_physics() {
     assert_eq!((object.len(), object[42], object[43]), (44, 1.0, 1.0));
 }
 
-/// A ToolHang episode of `steps` control steps of `bench::sweep_action` (the task has no scripted
-/// operator), seeded with `seed`.
+/// A ToolHang episode of `steps` control steps of `bench::sweep_action` (short and arbitrary,
+/// where the operator's episodes would take hundreds of steps), seeded with `seed`.
 fn tool_hang_sweep(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::episode::Episode {
     use pacl::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Source};
     let mut observation = env.reset(seed);
@@ -612,8 +612,29 @@ fn tool_hang_episodes_are_deterministic_per_seed_and_read_back() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// ToolHang's scripted `better` operator assembles the frame and hangs the wrench, as its
+/// success check judges it: the episodes of `pacl demos --task tool_hang --seed 1` 0 to 2 all
+/// succeed, the frame is assembled before the wrench is hung, and the episode ends on success
+/// within the horizon.
+#[test]
+fn tool_hang_operator_assembles_the_frame_and_hangs_the_wrench() {
+    let mut env = sim::make_env(TaskId::ToolHang).unwrap();
+    for i in 0..3 {
+        let e = sim::run_demo(&mut env, TaskId::ToolHang, Profile::Better, sim::episode_seed(1, i), i).unwrap();
+        assert_eq!(e.outcome, Outcome::Success, "episode {i}: {} steps", e.len());
+        assert!(e.len() < 700, "episode {i} took the whole horizon");
+        // `frame_is_assembled` and `tool_on_frame`, the object vector's last two entries.
+        let flags = |t: usize| {
+            let o = e.obs("object", t).unwrap();
+            (o[42], o[43])
+        };
+        let assembled = (0..e.len()).find(|&t| flags(t).0 == 1.0).expect("the frame is assembled");
+        assert!((0..assembled).all(|t| flags(t).1 == 0.0), "episode {i}: the wrench hung before the frame stood");
+    }
+}
+
 /// With its `D_h` recorded (`data.source`: four ToolHang episodes written as MCAP and marked
-/// human successes, their actions sine sweeps, for lack of an operator), a ToolHang experiment
+/// human successes, their actions sine sweeps), a ToolHang experiment
 /// runs every stage natively: the quickstart's smoke sweep (DP and PACL) pretrains on them,
 /// deploys in the simulated ToolHang, trains the critic, post-trains and evaluates. What
 /// `pacl check` accepts for ToolHang runs.

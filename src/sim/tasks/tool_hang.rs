@@ -32,14 +32,19 @@
 //! frame, its orientation relative to the gripper, its position and its quaternion (14 each,
 //! quaternions `[x, y, z, w]`), then `frame_is_assembled` and `tool_on_frame` (0/1).
 //!
-//! pacl has no scripted operator for ToolHang yet: its `D_h` comes from a dataset
-//! (`data.source`, robomimic's ToolHang HDF5), and the pipeline's other stages run here.
+//! The scripted operator ([`ToolHangOperator`]) grasps the lying frame by its grip, turns it
+//! upright (its arm's free end away from the robot), servos the tip over the tube and pushes it
+//! down, retrying from above when it sticks; then it grasps the wrench by its grip, turns it
+//! flat until its handle points out past the arm's free end, lowers the larger ring over the
+//! hook's post onto the arm and lets go: the handle swings down and the ring hangs on the arm.
+//! Everything it does reads the observation's object poses (docs/sim.md, "Scripted operators").
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use super::{FreeObject, object_in_gripper_obs};
+use crate::sim::demo::{Hand, Profile, Skill, down_rot, nearest_symmetric};
 use crate::sim::env::{ArmState, Task};
-use crate::sim::math::{self, Quat, Vec3};
+use crate::sim::math::{self, Mat3, Quat, Vec3};
 use crate::sim::mj::{MjError, Model, Obj, Sim};
 use crate::sim::panda::ArmMount;
 use crate::sim::rng::Rng;
@@ -538,6 +543,456 @@ pub fn hanging_tool_pose(frame_pos: Vec3, fraction: f64, drop: f64) -> (Vec3, Qu
 pub fn resting_drop() -> f64 {
     let (half, radius) = ring_boxes(0);
     radius - half[0] - FRAME_THICKNESS / 2.0 + 5e-5
+}
+
+/// The frame's yaw when inserted: its arm's free end points away from the robot (+x), so that
+/// turning the lying frame upright takes the least wrist rotation and the hand, pointing along
+/// −y, stays clear of the stand.
+pub const INSERT_YAW: f64 = PI;
+/// Where the operator holds the frame's grip (in the frame's body) and the hook's post top.
+const FRAME_GRIP: Vec3 = [ROD_X, 0.0, -FRAME_THICKNESS / 2.0 + GRIP_LOCATION];
+const HOOK_TOP: Vec3 = [-ROD_X, 0.0, FRAME_HEIGHT / 2.0 + HOOK_HEIGHT];
+/// Height of the tool centre point while carrying the frame upright (its tip then clears the
+/// stand's tube) and, lower, the wrench flat (its ring clears the hook).
+const CARRY_Z: f64 = 1.2;
+const TOOL_CARRY_Z: f64 = 1.1;
+/// The top-down gripper yaw in the middle of the wrist's range (its last joint turns from
+/// about −120° to +200° of yaw from the arm's starting pose).
+const WRIST_CENTRE_YAW: f64 = 0.8;
+/// The factor on the profile's action noise while centring and inserting the frame's tip and
+/// lowering the ring over the hook.
+const PRECISE_NOISE: f64 = 0.35;
+/// How far (m) the frame's tip is pushed down the tube per control step at most.
+const INSERT_SPEED: f64 = 0.004;
+
+/// What one observation tells the ToolHang operator (world frame).
+#[derive(Debug, Clone, Copy)]
+struct HangView {
+    eef: Vec3,
+    rot: Mat3,
+    /// The stand's hole (the mount's axis) at the base's top, and the tube's top height.
+    hole: Vec3,
+    tube_top: f64,
+    frame_pos: Vec3,
+    frame_rot: Mat3,
+    tool_pos: Vec3,
+    tool_rot: Mat3,
+}
+
+fn rot_of(xyzw: &[f32]) -> Mat3 {
+    math::quat_to_mat([xyzw[3] as f64, xyzw[0] as f64, xyzw[1] as f64, xyzw[2] as f64])
+}
+
+fn vec_of(v: &[f32]) -> Vec3 {
+    [v[0] as f64, v[1] as f64, v[2] as f64]
+}
+
+impl HangView {
+    fn of(obs: &crate::episode::Observation) -> Self {
+        let o = &obs.low_dim["object"];
+        let pose = |k: usize| (vec_of(&o[14 * k + 7..]), rot_of(&o[14 * k + 10..14 * k + 14]));
+        let (base, base_rot) = pose(0);
+        let (corner, frame_rot) = pose(1);
+        let (tool_pos, tool_rot) = pose(2);
+        let base_top = math::add(base, math::mat_vec(&base_rot, [0.0, 0.0, BASE_THICKNESS / 2.0]));
+        let hole = math::add(base_top, math::mat_vec(&base_rot, [MOUNT_LOCATION[0], MOUNT_LOCATION[1], 0.0]));
+        HangView {
+            eef: vec_of(&obs.low_dim["robot0_eef_pos"]),
+            rot: rot_of(&obs.low_dim["robot0_eef_quat"]),
+            hole,
+            tube_top: base_top[2] + STAND_SIZE[2] - BASE_THICKNESS,
+            frame_pos: math::sub(corner, math::mat_vec(&frame_rot, FRAME_INTERSECTION_SITE)),
+            frame_rot,
+            tool_pos,
+            tool_rot,
+        }
+    }
+
+    fn frame_point(&self, local: Vec3) -> Vec3 {
+        math::add(self.frame_pos, math::mat_vec(&self.frame_rot, local))
+    }
+
+    fn ring(&self) -> Vec3 {
+        math::add(self.tool_pos, math::mat_vec(&self.tool_rot, [ring_offset(0), 0.0, 0.0]))
+    }
+
+    /// A column of a rotation matrix (an axis of that frame in the world).
+    fn axis(m: &Mat3, k: usize) -> Vec3 {
+        [m[k], m[3 + k], m[6 + k]]
+    }
+}
+
+/// A rotation about world z by `yaw`.
+fn yaw_rot(yaw: f64) -> Mat3 {
+    math::quat_to_mat(math::quat_from_axis_angle([0.0, 0.0, 1.0], yaw))
+}
+
+/// The gripper orientation that turns a held object from `current` toward `goal` (assuming the
+/// grasp holds), by at most `max_step` radians per control step.
+fn turn_object(gripper: &Mat3, current: &Mat3, goal: &Mat3, max_step: f64) -> (Mat3, f64) {
+    let err = math::rotvec_from_mat(&math::mat_mul(goal, &math::transpose(current)));
+    let angle = math::norm(err);
+    let step = if angle > max_step { math::scale(err, max_step / angle) } else { err };
+    let turn = math::quat_to_mat(math::quat_from_rotvec(step));
+    (math::mat_mul(&turn, gripper), angle)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum HangPhase {
+    FrameApproach,
+    FrameDescend,
+    FrameGrasp,
+    FrameLift,
+    FrameTurn,
+    FrameCarry,
+    FrameInsert,
+    FrameRelease,
+    FrameBackOff,
+    Home,
+    ToolApproach,
+    ToolDescend,
+    ToolGrasp,
+    ToolLift,
+    ToolTurn,
+    ToolCarry,
+    ToolLower,
+    ToolRelease,
+    Retreat,
+}
+
+/// The ToolHang operator: takes the lying hook frame by its grip, turns it upright, puts its tip
+/// into the stand's tube and lets go; then takes the wrench by its grip, carries its larger ring,
+/// flat, over the hook's post, lowers it onto the frame's arm and lets go, so that the handle
+/// swings down and the ring hangs on the arm.
+pub struct ToolHangOperator {
+    skill: Skill,
+    rng: Rng,
+    phase: HangPhase,
+    steps: usize,
+    hand: Hand,
+    offset: Vec3,
+    grasp_rot: Mat3,
+    grasp_eef_z: f64,
+    back_off_from: Vec3,
+    backed_off: Option<Vec3>,
+    /// The frame tip's lowest height so far while inserting, and the step it got there.
+    lowest_tip: f64,
+    stuck_since: usize,
+    retries: usize,
+}
+
+impl ToolHangOperator {
+    /// The operator of one episode: its noise, pauses and offsets are drawn from `seed`.
+    pub fn new(profile: Profile, seed: u64) -> Self {
+        let mut op = Self {
+            skill: profile.params(),
+            rng: Rng::stream(seed, 2),
+            phase: HangPhase::FrameApproach,
+            steps: 0,
+            hand: Hand::default(),
+            offset: [0.0; 3],
+            grasp_rot: down_rot(0.0),
+            grasp_eef_z: 0.0,
+            back_off_from: [0.0; 3],
+            backed_off: None,
+            lowest_tip: f64::INFINITY,
+            stuck_since: 0,
+            retries: 0,
+        };
+        op.new_attempt();
+        op
+    }
+
+    fn new_attempt(&mut self) {
+        let s = self.skill.offset * 0.5;
+        self.offset = [s * self.rng.normal(), s * self.rng.normal(), 0.0];
+    }
+
+    fn enter(&mut self, phase: HangPhase) {
+        self.phase = phase;
+        self.steps = 0;
+        self.hand.maybe_hesitate(&self.skill, &mut self.rng);
+    }
+
+    /// The current phase, for diagnostics (`frame_approach`, ..., `tool_lower`, `retreat`).
+    pub fn phase_name(&self) -> String {
+        let mut name = String::new();
+        for (i, c) in format!("{:?}", self.phase).chars().enumerate() {
+            if c.is_uppercase() && i > 0 {
+                name.push('_');
+            }
+            name.push(c.to_ascii_lowercase());
+        }
+        name
+    }
+
+    /// The action for the next control step.
+    pub fn act(&mut self, obs: &crate::episode::Observation) -> Vec<f32> {
+        let v = HangView::of(obs);
+        self.steps += 1;
+        let (target, rot, grip) = self.plan(&v);
+        let near = !matches!(self.phase, HangPhase::FrameApproach | HangPhase::ToolApproach | HangPhase::Retreat);
+        // The insertions need a steadier hand than a grasp: a third of the noise near objects.
+        let precise = matches!(self.phase, HangPhase::FrameCarry | HangPhase::FrameInsert | HangPhase::ToolLower);
+        let skill = Skill { noise: self.skill.noise * if precise { PRECISE_NOISE } else { 1.0 }, ..self.skill };
+        let action = self.hand.action_to(&skill, &mut self.rng, v.eef, &v.rot, target, &rot, grip, near);
+        action.iter().map(|&x| x.clamp(-1.0, 1.0) as f32).collect()
+    }
+
+    /// A top-down gripper orientation whose x axis lies along `line` (either way, the one nearer
+    /// the gripper's yaw now).
+    fn along(v: &HangView, line: Vec3) -> Mat3 {
+        let yaw = nearest_symmetric(line[1].atan2(line[0]), PI, math::yaw_of(&v.rot));
+        down_rot(yaw)
+    }
+
+    /// The wrench's goal yaw: its handle from the ring out past the arm's free end, flat.
+    fn tool_goal_yaw(v: &HangView) -> f64 {
+        let out = math::sub(v.frame_point(FRAME_HANG_SITE), v.frame_point(FRAME_INTERSECTION_SITE));
+        out[1].atan2(out[0])
+    }
+
+    /// The top-down orientation to take the wrench's grip at: along the handle, the way round
+    /// that keeps the gripper's yaw nearest the middle of the wrist's range both now and once
+    /// the wrench is turned to its goal yaw.
+    fn tool_grasp_rot(&self, v: &HangView) -> Mat3 {
+        let handle = HangView::axis(&v.tool_rot, 0);
+        let line = handle[1].atan2(handle[0]);
+        let turn = math::wrap_angle(Self::tool_goal_yaw(v) - line);
+        let cost = |yaw: f64| (yaw - WRIST_CENTRE_YAW).abs().max((yaw + turn - WRIST_CENTRE_YAW).abs());
+        let yaw = [line, line + PI, line - PI]
+            .into_iter()
+            .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+            .expect("three candidates");
+        down_rot(yaw)
+    }
+
+    fn plan(&mut self, v: &HangView) -> (Vec3, Mat3, f64) {
+        let (open, close) = (-1.0, 1.0);
+        let timeout = 80;
+        let steps = self.steps;
+        match self.phase {
+            HangPhase::FrameApproach => {
+                let grip = math::add(v.frame_point(FRAME_GRIP), self.offset);
+                let rot = Self::along(v, HangView::axis(&v.frame_rot, 2));
+                let target = math::add(grip, [0.0, 0.0, 0.08]);
+                let err = math::sub(target, v.eef);
+                let rot_err = math::norm(math::orientation_error(&rot, &v.rot));
+                if (err[0].hypot(err[1]) < 0.006 && err[2].abs() < 0.02 && rot_err < 0.08) || steps > timeout {
+                    self.grasp_rot = rot;
+                    self.enter(HangPhase::FrameDescend);
+                }
+                (target, rot, open)
+            }
+            HangPhase::FrameDescend => {
+                let grip = math::add(v.frame_point(FRAME_GRIP), self.offset);
+                let mut target = math::add(grip, [0.0, 0.0, 0.003]);
+                let err = math::sub(target, v.eef);
+                if err[0].hypot(err[1]) > 0.004 {
+                    target[2] = v.eef[2];
+                }
+                if (err[0].hypot(err[1]) < 0.005 && err[2].abs() < 0.003) || steps > 40 {
+                    self.enter(HangPhase::FrameGrasp);
+                }
+                (target, self.grasp_rot, open)
+            }
+            HangPhase::FrameGrasp => {
+                let grip = math::add(v.frame_point(FRAME_GRIP), self.offset);
+                if steps >= 10 {
+                    self.grasp_eef_z = v.eef[2];
+                    self.enter(HangPhase::FrameLift);
+                }
+                (math::add(grip, [0.0, 0.0, 0.003]), self.grasp_rot, close)
+            }
+            HangPhase::FrameLift => {
+                let target = [v.eef[0], v.eef[1], CARRY_Z];
+                // Turn it upright once its tip clears the table as it swings down.
+                if v.eef[2] - self.grasp_eef_z > 0.15 || steps > timeout {
+                    self.enter(HangPhase::FrameTurn);
+                }
+                (target, self.grasp_rot, close)
+            }
+            HangPhase::FrameTurn | HangPhase::FrameCarry | HangPhase::FrameInsert => {
+                let goal = yaw_rot(INSERT_YAW);
+                let (rot, angle) = turn_object(&v.rot, &v.frame_rot, &goal, 0.1);
+                let tip = v.frame_point(FRAME_TIP_SITE);
+                let off = math::sub(v.hole, tip);
+                let centred = off[0].hypot(off[1]);
+                let target = match self.phase {
+                    HangPhase::FrameTurn => {
+                        if angle < 0.15 || steps > 2 * timeout {
+                            self.enter(HangPhase::FrameCarry);
+                        }
+                        [v.eef[0], v.eef[1], CARRY_Z]
+                    }
+                    HangPhase::FrameCarry => {
+                        let above = v.tube_top + 0.015 - tip[2];
+                        if (centred < 0.0015 && above.abs() < 0.005 && angle < 0.03) || steps > 2 * timeout {
+                            self.lowest_tip = f64::INFINITY;
+                            self.stuck_since = 0;
+                            self.enter(HangPhase::FrameInsert);
+                        }
+                        math::add(v.eef, [off[0], off[1], above])
+                    }
+                    _ => {
+                        let inside = tip[2] < v.tube_top - 0.01;
+                        let mut down = (v.hole[2] + 0.002 - tip[2]).max(-INSERT_SPEED);
+                        if centred > 0.0015 && !inside {
+                            down = 0.0;
+                        }
+                        // In the tube, keep the rod's top over the hole (the tube holds the
+                        // tip): pushing the tip sideways would tilt the rod against a wall.
+                        let off = if inside { math::sub(v.hole, v.frame_point(FRAME_INTERSECTION_SITE)) } else { off };
+                        if tip[2] < self.lowest_tip - 0.002 {
+                            self.lowest_tip = tip[2];
+                            self.stuck_since = steps;
+                        }
+                        if tip[2] < v.hole[2] + 0.008 || steps > 3 * timeout {
+                            self.enter(HangPhase::FrameRelease);
+                        } else if steps - self.stuck_since > 15 && self.retries < 3 {
+                            // Stuck against a wall: out of the tube, centre again, retry.
+                            self.retries += 1;
+                            self.lowest_tip = f64::INFINITY;
+                            self.enter(HangPhase::FrameCarry);
+                        }
+                        math::add(v.eef, [off[0], off[1], down])
+                    }
+                };
+                (target, rot, close)
+            }
+            HangPhase::FrameRelease => {
+                if steps >= 10 {
+                    self.back_off_from = v.eef;
+                    self.enter(HangPhase::FrameBackOff);
+                }
+                (v.eef, v.rot, open)
+            }
+            HangPhase::FrameBackOff => {
+                // Straight back out along the gripper's axis, then up.
+                if self.backed_off.is_none() {
+                    let back = math::sub(self.back_off_from, math::scale(HangView::axis(&v.rot, 2), 0.1));
+                    if math::norm(math::sub(back, v.eef)) < 0.02 || steps > timeout {
+                        self.backed_off = Some(back);
+                    }
+                    return (back, v.rot, open);
+                }
+                let back = self.backed_off.unwrap_or(v.eef);
+                let target = [back[0], back[1], CARRY_Z];
+                if (CARRY_Z - v.eef[2]).abs() < 0.03 || steps > 2 * timeout {
+                    self.enter(HangPhase::Home);
+                }
+                (target, v.rot, open)
+            }
+            HangPhase::Home => {
+                // Pointing down again, at the yaw the arm starts at, before turning to the
+                // wrench: the wrist then has its range for the wrench's turn.
+                let (rot, err) = turn_object(&v.rot, &v.rot, &down_rot(0.0), 0.3);
+                if err < 0.1 || steps > 2 * timeout {
+                    self.new_attempt();
+                    self.enter(HangPhase::ToolApproach);
+                }
+                ([v.eef[0], v.eef[1], CARRY_Z], rot, open)
+            }
+            HangPhase::ToolApproach => {
+                let grip = math::add(v.tool_pos, self.offset);
+                let rot = self.tool_grasp_rot(v);
+                let target = math::add(grip, [0.0, 0.0, 0.08]);
+                let err = math::sub(target, v.eef);
+                let (step_rot, rot_err) = turn_object(&v.rot, &v.rot, &rot, 0.3);
+                if (err[0].hypot(err[1]) < 0.006 && err[2].abs() < 0.02 && rot_err < 0.08) || steps > 4 * timeout {
+                    self.grasp_rot = rot;
+                    self.enter(HangPhase::ToolDescend);
+                }
+                // Turn top-down where the frame was let go, then across at the carry height,
+                // then down.
+                let target = if rot_err > 0.3 {
+                    [v.eef[0], v.eef[1], CARRY_Z]
+                } else if err[0].hypot(err[1]) > 0.02 {
+                    [target[0], target[1], CARRY_Z]
+                } else {
+                    target
+                };
+                (target, step_rot, open)
+            }
+            HangPhase::ToolDescend => {
+                let grip = math::add(v.tool_pos, self.offset);
+                let mut target = math::add(grip, [0.0, 0.0, 0.004]);
+                let err = math::sub(target, v.eef);
+                if err[0].hypot(err[1]) > 0.004 {
+                    target[2] = v.eef[2];
+                }
+                if (err[0].hypot(err[1]) < 0.005 && err[2].abs() < 0.003) || steps > 40 {
+                    self.enter(HangPhase::ToolGrasp);
+                }
+                (target, self.grasp_rot, open)
+            }
+            HangPhase::ToolGrasp => {
+                let grip = math::add(v.tool_pos, self.offset);
+                if steps >= 10 {
+                    self.grasp_eef_z = v.eef[2];
+                    self.enter(HangPhase::ToolLift);
+                }
+                (math::add(grip, [0.0, 0.0, 0.004]), self.grasp_rot, close)
+            }
+            HangPhase::ToolLift => {
+                let target = [v.eef[0], v.eef[1], TOOL_CARRY_Z];
+                // Turn it once it is off the table.
+                if v.eef[2] - self.grasp_eef_z > 0.05 || steps > timeout {
+                    self.enter(HangPhase::ToolTurn);
+                }
+                (target, self.grasp_rot, close)
+            }
+            HangPhase::ToolTurn | HangPhase::ToolCarry | HangPhase::ToolLower => {
+                let goal = yaw_rot(Self::tool_goal_yaw(v));
+                let (rot, angle) = turn_object(&v.rot, &v.tool_rot, &goal, 0.2);
+                let ring = v.ring();
+                let post = v.frame_point(HOOK_TOP);
+                let off = math::sub(post, ring);
+                let centred = off[0].hypot(off[1]);
+                let half = RINGS[0].2;
+                let target = match self.phase {
+                    HangPhase::ToolTurn => {
+                        if angle < 0.3 || steps > 2 * timeout {
+                            self.enter(HangPhase::ToolCarry);
+                        }
+                        [v.eef[0], v.eef[1], TOOL_CARRY_Z]
+                    }
+                    HangPhase::ToolCarry => {
+                        let above = post[2] + half + 0.015 - ring[2];
+                        if (centred < 0.002 && above.abs() < 0.005 && angle < 0.05) || steps > 2 * timeout {
+                            self.enter(HangPhase::ToolLower);
+                        }
+                        math::add(v.eef, [off[0], off[1], above])
+                    }
+                    _ => {
+                        let arm_top = v.frame_point([0.0, 0.0, FRAME_HEIGHT / 2.0])[2];
+                        let mut down = arm_top + half + 0.002 - ring[2];
+                        if centred > 0.003 && ring[2] - half > post[2] - 0.004 {
+                            down = 0.0;
+                        }
+                        if ring[2] - half < arm_top + 0.004 || steps > 2 * timeout {
+                            self.enter(HangPhase::ToolRelease);
+                        }
+                        math::add(v.eef, [off[0], off[1], down.max(-0.02)])
+                    }
+                };
+                (target, rot, close)
+            }
+            HangPhase::ToolRelease => {
+                if steps >= 10 {
+                    self.back_off_from = v.eef;
+                    self.enter(HangPhase::Retreat);
+                }
+                (v.eef, v.rot, open)
+            }
+            HangPhase::Retreat => {
+                // Straight up off the grip, then back toward the robot, and stay there.
+                let up = math::add(self.back_off_from, [0.0, 0.0, 0.1]);
+                let target = if v.eef[2] < up[2] - 0.03 { up } else { math::add(up, [-0.1, 0.0, 0.0]) };
+                (target, v.rot, open)
+            }
+        }
+    }
 }
 
 #[cfg(test)]
