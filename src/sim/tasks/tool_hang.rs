@@ -562,6 +562,11 @@ const WRIST_CENTRE_YAW: f64 = 0.8;
 /// The factor on the profile's action noise while centring and inserting the frame's tip and
 /// lowering the ring over the hook.
 const PRECISE_NOISE: f64 = 0.35;
+/// The gripper commands, and the steps after which a phase that waits for something gives up
+/// (some wait twice or three times as long).
+const OPEN: f64 = -1.0;
+const CLOSE: f64 = 1.0;
+const TIMEOUT: usize = 80;
 /// How far (m) the frame's tip is pushed down the tube per control step at most.
 const INSERT_SPEED: f64 = 0.004;
 
@@ -767,9 +772,51 @@ impl ToolHangOperator {
         down_rot(yaw)
     }
 
+    /// Down onto `grip` (the tool centre point `depth` above it), only while centred over it;
+    /// then `next`.
+    fn descend(&mut self, v: &HangView, grip: Vec3, depth: f64, next: HangPhase) -> (Vec3, Mat3, f64) {
+        let mut target = math::add(grip, [0.0, 0.0, depth]);
+        let err = math::sub(target, v.eef);
+        if err[0].hypot(err[1]) > 0.004 {
+            target[2] = v.eef[2];
+        }
+        if (err[0].hypot(err[1]) < 0.005 && err[2].abs() < 0.003) || self.steps > 40 {
+            self.enter(next);
+        }
+        (target, self.grasp_rot, OPEN)
+    }
+
+    /// Closing the fingers on `grip` for 10 steps; then `next`.
+    fn close_on(&mut self, v: &HangView, grip: Vec3, depth: f64, next: HangPhase) -> (Vec3, Mat3, f64) {
+        if self.steps >= 10 {
+            self.grasp_eef_z = v.eef[2];
+            self.enter(next);
+        }
+        (math::add(grip, [0.0, 0.0, depth]), self.grasp_rot, CLOSE)
+    }
+
+    /// Straight up toward `z`; `next` (which turns the object) once `turn_above` over where
+    /// the fingers closed.
+    fn lift(&mut self, v: &HangView, z: f64, turn_above: f64, next: HangPhase) -> (Vec3, Mat3, f64) {
+        if v.eef[2] - self.grasp_eef_z > turn_above || self.steps > TIMEOUT {
+            self.enter(next);
+        }
+        ([v.eef[0], v.eef[1], z], self.grasp_rot, CLOSE)
+    }
+
+    /// Opening the fingers where the hand is, for 10 steps; then `next`, which backs away from
+    /// where they opened.
+    fn let_go(&mut self, v: &HangView, next: HangPhase) -> (Vec3, Mat3, f64) {
+        if self.steps >= 10 {
+            self.back_off_from = v.eef;
+            self.enter(next);
+        }
+        (v.eef, v.rot, OPEN)
+    }
+
     fn plan(&mut self, v: &HangView) -> (Vec3, Mat3, f64) {
-        let (open, close) = (-1.0, 1.0);
-        let timeout = 80;
+        let (open, close) = (OPEN, CLOSE);
+        let timeout = TIMEOUT;
         let steps = self.steps;
         match self.phase {
             HangPhase::FrameApproach => {
@@ -785,33 +832,13 @@ impl ToolHangOperator {
                 (target, rot, open)
             }
             HangPhase::FrameDescend => {
-                let grip = math::add(v.frame_point(FRAME_GRIP), self.offset);
-                let mut target = math::add(grip, [0.0, 0.0, 0.003]);
-                let err = math::sub(target, v.eef);
-                if err[0].hypot(err[1]) > 0.004 {
-                    target[2] = v.eef[2];
-                }
-                if (err[0].hypot(err[1]) < 0.005 && err[2].abs() < 0.003) || steps > 40 {
-                    self.enter(HangPhase::FrameGrasp);
-                }
-                (target, self.grasp_rot, open)
+                self.descend(v, math::add(v.frame_point(FRAME_GRIP), self.offset), 0.003, HangPhase::FrameGrasp)
             }
             HangPhase::FrameGrasp => {
-                let grip = math::add(v.frame_point(FRAME_GRIP), self.offset);
-                if steps >= 10 {
-                    self.grasp_eef_z = v.eef[2];
-                    self.enter(HangPhase::FrameLift);
-                }
-                (math::add(grip, [0.0, 0.0, 0.003]), self.grasp_rot, close)
+                self.close_on(v, math::add(v.frame_point(FRAME_GRIP), self.offset), 0.003, HangPhase::FrameLift)
             }
-            HangPhase::FrameLift => {
-                let target = [v.eef[0], v.eef[1], CARRY_Z];
-                // Turn it upright once its tip clears the table as it swings down.
-                if v.eef[2] - self.grasp_eef_z > 0.15 || steps > timeout {
-                    self.enter(HangPhase::FrameTurn);
-                }
-                (target, self.grasp_rot, close)
-            }
+            // Turn it upright once its tip clears the table as it swings down.
+            HangPhase::FrameLift => self.lift(v, CARRY_Z, 0.15, HangPhase::FrameTurn),
             HangPhase::FrameTurn | HangPhase::FrameCarry | HangPhase::FrameInsert => {
                 let goal = yaw_rot(INSERT_YAW);
                 let (rot, angle) = turn_object(&v.rot, &v.frame_rot, &goal, 0.1);
@@ -860,13 +887,7 @@ impl ToolHangOperator {
                 };
                 (target, rot, close)
             }
-            HangPhase::FrameRelease => {
-                if steps >= 10 {
-                    self.back_off_from = v.eef;
-                    self.enter(HangPhase::FrameBackOff);
-                }
-                (v.eef, v.rot, open)
-            }
+            HangPhase::FrameRelease => self.let_go(v, HangPhase::FrameBackOff),
             HangPhase::FrameBackOff => {
                 // Straight back out along the gripper's axis, then up.
                 if self.backed_off.is_none() {
@@ -914,34 +935,10 @@ impl ToolHangOperator {
                 };
                 (target, step_rot, open)
             }
-            HangPhase::ToolDescend => {
-                let grip = math::add(v.tool_pos, self.offset);
-                let mut target = math::add(grip, [0.0, 0.0, 0.004]);
-                let err = math::sub(target, v.eef);
-                if err[0].hypot(err[1]) > 0.004 {
-                    target[2] = v.eef[2];
-                }
-                if (err[0].hypot(err[1]) < 0.005 && err[2].abs() < 0.003) || steps > 40 {
-                    self.enter(HangPhase::ToolGrasp);
-                }
-                (target, self.grasp_rot, open)
-            }
-            HangPhase::ToolGrasp => {
-                let grip = math::add(v.tool_pos, self.offset);
-                if steps >= 10 {
-                    self.grasp_eef_z = v.eef[2];
-                    self.enter(HangPhase::ToolLift);
-                }
-                (math::add(grip, [0.0, 0.0, 0.004]), self.grasp_rot, close)
-            }
-            HangPhase::ToolLift => {
-                let target = [v.eef[0], v.eef[1], TOOL_CARRY_Z];
-                // Turn it once it is off the table.
-                if v.eef[2] - self.grasp_eef_z > 0.05 || steps > timeout {
-                    self.enter(HangPhase::ToolTurn);
-                }
-                (target, self.grasp_rot, close)
-            }
+            HangPhase::ToolDescend => self.descend(v, math::add(v.tool_pos, self.offset), 0.004, HangPhase::ToolGrasp),
+            HangPhase::ToolGrasp => self.close_on(v, math::add(v.tool_pos, self.offset), 0.004, HangPhase::ToolLift),
+            // Turn it once it is off the table.
+            HangPhase::ToolLift => self.lift(v, TOOL_CARRY_Z, 0.05, HangPhase::ToolTurn),
             HangPhase::ToolTurn | HangPhase::ToolCarry | HangPhase::ToolLower => {
                 let goal = yaw_rot(Self::tool_goal_yaw(v));
                 let (rot, angle) = turn_object(&v.rot, &v.tool_rot, &goal, 0.2);
@@ -978,13 +975,7 @@ impl ToolHangOperator {
                 };
                 (target, rot, close)
             }
-            HangPhase::ToolRelease => {
-                if steps >= 10 {
-                    self.back_off_from = v.eef;
-                    self.enter(HangPhase::Retreat);
-                }
-                (v.eef, v.rot, open)
-            }
+            HangPhase::ToolRelease => self.let_go(v, HangPhase::Retreat),
             HangPhase::Retreat => {
                 // Straight up off the grip, then back toward the robot, and stay there.
                 let up = math::add(self.back_off_from, [0.0, 0.0, 0.1]);
