@@ -924,7 +924,7 @@ impl ToolHangOperator {
                     self.grasp_rot = rot;
                     self.enter(HangPhase::ToolDescend);
                 }
-                // Turn top-down where the frame was let go, then across at the carry height,
+                // Turn to the grasp yaw where the hand is, then across at the carry height,
                 // then down.
                 let target = if rot_err > 0.3 {
                     [v.eef[0], v.eef[1], CARRY_Z]
