@@ -202,6 +202,16 @@ pub struct View {
     pub obj_yaw: f64,
 }
 
+/// A position from an observation's 3 entries.
+pub(crate) fn obs_vec3(v: &[f32]) -> Vec3 {
+    [v[0] as f64, v[1] as f64, v[2] as f64]
+}
+
+/// A rotation from an observation's `[x, y, z, w]` quaternion.
+pub(crate) fn obs_rot(q: &[f32]) -> Mat3 {
+    math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64])
+}
+
 impl View {
     /// Reads the arm's pose and the object's pose (7 entries of `object` from `pose_index`:
     /// position and `[x, y, z, w]` quaternion, [`TaskId::object_pose_index`]).
@@ -209,14 +219,9 @@ impl View {
         let eef = &obs.low_dim["robot0_eef_pos"];
         let q = &obs.low_dim["robot0_eef_quat"];
         let o = &obs.low_dim["object"][pose_index..pose_index + 7];
-        let rot = math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64]);
-        let obj_rot = math::quat_to_mat([o[6] as f64, o[3] as f64, o[4] as f64, o[5] as f64]);
-        View {
-            eef: [eef[0] as f64, eef[1] as f64, eef[2] as f64],
-            rot,
-            obj: [o[0] as f64, o[1] as f64, o[2] as f64],
-            obj_yaw: math::yaw_of(&obj_rot),
-        }
+        let rot = obs_rot(q);
+        let obj_rot = obs_rot(&o[3..7]);
+        View { eef: obs_vec3(eef), rot, obj: obs_vec3(o), obj_yaw: math::yaw_of(&obj_rot) }
     }
 
     /// The gripper's current yaw.

@@ -42,7 +42,7 @@
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use super::{FreeObject, object_in_gripper_obs};
-use crate::sim::demo::{Hand, Profile, Skill, down_rot, nearest_symmetric};
+use crate::sim::demo::{Hand, Profile, Skill, down_rot, nearest_symmetric, obs_rot, obs_vec3};
 use crate::sim::env::{ArmState, Task};
 use crate::sim::math::{self, Mat3, Quat, Vec3};
 use crate::sim::mj::{MjError, Model, Obj, Sim};
@@ -584,26 +584,18 @@ struct HangView {
     tool_rot: Mat3,
 }
 
-fn rot_of(xyzw: &[f32]) -> Mat3 {
-    math::quat_to_mat([xyzw[3] as f64, xyzw[0] as f64, xyzw[1] as f64, xyzw[2] as f64])
-}
-
-fn vec_of(v: &[f32]) -> Vec3 {
-    [v[0] as f64, v[1] as f64, v[2] as f64]
-}
-
 impl HangView {
     fn of(obs: &crate::episode::Observation) -> Self {
         let o = &obs.low_dim["object"];
-        let pose = |k: usize| (vec_of(&o[14 * k + 7..]), rot_of(&o[14 * k + 10..14 * k + 14]));
+        let pose = |k: usize| (obs_vec3(&o[14 * k + 7..]), obs_rot(&o[14 * k + 10..14 * k + 14]));
         let (base, base_rot) = pose(0);
         let (corner, frame_rot) = pose(1);
         let (tool_pos, tool_rot) = pose(2);
         let base_top = math::add(base, math::mat_vec(&base_rot, [0.0, 0.0, BASE_THICKNESS / 2.0]));
         let hole = math::add(base_top, math::mat_vec(&base_rot, [MOUNT_LOCATION[0], MOUNT_LOCATION[1], 0.0]));
         HangView {
-            eef: vec_of(&obs.low_dim["robot0_eef_pos"]),
-            rot: rot_of(&obs.low_dim["robot0_eef_quat"]),
+            eef: obs_vec3(&obs.low_dim["robot0_eef_pos"]),
+            rot: obs_rot(&obs.low_dim["robot0_eef_quat"]),
             hole,
             tube_top: base_top[2] + STAND_SIZE[2] - BASE_THICKNESS,
             frame_pos: math::sub(corner, math::mat_vec(&frame_rot, FRAME_INTERSECTION_SITE)),

@@ -29,7 +29,7 @@
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_6, PI};
 
 use super::FreeObject;
-use crate::sim::demo::{Hand, Profile, Skill, nearest_symmetric};
+use crate::sim::demo::{Hand, Profile, Skill, nearest_symmetric, obs_rot, obs_vec3};
 use crate::sim::env::{ArmState, Task};
 use crate::sim::math::{self, Quat, Vec3};
 use crate::sim::mj::{MjError, Model, Obj, Sim};
@@ -488,34 +488,25 @@ struct Scene {
     payload_in_target_bin: bool,
 }
 
-fn vec3(v: &[f32]) -> Vec3 {
-    [v[0] as f64, v[1] as f64, v[2] as f64]
-}
-
-/// A rotation from an `[x, y, z, w]` slice.
-fn rot_of(q: &[f32]) -> math::Mat3 {
-    math::quat_to_mat([q[3] as f64, q[0] as f64, q[1] as f64, q[2] as f64])
-}
-
 impl Scene {
     fn of(obs: &crate::episode::Observation) -> Self {
         let o = &obs.low_dim["object"];
         let arm = |k: usize| {
-            (vec3(&obs.low_dim[&format!("robot{k}_eef_pos")]), rot_of(&obs.low_dim[&format!("robot{k}_eef_quat")]))
+            (obs_vec3(&obs.low_dim[&format!("robot{k}_eef_pos")]), obs_rot(&obs.low_dim[&format!("robot{k}_eef_quat")]))
         };
         let ((e0, r0), (e1, r1)) = (arm(0), arm(1));
-        let payload_rot = rot_of(&o[3..7]);
+        let payload_rot = obs_rot(&o[3..7]);
         Scene {
             eef: [e0, e1],
             rot: [r0, r1],
-            payload: vec3(&o[0..3]),
+            payload: obs_vec3(&o[0..3]),
             axis: [payload_rot[2], payload_rot[5], payload_rot[8]],
-            trash: vec3(&o[7..10]),
-            trash_yaw: math::yaw_of(&rot_of(&o[10..14])),
-            handle: vec3(&o[14..17]),
-            handle_yaw: math::yaw_of(&rot_of(&o[17..21])),
-            target_bin: vec3(&o[21..24]),
-            trash_bin: vec3(&o[24..27]),
+            trash: obs_vec3(&o[7..10]),
+            trash_yaw: math::yaw_of(&obs_rot(&o[10..14])),
+            handle: obs_vec3(&o[14..17]),
+            handle_yaw: math::yaw_of(&obs_rot(&o[17..21])),
+            target_bin: obs_vec3(&o[21..24]),
+            trash_bin: obs_vec3(&o[24..27]),
             payload_in_target_bin: o[27] > 0.5,
         }
     }
