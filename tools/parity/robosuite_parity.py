@@ -40,6 +40,9 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare", "tool_hang": "ToolHang"}
 # robomimic's ph horizons.
 HORIZON = {"lift": 400, "can": 400, "square": 400, "tool_hang": 700}
+# Transport is built for robosuite_speed.py only (this script's comparisons are one-arm ones):
+# two Pandas, "single-arm-opposed" as robomimic's TwoArmTransport.
+TWO_ARM = {"transport": "TwoArmTransport"}
 # Where pacl's `object` vector holds the object's world pose (position, quaternion x y z w):
 # `TaskId::object_pose_index` in src/sim/mod.rs.
 POSE_INDEX = {"lift": 0, "can": 7, "square": 7}
@@ -54,10 +57,13 @@ OBJECT_BODY = {
 
 def make_env(task, hard_reset=True):
     config = load_composite_controller_config(robot="Panda")
+    two_arm = task in TWO_ARM
+    extra = {"env_configuration": "single-arm-opposed"} if two_arm else {}
     return robosuite.make(
-        env_name=TASKS[task],
+        env_name=TWO_ARM[task] if two_arm else TASKS[task],
         hard_reset=hard_reset,
-        robots="Panda",
+        robots=["Panda", "Panda"] if two_arm else "Panda",
+        **extra,
         controller_configs=config,
         has_renderer=False,
         has_offscreen_renderer=False,
@@ -65,7 +71,7 @@ def make_env(task, hard_reset=True):
         use_object_obs=True,
         reward_shaping=False,
         control_freq=20,
-        horizon=HORIZON[task],
+        horizon=700 if two_arm else HORIZON[task],
         ignore_done=True,
         initialization_noise=None,
     )

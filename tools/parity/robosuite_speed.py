@@ -2,14 +2,15 @@
 """`pacl bench sim` beside the same episode loop in robosuite 1.5.2, on one core (issue 11, item 6).
 
 The episode loop: pacl's scripted `okay` operator's episodes (`pacl demos`), each a reset and its
-control steps until success or the horizon (ToolHang, which has no operator: sine sweeps of the
-action space, `sweep_episodes`). `pacl bench sim --task T --json` runs it closed loop;
+control steps until success or the horizon. `pacl bench sim --task T --json` runs it closed loop;
 here robosuite replays the same episodes' actions open loop (reset, then `env.step` per action,
 robosuite's own OSC_POSE at every substep, observations and its success check), built as
 robomimic evaluates the task (see robosuite_parity.py). Both run pinned to one core
 (`taskset -c CORE`, one BLAS/OpenMP thread), alternated `--rounds` times in one run, and both are
 reported per CPU second of the process as well as per wall-clock second (a shared machine's
-wall clock understates either).
+wall clock understates either). The last two columns: robosuite's control steps per CPU second
+spent inside MuJoCo's own stepping (`mj_step1` and `mj_step2`: its physics alone, Python left
+out), and pacl's whole loop against that.
 
     tools/parity/.venv/bin/python tools/parity/robosuite_speed.py --pacl target/debug/pacl
 """
@@ -40,24 +41,8 @@ def pacl_out(binary, *args, core):
     return done.stdout
 
 
-def sweep_episodes(steps, horizon=700, dim=7):
-    """For a task without a scripted operator (ToolHang): episodes of the kind of actions
-    `pacl bench sim` steps it with (`sim::bench::sweep_action`: each dimension a sine of period
-    32, 64, 96 or 128 control steps at 0.6 of the range, phases drawn per episode; numpy draws
-    the phases here, so the trajectories are alike, not the same)."""
-    rng = np.random.default_rng(0)
-    episodes = []
-    while sum(map(len, episodes)) < steps:
-        phase = rng.uniform(0, 2 * np.pi, dim)
-        period = np.array([32.0 * (1 + k % 4) for k in range(dim)])
-        episodes.append([list(0.6 * np.sin(2 * np.pi * t / period + phase)) for t in range(horizon)])
-    return episodes
-
-
 def episodes_of(binary, task, steps, workdir, core):
     """The actions of scripted `okay` episodes of `task`, enough for `steps` control steps."""
-    if task == "tool_hang":
-        return sweep_episodes(steps)
     n = 4
     while True:
         out = Path(workdir) / f"{task}_{n}"
@@ -77,6 +62,22 @@ def robosuite_rate(task, episodes, steps, hard_reset):
     # Warm up (numba compiles robosuite's transforms on first use).
     for a in episodes[0][:10]:
         env.step(np.asarray(a))
+    # The CPU time spent inside MuJoCo's own stepping: robosuite's `env.step` calls `MjSim.step1`
+    # and `step2` per substep (`lite_physics`, its default; `step` without it), and the rest of an
+    # `env.step` is robosuite's Python (controllers, observables).
+    physics = [0.0]
+
+    def timed(call):
+        def wrapper(*args, **kwargs):
+            t = time.process_time()
+            out = call(*args, **kwargs)
+            physics[0] += time.process_time() - t
+            return out
+
+        return wrapper
+
+    for name in ("step", "step1", "step2"):
+        setattr(env.sim, name, timed(getattr(env.sim, name)))
     done = 0
     wall, cpu = time.perf_counter(), time.process_time()
     while done < steps:
@@ -91,13 +92,13 @@ def robosuite_rate(task, episodes, steps, hard_reset):
                 break
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     env.close()
-    return done / wall, done / cpu
+    return done / wall, done / cpu, done / physics[0]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pacl", default="target/debug/pacl")
-    parser.add_argument("--tasks", default="lift,can,square")
+    parser.add_argument("--tasks", default="lift,can,square,transport,tool_hang")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--core", type=int, default=0)
@@ -110,7 +111,10 @@ def main():
     args = parser.parse_args()
     os.sched_setaffinity(0, {args.core})
     print(f"robosuite resets: {'hard' if args.hard_reset else 'soft'}; {args.steps} control steps per figure; core {args.core}")
-    print("task    round  pacl_cpu  robosuite_cpu  ratio_cpu  pacl_wall  robosuite_wall  ratio_wall  pacl_bare_cpu")
+    print(
+        "task    round  pacl_cpu  robosuite_cpu  ratio_cpu  pacl_wall  robosuite_wall  ratio_wall  pacl_bare_cpu"
+        "  robosuite_mj_step_cpu  pacl_vs_mj_step"
+    )
     with tempfile.TemporaryDirectory() as workdir:
         for task in args.tasks.split(","):
             episodes = episodes_of(args.pacl, task, args.steps, workdir, args.core)
@@ -119,13 +123,14 @@ def main():
                     pacl_out(args.pacl, "bench", "sim", "--task", task, "--steps", str(args.steps), "--json", core=args.core)
                     .splitlines()[-1]
                 )
-                rs_wall, rs_cpu = robosuite_rate(task, episodes, args.steps, args.hard_reset)
+                rs_wall, rs_cpu, rs_physics = robosuite_rate(task, episodes, args.steps, args.hard_reset)
                 pacl_cpu = bench["control_steps_per_cpu_s"]
                 pacl_wall = bench["control_steps_per_s"]
                 bare_cpu = bench["bare_physics_steps_per_cpu_s"] / 25
                 print(
                     f"{task:<8}{r:>5} {pacl_cpu:9.0f} {rs_cpu:14.0f} {pacl_cpu / rs_cpu:10.1f}"
-                    f" {pacl_wall:10.0f} {rs_wall:15.0f} {pacl_wall / rs_wall:11.1f} {bare_cpu:14.0f}",
+                    f" {pacl_wall:10.0f} {rs_wall:15.0f} {pacl_wall / rs_wall:11.1f} {bare_cpu:14.0f}"
+                    f" {rs_physics:22.0f} {pacl_cpu / rs_physics:16.2f}",
                     flush=True,
                 )
 

@@ -10,8 +10,8 @@ IN is pacl's robomimic export (`pacl export DIR --format robomimic --out IN.hdf5
 
 Per demo: the environment is built as the bridge builds it (`bridge.make_env`) and reset (its
 generator seeded with the demo's number, so a rerun draws the same cube sizes), then robosuite's
-arm joints, fingers and the task object's free joint (position and quaternion, MuJoCo's w x y z
-in both) are set from pacl's `states[0]`, positions and velocities; the other bodies stay where
+arm joints, fingers and the task objects' free joints (position and quaternion, MuJoCo's w x y z
+in both; ToolHang's stand, frame and wrench) are set from pacl's `states[0]`, positions and velocities; the other bodies stay where
 robosuite's reset put them. The start is checked: robosuite's `robot0_eef_pos` and `object` after
 the transfer against pacl's recorded `obs/robot0_eef_pos[0]` and `obs/object[0]` (refused beyond
 `--tolerance`). Then the demo's actions run open loop, one `env.step` each (clipped to [-1, 1], as
@@ -52,33 +52,61 @@ FINGER_JOINTS = ["gripper0_right_finger_joint1", "gripper0_right_finger_joint2"]
 @dataclass(frozen=True)
 class PaclScene:
     """Where pacl's own MuJoCo scene keeps what is transferred. pacl's `scene_xml`
-    (src/sim/env.rs) writes the task's world (`Task::world_xml`, src/sim/tasks/*.rs: one free
-    body, the object) before the arm (`panda::arm_body_xml`: `robot0_joint1..7`, then
-    `robot0_finger_joint1`, `robot0_finger_joint2`, both slides, finger 2 on the negative side
-    as robosuite's). So qpos = [object 7 (x y z, w x y z), arm 7, fingers 2] and qvel = [object 6,
-    arm 7, fingers 2], and a state row is [time, qpos 16, qvel 15]."""
+    (src/sim/env.rs) writes the task's world (`Task::world_xml`, src/sim/tasks/*.rs: its free
+    bodies, the objects, in the order given here) before the arm (`panda::arm_body_xml`:
+    `robot0_joint1..7`, then `robot0_finger_joint1`, `robot0_finger_joint2`, both slides, finger
+    2 on the negative side as robosuite's). So with k objects qpos = [objects 7k (each x y z,
+    w x y z), arm 7, fingers 2] and qvel = [objects 6k, arm 7, fingers 2], and a state row is
+    [time, qpos, qvel]: 32 wide for one object (Lift, Can, Square), 58 for ToolHang's three."""
 
-    object_joint: str  # robosuite's free joint of the task object
+    object_joints: tuple  # robosuite's free joints of the task objects, in pacl's qpos order
 
-    object_qpos = slice(0, 7)
-    arm_qpos = slice(7, 14)
-    finger_qpos = slice(14, 16)
-    object_qvel = slice(0, 6)
-    arm_qvel = slice(6, 13)
-    finger_qvel = slice(13, 15)
-    nq = 16
-    nv = 15
+    @property
+    def objects(self):
+        return len(self.object_joints)
+
+    def object_qpos(self, i):
+        return slice(7 * i, 7 * i + 7)
+
+    def object_qvel(self, i):
+        return slice(6 * i, 6 * i + 6)
+
+    @property
+    def arm_qpos(self):
+        return slice(7 * self.objects, 7 * self.objects + 7)
+
+    @property
+    def finger_qpos(self):
+        return slice(7 * self.objects + 7, 7 * self.objects + 9)
+
+    @property
+    def arm_qvel(self):
+        return slice(6 * self.objects, 6 * self.objects + 7)
+
+    @property
+    def finger_qvel(self):
+        return slice(6 * self.objects + 7, 6 * self.objects + 9)
+
+    @property
+    def nq(self):
+        return 7 * self.objects + 9
+
+    @property
+    def nv(self):
+        return 6 * self.objects + 9
 
     @property
     def width(self):
         return 1 + self.nq + self.nv
 
 
-# pacl's tasks whose scenes this replay maps (Transport and ToolHang are not done).
+# pacl's tasks whose scenes this replay maps (Transport, two arms, is not done). ToolHang's
+# three objects are free bodies in both simulators (robosuite's stand too, 8.76 kg).
 SCENES = {
-    "lift": PaclScene("cube_joint0"),
-    "can": PaclScene("Can_joint0"),
-    "square": PaclScene("SquareNut_joint0"),
+    "lift": PaclScene(("cube_joint0",)),
+    "can": PaclScene(("Can_joint0",)),
+    "square": PaclScene(("SquareNut_joint0",)),
+    "tool_hang": PaclScene(("stand_joint0", "frame_joint0", "tool_joint0")),
 }
 
 
@@ -168,7 +196,7 @@ def read_input(path, limit=None):
 
 
 def set_start(env, scene, row):
-    """Sets robosuite's arm, fingers and object from one of pacl's state rows; forward."""
+    """Sets robosuite's arm, fingers and objects from one of pacl's state rows; forward."""
     sim = env.sim
     qpos = row[1 : 1 + scene.nq]
     qvel = row[1 + scene.nq :]
@@ -180,10 +208,11 @@ def set_start(env, scene, row):
         for name, p, v in zip(names, qp, qv):
             sim.data.qpos[model.get_joint_qpos_addr(name)] = p
             sim.data.qvel[model.get_joint_qvel_addr(name)] = v
-    start, end = model.get_joint_qpos_addr(scene.object_joint)
-    sim.data.qpos[start:end] = qpos[scene.object_qpos]
-    start, end = model.get_joint_qvel_addr(scene.object_joint)
-    sim.data.qvel[start:end] = qvel[scene.object_qvel]
+    for i, joint in enumerate(scene.object_joints):
+        start, end = model.get_joint_qpos_addr(joint)
+        sim.data.qpos[start:end] = qpos[scene.object_qpos(i)]
+        start, end = model.get_joint_qvel_addr(joint)
+        sim.data.qvel[start:end] = qvel[scene.object_qvel(i)]
     sim.forward()
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pacl_robosuite.bridge import low_dim, make_env
-from pacl_robosuite.replay import ARM_JOINTS, FINGER_JOINTS, SCENES, main
+from pacl_robosuite.replay import ARM_JOINTS, FINGER_JOINTS, SCENES, main, observe
 
 STEPS = 4
 
@@ -26,26 +26,28 @@ def pacl_state(env, scene):
     qpos[scene.finger_qpos] = [data.qpos[model.get_joint_qpos_addr(j)] for j in FINGER_JOINTS]
     qvel[scene.arm_qvel] = [data.qvel[model.get_joint_qvel_addr(j)] for j in ARM_JOINTS]
     qvel[scene.finger_qvel] = [data.qvel[model.get_joint_qvel_addr(j)] for j in FINGER_JOINTS]
-    start, end = model.get_joint_qpos_addr(scene.object_joint)
-    qpos[scene.object_qpos] = data.qpos[start:end]
-    start, end = model.get_joint_qvel_addr(scene.object_joint)
-    qvel[scene.object_qvel] = data.qvel[start:end]
+    for i, joint in enumerate(scene.object_joints):
+        start, end = model.get_joint_qpos_addr(joint)
+        qpos[scene.object_qpos(i)] = data.qpos[start:end]
+        start, end = model.get_joint_qvel_addr(joint)
+        qvel[scene.object_qvel(i)] = data.qvel[start:end]
     return np.concatenate([[data.time], qpos, qvel])
 
 
-@pytest.fixture(scope="module")
-def pacl_input(tmp_path_factory):
-    """IN.hdf5 and the robosuite start it was made from (another seed than the replay's reset, so
-    the start differs from the one the replay's own reset draws)."""
-    env = make_env("lift")
-    env.rng.bit_generator.state = np.random.default_rng(12345).bit_generator.state
-    obs = low_dim(env.reset(), ["robot0"])
-    row = pacl_state(env, SCENES["lift"])
+def write_input(path, task, env_name, seed):
+    """IN.hdf5 at `path` for `task` and the robosuite start it was made from (drawn with `seed`,
+    another than the replay's reset uses, so the start differs from the one that reset draws)."""
+    env = make_env(task)
+    env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+    env.reset()
+    # Observed again: the gripper-relative parts of ToolHang's reset observation are zeros (the
+    # cache they read is filled by the first pass), as `replay.observe` says.
+    obs = low_dim(observe(env), ["robot0"])
+    row = pacl_state(env, SCENES[task])
     env.close()
-    path = tmp_path_factory.mktemp("replay") / "in.hdf5"
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
-        data.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {"robots": ["Panda"], "control_freq": 20}})
+        data.attrs["env_args"] = json.dumps({"env_name": env_name, "type": 1, "env_kwargs": {"robots": ["Panda"], "control_freq": 20}})
         data.attrs["total"] = STEPS
         g = data.create_group("demo_0")
         g.attrs["num_samples"] = STEPS
@@ -57,6 +59,11 @@ def pacl_input(tmp_path_factory):
         f.create_dataset("mask/success", data=np.array([], dtype="S8"))
         f.create_dataset("mask/okay", data=np.array([b"demo_0"]))
     return path, obs
+
+
+@pytest.fixture(scope="module")
+def pacl_input(tmp_path_factory):
+    return write_input(tmp_path_factory.mktemp("replay") / "in.hdf5", "lift", "Lift", 12345)
 
 
 def test_a_pacl_demo_replays_into_robomimics_layout(pacl_input, tmp_path, capsys):
@@ -93,6 +100,26 @@ def test_a_pacl_demo_replays_into_robomimics_layout(pacl_input, tmp_path, capsys
         assert np.abs(demo["states"][0, 10:13] - start["object"][:3]).max() < 1e-9
         masks = {k: list(f["mask"][k][()]) for k in f["mask"]}
         assert masks == {"success": [], "failure": [b"demo_0"], "okay": [b"demo_0"]}
+
+
+def test_tool_hangs_three_objects_transfer(tmp_path, capsys):
+    """ToolHang's stand, frame and wrench are three free bodies, before the arm in pacl's qpos
+    and after it in robosuite's: a start goes over by joint name, exactly."""
+    path, start = write_input(tmp_path / "in.hdf5", "tool_hang", "ToolHang", 777)
+    out = tmp_path / "out.hdf5"
+    assert main([str(path), str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "demo_0: native failure, robosuite failure, 4 of 4 steps" in printed, printed
+    with h5py.File(out, "r") as f:
+        demo = f["data/demo_0"]
+        assert demo["states"].shape == (STEPS, 58)  # time, 9 + 3 x 7 qpos, 9 + 3 x 6 qvel
+        assert demo["obs/object"].shape == (STEPS, 44)
+        for key in ("robot0_eef_pos", "object", "robot0_gripper_qpos"):
+            assert np.abs(demo["obs"][key][0] - start[key]).max() < 1e-6, key
+        # robosuite's qpos: arm 7, fingers 2, then the stand's, the frame's and the tool's free
+        # joints. `object` is base, frame, tool, each as (to-eef pos 3, quat 4, pos 3, quat 4);
+        # only the tool's pos is its body origin (the base's is a geom's, the frame's a site's).
+        assert np.abs(demo["states"][0, 24:27] - start["object"][35:38]).max() < 1e-9
 
 
 def run(*args):
