@@ -143,7 +143,7 @@ use StageKind as S;
 pub static STAGES: [StageSpec; 7] = [
     StageSpec {
         kind: S::Demos,
-        version: 7,
+        version: 8,
         runs_when: When::Always,
         reads: &[
             "task",
@@ -168,7 +168,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Deploy,
-        version: 7,
+        version: 8,
         runs_when: When::UsesRollouts,
         reads: &[
             "task",
@@ -242,7 +242,7 @@ pub static STAGES: [StageSpec; 7] = [
     },
     StageSpec {
         kind: S::Evaluate,
-        version: 5,
+        version: 6,
         runs_when: When::Always,
         // `data.source` only with `eval.starts = "dataset"`, whose starts it reads
         // ([`read_value`]).
@@ -518,15 +518,16 @@ mod tests {
                 // 5: robosuite's tool centre point, gripper inertials and Lift cube (issue 11);
                 // 6: episode files of schema version 2 (images as foxglove.CompressedImage),
                 // `policy.cameras` rendered on every step (issue 12); 7: the cameras' frames
-                // rendered with coarser curved primitives (issue 12, item 4).
-                (S::Demos, 7),
+                // rendered with coarser curved primitives (issue 12, item 4); 8: air drag as
+                // robosuite's (density 1.2, viscosity 2e-5; issue 11).
+                (S::Demos, 8),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
                 // 2: summary.json records the rollout seeds (issue 10); 3: simulator fixes (issue 11);
                 // 4: as demos' 4 (issue 13); 5: the parity follow-ups (issue 11); 6: episode schema
                 // version 2, and the cameras of `policy.cameras` recorded on every step (issue 12);
-                // 7: as demos' 7.
-                (S::Deploy, 7),
+                // 7: as demos' 7; 8: as demos' 8.
+                (S::Deploy, 8),
                 // 2: seeded initialisation, ordered sums; 3: Q sees zeros plus a mask channel (issue 10).
                 (S::Critic, 3),
                 (S::Label, 1),
@@ -534,8 +535,8 @@ mod tests {
                 // 2: the simulator's fidelity fixes (issue 11); 3: unknown outcomes and aborted
                 // attempts beside the rate, each episode's outcome, a robot's episodes (issue 13);
                 // 4: the parity follow-ups (issue 11); 5: as demos' 7 (it renders what its
-                // policy reads).
-                (S::Evaluate, 5),
+                // policy reads); 6: as demos' 8.
+                (S::Evaluate, 6),
             ]
         );
         // The keys of the default Square configuration (posttrain, and evaluate through it,
@@ -543,19 +544,20 @@ mod tests {
         // all moved with the demos, deploy and evaluate versions of issue 13, again with issue
         // 11's parity follow-ups, and again with demos' and deploy's for episode schema version 2
         // in issue 12, and with deploy reading the cameras it records, and again with the coarser
-        // rendering of demos 7, deploy 7 and evaluate 5).
+        // rendering of demos 7, deploy 7 and evaluate 5, and with the air of demos 8, deploy 8
+        // and evaluate 6).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
-            (S::Demos, "852872fe1965a73f"),
-            (S::Pretrain, "b397c9f9de8947bb"),
-            (S::Deploy, "4cd209847d281d6d"),
-            (S::Critic, "e88adaee6e2b17b7"),
-            (S::Label, "82f962d4bfb821d9"),
+            (S::Demos, "c685625ba4d5b595"),
+            (S::Pretrain, "999571cc306fe5a8"),
+            (S::Deploy, "52b911192535f823"),
+            (S::Critic, "11c3bf266e82c277"),
+            (S::Label, "988f3e90f9011291"),
             // Posttrain reads the `ssdf`, `dql` and `rise` tables since those methods exist
             // (`null` at the defaults), so its key, and evaluate's through its input, moved
             // once; the outputs did not change.
-            (S::Posttrain, "1a058ea18b6d61c4"),
-            (S::Evaluate, "b94a532f10839124"),
+            (S::Posttrain, "f9b641f01ec997e8"),
+            (S::Evaluate, "cf7a7a6ec402d18c"),
         ];
         assert_eq!(keys, pinned.map(|(k, key)| (k, key.to_string())));
         for stage in stages_of(&exp("")) {

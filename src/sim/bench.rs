@@ -1,7 +1,6 @@
-//! `pacl bench sim`: control steps per second of a task on one thread (scripted-operator
-//! episodes: OSC at every substep, observations, success checks; for a task without an operator,
-//! episodes of [`sweep_action`]), beside bare MuJoCo stepping of
-//! the same scene; with cameras, the same episodes again rendering them, and the rendered frames
+//! `pacl bench sim`: control steps per second of a task on one thread (its scripted `okay`
+//! operator's episodes: OSC at every substep, observations, success checks), beside bare MuJoCo
+//! stepping of the same scene; with cameras, the same episodes again rendering them, and the rendered frames
 //! per second that the difference gives. The command line is in `cli::bench`.
 
 use std::time::Instant;
@@ -49,22 +48,17 @@ pub struct RenderResult {
 
 /// Times `steps` control steps of scripted episodes in `env`: (steps, observations, wall s,
 /// CPU s of this thread).
-fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> (usize, usize, f64, Option<f64>) {
+fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> anyhow::Result<(usize, usize, f64, Option<f64>)> {
     let start = Instant::now();
     let cpu_start = thread_cpu_seconds();
     let (mut done_steps, mut observations) = (0, 0);
     let mut episode = 0u64;
     while done_steps < steps {
-        let mut op = demo::Operator::new(task, Profile::Okay, episode).ok();
+        let mut op = demo::Operator::new(task, Profile::Okay, episode)?;
         let mut obs = env.reset(episode);
         observations += 1;
-        let mut t = 0;
         loop {
-            let action = match op.as_mut() {
-                Some(op) => op.act(&obs),
-                None => sweep_action(env.action_dim(), episode, t),
-            };
-            t += 1;
+            let action = op.act(&obs);
             let r = env.step(&action);
             obs = r.observation;
             done_steps += 1;
@@ -76,22 +70,7 @@ fn time_episodes(env: &mut SimEnv, task: TaskId, steps: usize) -> (usize, usize,
         episode += 1;
     }
     let cpu = cpu_start.zip(thread_cpu_seconds()).map(|(a, b)| b - a);
-    (done_steps, observations, start.elapsed().as_secs_f64(), cpu)
-}
-
-/// The action at control step `t` of episode `episode` for a task without a scripted operator:
-/// each dimension a sine of its own period (1.6 to 6.4 s) and a phase drawn per episode, at
-/// 0.6 of the action range, so that the arm sweeps the workspace over the table and the
-/// gripper opens and closes; the same for every run.
-pub fn sweep_action(dim: usize, episode: u64, t: usize) -> Vec<f32> {
-    let mut rng = super::rng::Rng::new(episode ^ 0x5157_4545_5020);
-    (0..dim)
-        .map(|k| {
-            let period = 32.0 * (1 + k % 4) as f64;
-            let phase = rng.uniform(0.0, std::f64::consts::TAU);
-            (0.6 * (std::f64::consts::TAU * t as f64 / period + phase).sin()) as f32
-        })
-        .collect()
+    Ok((done_steps, observations, start.elapsed().as_secs_f64(), cpu))
 }
 
 /// CPU time of this thread (s), from `/proc/thread-self/stat` (Linux; `None` elsewhere). The
@@ -115,7 +94,7 @@ pub fn bench_sim(task: TaskId, steps: usize, cameras: &Cameras) -> anyhow::Resul
         bail!("--steps must be positive");
     }
     let mut env = super::make_env(task)?;
-    let (done_steps, _, wall, control_cpu) = time_episodes(&mut env, task, steps);
+    let (done_steps, _, wall, control_cpu) = time_episodes(&mut env, task, steps)?;
     let control_steps_per_s = done_steps as f64 / wall;
     let per_cpu = |n: f64, cpu: Option<f64>| cpu.filter(|&c| c > 0.05).map(|c| n / c);
     let rendering = if cameras.names.is_empty() {
@@ -124,7 +103,7 @@ pub fn bench_sim(task: TaskId, steps: usize, cameras: &Cameras) -> anyhow::Resul
         let mut rendering_env = cameras.apply(super::make_env(task)?)?;
         // Renderers are made on a thread's first frame: not part of the rate.
         rendering_env.reset(0);
-        let (with_steps, observations, with_wall, with_cpu) = time_episodes(&mut rendering_env, task, steps);
+        let (with_steps, observations, with_wall, with_cpu) = time_episodes(&mut rendering_env, task, steps)?;
         debug_assert_eq!(with_steps, done_steps, "the same scripted episodes");
         let frames = observations * cameras.names.len();
         Some(RenderResult {

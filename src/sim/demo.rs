@@ -594,65 +594,68 @@ mod tests {
     }
 
     /// Episodes `episode_seed(17, i)` of every task and profile: length, success, fingerprint of
-    /// the actions. Re-recorded after the simulator's fidelity fixes (issue 11: robosuite's
-    /// can, gripper, arm dynamics and collision, Square's round peg, OSC in the base frame); the
-    /// indices cover regrasps after a failed grasp (lift okay 7, most worse episodes), drops
-    /// while carrying (can worse 19, square worse 24) and failed episodes (can worse 19, square
-    /// worse 6), as `examples/trace.rs TASK 40 worse --seed 17` shows them; ToolHang's (added
-    /// with its operator) a success of each profile and a failed `worse` episode.
+    /// the actions. Recorded after the simulator's fidelity fixes (issue 11: robosuite's can,
+    /// gripper, arm dynamics and collision, Square's round peg, OSC in the base frame), and
+    /// again with robosuite's air and Euler integrator (session 16), which changed every
+    /// episode. The indices were
+    /// chosen to cover regrasps after a failed grasp (lift okay 7, most worse episodes), drops
+    /// while carrying and failed episodes, as `examples/trace.rs TASK 40 worse --seed 17` showed
+    /// them; ToolHang's (added with its operator) one episode of each profile and a second
+    /// `worse` one. With the air, the failures among them are can worse 21, square okay 7,
+    /// square worse 7, 13 and 21, and tool_hang worse 0.
     /// The numbers depend on MuJoCo's and libm's floating point: a new MuJoCo version or
     /// platform may change them without any change here (then re-record, after checking the
     /// lengths and outcomes still look like the operators').
     const GOLDEN: [(TaskId, Profile, u64, usize, bool, u64); 49] = [
-        (TaskId::Lift, Profile::Better, 0, 47, true, 0xe17283218bf4ee6b),
-        (TaskId::Lift, Profile::Better, 5, 37, true, 0x08e440aa2a1fe028),
-        (TaskId::Lift, Profile::Better, 7, 39, true, 0xdb8d821f071d3a4e),
-        (TaskId::Lift, Profile::Better, 13, 45, true, 0xe09cc24074f8a3a9),
-        (TaskId::Lift, Profile::Better, 21, 38, true, 0xbb826ad3d67afb23),
-        (TaskId::Lift, Profile::Okay, 0, 50, true, 0x9fe0b5352f217c16),
-        (TaskId::Lift, Profile::Okay, 5, 45, true, 0x6ea9cecd2b1f7cdd),
-        (TaskId::Lift, Profile::Okay, 7, 86, true, 0xc4771a4b1b36ce3c),
-        (TaskId::Lift, Profile::Okay, 13, 40, true, 0x067bea1e9ca8d2fd),
-        (TaskId::Lift, Profile::Okay, 21, 39, true, 0xd257b3201862d695),
-        (TaskId::Lift, Profile::Worse, 0, 67, true, 0x4f6700b2bc9e93b4),
-        (TaskId::Lift, Profile::Worse, 5, 50, true, 0x04c1cacd57e1fee3),
-        (TaskId::Lift, Profile::Worse, 7, 141, true, 0xbd831fb742820402),
-        (TaskId::Lift, Profile::Worse, 13, 127, true, 0xb7a568b9d619634c),
-        (TaskId::Lift, Profile::Worse, 21, 119, true, 0x813990ac413d4907),
-        (TaskId::Can, Profile::Better, 0, 135, true, 0x3de4929eaf37dc6b),
-        (TaskId::Can, Profile::Better, 5, 109, true, 0x13ee4f333aea14cc),
-        (TaskId::Can, Profile::Better, 7, 139, true, 0xaccb06cfb3712dcb),
-        (TaskId::Can, Profile::Better, 13, 162, true, 0x36fb08608f83d441),
-        (TaskId::Can, Profile::Better, 21, 138, true, 0xbca98f06e7a28f81),
-        (TaskId::Can, Profile::Okay, 0, 143, true, 0x226ec1a9f45aca77),
-        (TaskId::Can, Profile::Okay, 5, 123, true, 0x1453bdb95a893260),
-        (TaskId::Can, Profile::Okay, 7, 188, true, 0xffd8a2071ba9fd58),
-        (TaskId::Can, Profile::Okay, 13, 178, true, 0xad4b326eb5a9250b),
-        (TaskId::Can, Profile::Okay, 21, 147, true, 0xaa8a14e6eecb79a0),
-        (TaskId::Can, Profile::Worse, 0, 184, true, 0x4a333b2d75fb5e58),
-        (TaskId::Can, Profile::Worse, 5, 172, true, 0xccdb533035b57a98),
-        (TaskId::Can, Profile::Worse, 7, 272, true, 0x394dc411d906469a),
-        (TaskId::Can, Profile::Worse, 19, 400, false, 0xa44e2de66e73004a),
-        (TaskId::Can, Profile::Worse, 21, 325, true, 0x1e93196add49370f),
-        (TaskId::Square, Profile::Better, 0, 248, true, 0xbce981f508dfc4dc),
-        (TaskId::Square, Profile::Better, 5, 126, true, 0x1fa5be142a33e759),
-        (TaskId::Square, Profile::Better, 7, 147, true, 0xf34a2d3006aac70c),
-        (TaskId::Square, Profile::Better, 13, 132, true, 0xbcebbe165c43bcfb),
-        (TaskId::Square, Profile::Better, 21, 118, true, 0xdf7e402b16036b5d),
-        (TaskId::Square, Profile::Okay, 0, 183, true, 0xf66b5f78a4926bd2),
-        (TaskId::Square, Profile::Okay, 5, 169, true, 0xa8085277340c818f),
-        (TaskId::Square, Profile::Okay, 7, 210, true, 0x02681bbc1eba9e3d),
-        (TaskId::Square, Profile::Okay, 13, 128, true, 0x119dc97fcfeb57d6),
-        (TaskId::Square, Profile::Okay, 21, 141, true, 0x7647549226ee2270),
-        (TaskId::Square, Profile::Worse, 6, 279, true, 0xba141d233498ee05),
-        (TaskId::Square, Profile::Worse, 24, 280, true, 0x363deeb377881c26),
-        (TaskId::Square, Profile::Worse, 7, 310, true, 0xeedf39f138a53e6e),
-        (TaskId::Square, Profile::Worse, 13, 400, false, 0xdd5719037e07c9eb),
-        (TaskId::Square, Profile::Worse, 21, 400, false, 0xbe062becf082dfd2),
-        (TaskId::ToolHang, Profile::Better, 0, 463, true, 0x0c33ecaf253ca75d),
-        (TaskId::ToolHang, Profile::Okay, 5, 600, true, 0x728bee4e14fc5580),
-        (TaskId::ToolHang, Profile::Worse, 0, 669, true, 0xadf24da3eca84b2f),
-        (TaskId::ToolHang, Profile::Worse, 1, 700, false, 0xffde9c051727b63c),
+        (TaskId::Lift, Profile::Better, 0, 41, true, 0xfc703d48e4346a2c),
+        (TaskId::Lift, Profile::Better, 5, 38, true, 0x5a184e66ff0bdd77),
+        (TaskId::Lift, Profile::Better, 7, 39, true, 0x4b2a58aebc27198d),
+        (TaskId::Lift, Profile::Better, 13, 42, true, 0x920346a493c1ccd1),
+        (TaskId::Lift, Profile::Better, 21, 38, true, 0x0695b9e25bfe6cca),
+        (TaskId::Lift, Profile::Okay, 0, 51, true, 0x48cc25c3389ef191),
+        (TaskId::Lift, Profile::Okay, 5, 37, true, 0x60cfd7ee8377cbf3),
+        (TaskId::Lift, Profile::Okay, 7, 86, true, 0xd4f61733408640e3),
+        (TaskId::Lift, Profile::Okay, 13, 43, true, 0x49acbf0f3300a4ec),
+        (TaskId::Lift, Profile::Okay, 21, 39, true, 0x120d11852cd8ec82),
+        (TaskId::Lift, Profile::Worse, 0, 60, true, 0xb86b63b62e24ff76),
+        (TaskId::Lift, Profile::Worse, 5, 63, true, 0x117c9f3104af2d40),
+        (TaskId::Lift, Profile::Worse, 7, 132, true, 0x1106b6eeb22afe54),
+        (TaskId::Lift, Profile::Worse, 13, 67, true, 0x84986f994560c011),
+        (TaskId::Lift, Profile::Worse, 21, 119, true, 0x378d04ceafb2fcdd),
+        (TaskId::Can, Profile::Better, 0, 135, true, 0x8c8fcfbc598070fd),
+        (TaskId::Can, Profile::Better, 5, 110, true, 0x71f19aa1cfeeeb09),
+        (TaskId::Can, Profile::Better, 7, 140, true, 0x6907289d0749e524),
+        (TaskId::Can, Profile::Better, 13, 162, true, 0x11d9cd83bd4d985b),
+        (TaskId::Can, Profile::Better, 21, 138, true, 0x08725b1f9cd91628),
+        (TaskId::Can, Profile::Okay, 0, 143, true, 0x108cc8f6ac96dcaa),
+        (TaskId::Can, Profile::Okay, 5, 113, true, 0x3b03d693a20464f0),
+        (TaskId::Can, Profile::Okay, 7, 181, true, 0x10fca0775b02ff68),
+        (TaskId::Can, Profile::Okay, 13, 177, true, 0x24e45a5b3593dd94),
+        (TaskId::Can, Profile::Okay, 21, 145, true, 0xff7496feeed4b395),
+        (TaskId::Can, Profile::Worse, 0, 203, true, 0x3dbe032268c37fe1),
+        (TaskId::Can, Profile::Worse, 5, 172, true, 0xb6f176f9753b1da7),
+        (TaskId::Can, Profile::Worse, 7, 273, true, 0x676ab9eca7c37415),
+        (TaskId::Can, Profile::Worse, 19, 379, true, 0x5c6b7eacacc7a00b),
+        (TaskId::Can, Profile::Worse, 21, 400, false, 0x0b5d2c6cde005185),
+        (TaskId::Square, Profile::Better, 0, 121, true, 0x8fc03a7145f721be),
+        (TaskId::Square, Profile::Better, 5, 118, true, 0xd1d933404b54a1d4),
+        (TaskId::Square, Profile::Better, 7, 158, true, 0xc3a770645567ac2f),
+        (TaskId::Square, Profile::Better, 13, 163, true, 0x6036de321dbf079f),
+        (TaskId::Square, Profile::Better, 21, 119, true, 0xd3b12e4c2906d67e),
+        (TaskId::Square, Profile::Okay, 0, 131, true, 0xa875baf182311d4f),
+        (TaskId::Square, Profile::Okay, 5, 123, true, 0xe77082e1e5524d77),
+        (TaskId::Square, Profile::Okay, 7, 400, false, 0x7539a3c09ea04b11),
+        (TaskId::Square, Profile::Okay, 13, 142, true, 0x785d61377c9042ba),
+        (TaskId::Square, Profile::Okay, 21, 133, true, 0x13e394983f9c25bb),
+        (TaskId::Square, Profile::Worse, 6, 353, true, 0x8804648f6a3c8320),
+        (TaskId::Square, Profile::Worse, 24, 357, true, 0x629e0672c97c909b),
+        (TaskId::Square, Profile::Worse, 7, 400, false, 0x0c8afcfa5630e9ab),
+        (TaskId::Square, Profile::Worse, 13, 400, false, 0x8308b0961038a1a0),
+        (TaskId::Square, Profile::Worse, 21, 400, false, 0x82ef9887dc5e5ae6),
+        (TaskId::ToolHang, Profile::Better, 0, 488, true, 0x670367a1dea99b39),
+        (TaskId::ToolHang, Profile::Okay, 5, 479, true, 0x9852e1cb2b9e8184),
+        (TaskId::ToolHang, Profile::Worse, 0, 700, false, 0xda26c9c951f03853),
+        (TaskId::ToolHang, Profile::Worse, 1, 658, true, 0x09087c3ea594f06a),
     ];
 
     #[test]

@@ -85,8 +85,15 @@ pub fn scene_xml(task: &dyn Task) -> String {
     let mut xml = String::new();
     xml.push_str(&format!("<mujoco model=\"pacl_{}\">\n", task.name()));
     xml.push_str("<compiler angle=\"radian\" autolimits=\"true\"/>\n");
+    // Air, as robosuite's `base.xml` has it (density 1.2, viscosity 2e-5): MuJoCo's fluid model
+    // drags each body as the box of its inertia, and the Panda's placeholder link inertias
+    // (0.05–0.3 kg m², robosuite's) make those boxes large, so the drag slows the arm's fast
+    // rotations (a 0.8 wrist command turned the hand 45° in 10 steps without it, 29° with it and
+    // in robosuite; docs/sim.md, "Parity"). Euler, robosuite's integrator (MuJoCo's default,
+    // joint damping still implicit): `implicitfast` also differentiates the fluid forces every
+    // step, which took 40 % of a Lift step (`mjd_inertiaBoxFluid`, `addJTBJ`).
     xml.push_str(&format!(
-        "<option timestep=\"{TIMESTEP}\" integrator=\"implicitfast\" cone=\"elliptic\" impratio=\"10\" tolerance=\"1e-6\" ls_tolerance=\"0.01\"/>\n"
+        "<option timestep=\"{TIMESTEP}\" integrator=\"Euler\" cone=\"elliptic\" impratio=\"10\" tolerance=\"1e-6\" ls_tolerance=\"0.01\" density=\"1.2\" viscosity=\"0.00002\"/>\n"
     ));
     // Offscreen rendering without shadows or multisampling, and curved primitives (the arm's
     // capsules and cylinders) tessellated in 12 slices and 6 stacks instead of MuJoCo's 28 and 16:

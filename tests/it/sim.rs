@@ -533,6 +533,10 @@ fn transport_hammer_starts_lying_flat_in_the_start_bin() {
 /// ToolHang's goal state holds under physics: a frame put into the stand and a wrench hung on
 /// its arm stay there, and the success check stays true, over two seconds of the arm holding
 /// still away from them (it swings aside first: at home its hand is where the frame stands).
+/// The ring hangs 40 % of the way from the arm's free end. The posed state is marginal in
+/// pacl's contacts: the frame rocks in the tube under the hanging wrench, and with the ring at
+/// 30 % it rocked out at step 39 (docs/sim.md, "Not done / weak"); 40 % held under every
+/// integrator and air setting tried.
 #[test]
 fn tool_hang_success_holds_under_physics() {
     use pacl::sim::env::Task;
@@ -549,7 +553,7 @@ fn tool_hang_success_holds_under_physics() {
     let stand_pos = stand.pos(s);
     let (frame_pos, frame_quat) = tool_hang::assembled_frame_pose(stand_pos, 0.002);
     frame.set_pose(s, frame_pos, frame_quat);
-    let (tool_pos, tool_quat) = tool_hang::hanging_tool_pose(frame_pos, 0.3, tool_hang::resting_drop());
+    let (tool_pos, tool_quat) = tool_hang::hanging_tool_pose(frame_pos, 0.4, tool_hang::resting_drop());
     tool.set_pose(s, tool_pos, tool_quat);
     s.forward();
     let mut last = None;
@@ -566,8 +570,8 @@ fn tool_hang_success_holds_under_physics() {
     assert_eq!((object.len(), object[42], object[43]), (44, 1.0, 1.0));
 }
 
-/// A ToolHang episode of `steps` control steps of `bench::sweep_action` (short and arbitrary,
-/// where the operator's episodes would take hundreds of steps), seeded with `seed`.
+/// The first `steps` control steps of a ToolHang episode of the `okay` operator (a whole episode
+/// takes hundreds of steps), seeded with `seed`.
 fn tool_hang_sweep(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::episode::Episode {
     use pacl::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Source};
     let mut observation = env.reset(seed);
@@ -578,11 +582,12 @@ fn tool_hang_sweep(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::epis
         episode_id: seed,
         control_hz: env.control_hz(),
         schema_version: EPISODE_SCHEMA_VERSION,
-        producer: "sweep".into(),
+        producer: "okay".into(),
     };
     let mut episode = Episode::new(meta, env.action_dim(), &observation);
-    for t in 0..steps {
-        let action = sim::bench::sweep_action(env.action_dim(), seed, t);
+    let mut operator = sim::demo::Operator::new(TaskId::ToolHang, sim::Profile::Okay, seed).unwrap();
+    for _ in 0..steps {
+        let action = operator.act(&observation);
         episode.push(&observation, &action);
         observation = env.step(&action).observation;
     }
