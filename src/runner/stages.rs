@@ -518,8 +518,8 @@ mod tests {
                 // 5: robosuite's tool centre point, gripper inertials and Lift cube (issue 11);
                 // 6: episode files of schema version 2 (images as foxglove.CompressedImage),
                 // `policy.cameras` rendered on every step (issue 12); 7: the cameras' frames
-                // rendered with coarser curved primitives (issue 12, item 4); 8: air drag as
-                // robosuite's (density 1.2, viscosity 2e-5; issue 11).
+                // rendered with coarser curved primitives (issue 12, item 4); 8: robosuite's air
+                // (density 1.2, viscosity 2e-5) and Euler integrator (issue 11).
                 (S::Demos, 8),
                 // 2: seeded initialisation under a lock, a fixed shard count (issue 10).
                 (S::Pretrain, 2),
@@ -544,8 +544,8 @@ mod tests {
         // all moved with the demos, deploy and evaluate versions of issue 13, again with issue
         // 11's parity follow-ups, and again with demos' and deploy's for episode schema version 2
         // in issue 12, and with deploy reading the cameras it records, and again with the coarser
-        // rendering of demos 7, deploy 7 and evaluate 5, and with the air of demos 8, deploy 8
-        // and evaluate 6).
+        // rendering of demos 7, deploy 7 and evaluate 5, and with the air and Euler of demos 8,
+        // deploy 8 and evaluate 6).
         let keys: Vec<(StageKind, String)> = stages_of(&exp("")).into_iter().map(|s| (s.kind, s.key)).collect();
         let pinned = [
             (S::Demos, "c685625ba4d5b595"),

@@ -597,10 +597,9 @@ mod tests {
     /// the actions. Recorded after the simulator's fidelity fixes (issue 11: robosuite's can,
     /// gripper, arm dynamics and collision, Square's round peg, OSC in the base frame), and
     /// again with robosuite's air and Euler integrator (session 16), which changed every
-    /// episode. The indices were
-    /// chosen to cover regrasps after a failed grasp (lift okay 7, most worse episodes), drops
-    /// while carrying and failed episodes, as `examples/trace.rs TASK 40 worse --seed 17` showed
-    /// them; ToolHang's (added with its operator) one episode of each profile and a second
+    /// episode. The indices were chosen to cover regrasps after a failed grasp (lift okay 7,
+    /// most worse episodes), drops while carrying and failed episodes, as `examples/trace.rs
+    /// TASK 40 worse --seed 17` showed them; ToolHang's (added with its operator) one episode of each profile and a second
     /// `worse` one. With the air, the failures among them are can worse 21, square okay 7,
     /// square worse 7, 13 and 21, and tool_hang worse 0.
     /// The numbers depend on MuJoCo's and libm's floating point: a new MuJoCo version or

@@ -572,7 +572,7 @@ fn tool_hang_success_holds_under_physics() {
 
 /// The first `steps` control steps of a ToolHang episode of the `okay` operator (a whole episode
 /// takes hundreds of steps), seeded with `seed`.
-fn tool_hang_sweep(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::episode::Episode {
+fn tool_hang_opening(env: &mut sim::SimEnv, seed: u64, steps: usize) -> pacl::episode::Episode {
     use pacl::episode::{EPISODE_SCHEMA_VERSION, Episode, EpisodeMeta, Source};
     let mut observation = env.reset(seed);
     let meta = EpisodeMeta {
@@ -602,9 +602,9 @@ fn tool_hang_episodes_are_deterministic_per_seed_and_read_back() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let (mut a, mut b) = (sim::make_env(TaskId::ToolHang).unwrap(), sim::make_env(TaskId::ToolHang).unwrap());
-    let one = tool_hang_sweep(&mut a, 4, 30);
-    assert_eq!(one, tool_hang_sweep(&mut b, 4, 30));
-    let other = tool_hang_sweep(&mut b, 5, 30);
+    let one = tool_hang_opening(&mut a, 4, 30);
+    assert_eq!(one, tool_hang_opening(&mut b, 4, 30));
+    let other = tool_hang_opening(&mut b, 5, 30);
     assert_ne!(one.obs("object", 0).unwrap(), other.obs("object", 0).unwrap());
     for (i, episode) in [&one, &other].into_iter().enumerate() {
         pacl::episode_file::write_episode(&dir.join(format!("tool_hang_{i}.mcap")), episode).unwrap();
@@ -651,7 +651,7 @@ fn tool_hang_runs_every_stage_from_a_recorded_dataset() {
     std::fs::create_dir_all(&data).unwrap();
     let mut env = sim::make_env(TaskId::ToolHang).unwrap();
     for seed in 100..104 {
-        let mut episode = tool_hang_sweep(&mut env, seed, 24);
+        let mut episode = tool_hang_opening(&mut env, seed, 24);
         (episode.meta.source, episode.outcome, episode.meta.episode_id) = (Source::Human, Outcome::Success, seed - 100);
         let name = pacl::episode_file::episode_file_name(&episode);
         pacl::episode_file::write_episode(&data.join(name), &episode).unwrap();

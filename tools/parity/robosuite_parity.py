@@ -39,7 +39,7 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare", "tool_hang": "ToolHang"}
 # robomimic's ph horizons.
-HORIZON = {"lift": 400, "can": 400, "square": 400, "tool_hang": 700}
+HORIZON = {"lift": 400, "can": 400, "square": 400, "tool_hang": 700, "transport": 700}
 # Transport is built for robosuite_speed.py only (this script's comparisons are one-arm ones):
 # two Pandas, "single-arm-opposed" as robomimic's TwoArmTransport.
 TWO_ARM = {"transport": "TwoArmTransport"}
@@ -71,7 +71,7 @@ def make_env(task, hard_reset=True):
         use_object_obs=True,
         reward_shaping=False,
         control_freq=20,
-        horizon=700 if two_arm else HORIZON[task],
+        horizon=HORIZON[task],
         ignore_done=True,
         initialization_noise=None,
     )
